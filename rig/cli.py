@@ -1,0 +1,43 @@
+"""The ``rig`` command: a thin shell over library functions the tests and the console call too.
+
+Subcommands live one per module under :mod:`rig.commands` and are imported only when used,
+so ``rig --help`` stays fast.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+import click
+
+from rig.errors import run_cli
+
+# name -> "module:attribute" of a click command
+COMMANDS: dict[str, str] = {
+    "sim-demo": "rig.commands.sim_demo:sim_demo",
+}
+
+
+class LazyGroup(click.Group):
+    def list_commands(self, ctx: click.Context) -> list[str]:
+        return sorted(COMMANDS)
+
+    def get_command(self, ctx: click.Context, cmd_name: str) -> click.Command | None:
+        target = COMMANDS.get(cmd_name)
+        if target is None:
+            return None
+        module_name, attr = target.split(":")
+        command: Any = getattr(importlib.import_module(module_name), attr)
+        assert isinstance(command, click.Command)
+        return command
+
+
+@click.group(cls=LazyGroup, context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(package_name="esp32s3-bench-rig")
+def cli() -> None:
+    """Bench rig for the ESP32-S3 robot: emulate, provision, drive and test it."""
+
+
+def main() -> None:
+    run_cli(lambda: cli.main(standalone_mode=True))
