@@ -1,0 +1,1 @@
+"""Motion: kinematics of the mecanum base (pure math, no drivers)."""
