@@ -1,0 +1,121 @@
+"""The one thread that runs firmware and simulated hardware; every other thread posts to it.
+
+Sockets, ptys and the bench API live on their own threads and hand work over as callables,
+so the firmware port stays single-threaded exactly like its cooperative scheduler assumes.
+On a real clock the thread also sleeps until the next timer is due; on a stepped clock time
+moves only through :meth:`BoardExecutor.advance_us`.
+"""
+
+from __future__ import annotations
+
+import queue
+import threading
+from collections.abc import Callable
+from concurrent.futures import Future
+from typing import TypeVar
+
+from firmware_ref.hal import Clock, SteppedClock
+from firmware_ref.scheduler import Scheduler, advance_to
+
+T = TypeVar("T")
+
+# Upper bound on one idle wait so a stop request is noticed promptly even with no timers.
+_MAX_IDLE_WAIT_S = 0.05
+
+
+class ExecutorStopped(RuntimeError):
+    """The board thread is not running (the emulator is shutting down)."""
+
+
+class BoardExecutor:
+    def __init__(self, clock: Clock, scheduler: Scheduler) -> None:
+        self.clock = clock
+        self.scheduler = scheduler
+        self.stepped = isinstance(clock, SteppedClock)
+        self._inbox: queue.SimpleQueue[Callable[[], None] | None] = queue.SimpleQueue()
+        self._thread: threading.Thread | None = None
+        self._running = threading.Event()
+        self.error: BaseException | None = None
+
+    # -- lifecycle ---------------------------------------------------------------------------
+    def start(self) -> None:
+        self._running.set()
+        self._thread = threading.Thread(target=self._run, name="board", daemon=True)
+        self._thread.start()
+
+    def stop(self, timeout_s: float = 5.0) -> None:
+        if not self._running.is_set():
+            return
+        self._running.clear()
+        self._inbox.put(None)
+        if self._thread is not None and self._thread is not threading.current_thread():
+            self._thread.join(timeout_s)
+
+    @property
+    def running(self) -> bool:
+        return self._running.is_set()
+
+    # -- posting work ------------------------------------------------------------------------
+    def submit(self, fn: Callable[[], T]) -> Future[T]:
+        """Run ``fn`` on the board thread; the future carries its result or exception."""
+        if not self._running.is_set():
+            raise ExecutorStopped("the emulated board is not running")
+        future: Future[T] = Future()
+
+        def job() -> None:
+            if not future.set_running_or_notify_cancel():
+                return
+            try:
+                future.set_result(fn())
+            except BaseException as exc:  # handed to the caller, not lost
+                future.set_exception(exc)
+
+        if threading.current_thread() is self._thread:
+            job()
+        else:
+            self._inbox.put(job)
+        return future
+
+    def call(self, fn: Callable[[], T], timeout_s: float = 10.0) -> T:
+        return self.submit(fn).result(timeout_s)
+
+    def advance_us(self, delta_us: int, timeout_s: float = 60.0) -> int:
+        """Advance a stepped clock, running every timer at its own deadline; returns now."""
+        if not isinstance(self.clock, SteppedClock):
+            raise ValueError("this emulator runs on real time; only a stepped clock advances")
+        clock = self.clock
+
+        def step() -> int:
+            advance_to(clock, self.scheduler, clock.now_us() + delta_us)
+            return clock.now_us()
+
+        return self.call(step, timeout_s)
+
+    # -- the thread --------------------------------------------------------------------------
+    def _wait_s(self) -> float | None:
+        if self.stepped:
+            return None
+        deadline = self.scheduler.next_deadline_us()
+        if deadline is None:
+            return _MAX_IDLE_WAIT_S
+        return min(_MAX_IDLE_WAIT_S, max(0.0, (deadline - self.clock.now_us()) / 1e6))
+
+    def _run(self) -> None:
+        try:
+            while self._running.is_set():
+                try:
+                    job = self._inbox.get(timeout=self._wait_s())
+                except queue.Empty:
+                    job = None
+                while job is not None:
+                    job()
+                    try:
+                        job = self._inbox.get_nowait()
+                    except queue.Empty:
+                        job = None
+                if not self.stepped:
+                    self.scheduler.run_due()
+        except BaseException as exc:
+            self.error = exc
+            self._running.clear()
+            raise
