@@ -13,6 +13,7 @@ from pathlib import Path
 
 import esp_kconfiglib
 from esp_kconfiglib import core as kconfig_core
+from esp_pylib.logger import log as esp_log
 
 from rig.errors import UserError
 
@@ -40,21 +41,12 @@ def load_options(sdkconfig: str | Path | None = None) -> dict[str, OptionValue]:
     the file's where it sets one, else the Kconfig default."""
     # esp-idf-kconfig reports problems as printed warnings/notes on both streams.
     stderr = io.StringIO()
-    with contextlib.redirect_stderr(stderr), contextlib.redirect_stdout(stderr):
-        kconf = esp_kconfiglib.Kconfig(str(kconfig_path()), warn_to_stderr=True)
-        kconf.warn_assign_undef = True
-        kconf.warn_assign_override = True
-        if sdkconfig is not None:
-            path = Path(sdkconfig)
-            if not path.is_file():
-                raise SdkconfigError(f"sdkconfig file {path} does not exist")
-            kconf.load_config(str(path), replace=True)
-        # Values are evaluated lazily and range notes are printed then, so read them here.
-        values = {
-            name: _symbol_value(sym)
-            for name, sym in kconf.syms.items()
-            if sym.nodes and sym.orig_type != kconfig_core.UNKNOWN
-        }
+    esp_log.set_info_stream(stderr)  # its notes (e.g. out of range) go to stdout otherwise
+    try:
+        with contextlib.redirect_stderr(stderr), contextlib.redirect_stdout(stderr):
+            values = _load(sdkconfig)
+    finally:
+        esp_log.set_info_stream(None)
     problems = [
         line.strip()
         for line in stderr.getvalue().splitlines()
@@ -63,3 +55,20 @@ def load_options(sdkconfig: str | Path | None = None) -> dict[str, OptionValue]:
     if problems:
         raise SdkconfigError(f"{sdkconfig}: " + "; ".join(problems))
     return values
+
+
+def _load(sdkconfig: str | Path | None) -> dict[str, OptionValue]:
+    kconf = esp_kconfiglib.Kconfig(str(kconfig_path()), warn_to_stderr=True)
+    kconf.warn_assign_undef = True
+    kconf.warn_assign_override = True
+    if sdkconfig is not None:
+        path = Path(sdkconfig)
+        if not path.is_file():
+            raise SdkconfigError(f"sdkconfig file {path} does not exist")
+        kconf.load_config(str(path), replace=True)
+    # Values are evaluated lazily and range notes are printed then, so read them here.
+    return {
+        name: _symbol_value(sym)
+        for name, sym in kconf.syms.items()
+        if sym.nodes and sym.orig_type != kconfig_core.UNKNOWN
+    }
