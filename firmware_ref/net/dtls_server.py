@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import contextlib
 import enum
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 
 from mbedtls import tls
@@ -33,7 +33,7 @@ from firmware_ref.hal import US_PER_MS, US_PER_S, Clock
 from firmware_ref.net import control_proto as cp
 from firmware_ref.net.authority import AuthorityManager
 from firmware_ref.net.dispatch import ControlDispatcher, ReplayWindow
-from firmware_ref.net.target import ControlTarget, build_telemetry
+from firmware_ref.net.target import build_telemetry
 
 Address = tuple[str, int]
 Datagram = tuple[Address, bytes]
@@ -221,19 +221,19 @@ class DtlsServer:
         self,
         psk_store: Mapping[str, bytes],
         clock: Clock,
-        target: ControlTarget,
-        authority: AuthorityManager,
+        dispatcher: ControlDispatcher,
         config: DtlsServerConfig | None = None,
         *,
-        plaintext_ctrl: bool = False,
-        extra_dropped: int = 0,
+        telemetry_payload: Callable[[], bytes] | None = None,
     ) -> None:
+        """``telemetry_payload`` builds the telemetry datagram (the NetStack shares one with
+        UDP 9999); by default the server builds it from its own counters."""
         self.clock = clock
         self.config = config or DtlsServerConfig()
-        self.authority = authority
-        self.dispatcher = ControlDispatcher(target, authority)
+        self.dispatcher = dispatcher
+        self.authority: AuthorityManager = dispatcher.authority
         self.counters = DtlsCounters()
-        self.plaintext_ctrl = plaintext_ctrl  # reported in telemetry flags only
+        self._telemetry_payload = telemetry_payload or self.telemetry_payload
         self._psk = _PskLookup(psk_store)
         conf = tls.DTLSConfiguration(
             ciphers=self.config.ciphers,
@@ -247,7 +247,6 @@ class DtlsServer:
         self._numbers = 0
         self._telemetry_seq = 0
         self._next_telemetry_us = clock.now_us() + self.config.telemetry_period_us
-        self.extra_dropped = extra_dropped
 
     def __repr__(self) -> str:
         return (
@@ -291,7 +290,7 @@ class DtlsServer:
 
     @property
     def datagrams_dropped(self) -> int:
-        return self.counters.dropped + self.dispatcher.counters.dropped + self.extra_dropped
+        return self.counters.dropped + self.dispatcher.counters.dropped
 
     # -- input -------------------------------------------------------------------------
 
@@ -500,7 +499,7 @@ class DtlsServer:
         established = [c for c in self._conns.values() if c.phase is _Phase.ESTABLISHED]
         if not established:
             return []
-        payload = self.telemetry_payload()
+        payload = self._telemetry_payload()
         out: list[Datagram] = []
         for conn in established:
             out += self._write(conn, payload)
@@ -508,6 +507,7 @@ class DtlsServer:
         return out
 
     def telemetry_payload(self) -> bytes:
+        """Telemetry from this server's own view (used when no NetStack supplies one)."""
         self._telemetry_seq = (self._telemetry_seq + 1) & cp.MAX_SEQ
         message = build_telemetry(
             self.dispatcher.target.status(),
@@ -515,7 +515,7 @@ class DtlsServer:
             authority_holder=self.authority.holder_identity(),
             sessions=self.session_count,
             datagrams_dropped=self.datagrams_dropped,
-            plaintext_ctrl=self.plaintext_ctrl,
+            plaintext_ctrl=False,
         )
         return cp.encode(message)
 
