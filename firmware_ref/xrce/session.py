@@ -1,0 +1,1138 @@
+"""Sans-I/O XRCE sessions: the micro-ROS side ``ClientSession`` and the agent side ``Agent``.
+
+Serial bytes in (``receive_data``), serial bytes out (``data_to_send``), events out
+(``next_event``), time in (``now_us``). No ports, threads, sleeps or clocks; no ROS types.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass, field
+from enum import Enum, auto
+
+from firmware_ref.xrce.cdr import CdrError
+from firmware_ref.xrce.framing import AGENT_ADDRESS, FrameDecoder, FramingStats, encode_frame
+from firmware_ref.xrce.messages import (
+    FIRST_REQUEST_ID,
+    INFO_ACTIVITY,
+    MAX_HEADER_SIZE,
+    OBJECTID_AGENT,
+    OBJECTID_CLIENT,
+    OBJK_DATAREADER,
+    OBJK_DATAWRITER,
+    OBJK_PARTICIPANT,
+    OBJK_PUBLISHER,
+    OBJK_REPLIER,
+    OBJK_REQUESTER,
+    OBJK_SUBSCRIBER,
+    OBJK_TOPIC,
+    REPRESENTATION_IN_BINARY,
+    REQUEST_ID_LOGOUT,
+    REQUEST_ID_PING,
+    SESSION_ID_WITHOUT_CLIENT_KEY,
+    STATUS_ERR_ALREADY_EXISTS,
+    STATUS_ERR_INCOMPATIBLE,
+    STATUS_ERR_INVALID_DATA,
+    STATUS_ERR_UNKNOWN_REFERENCE,
+    STATUS_OK,
+    STREAM_ID_BEST_EFFORT,
+    STREAM_ID_NONE,
+    STREAM_ID_RELIABLE,
+    XRCE_COOKIE,
+    XRCE_VERSION_MAJOR,
+    AckNack,
+    AgentActivity,
+    BinaryObject,
+    Create,
+    CreateClient,
+    Data,
+    DataReaderBinary,
+    DataWriterBinary,
+    Delete,
+    DeliveryControl,
+    GetInfo,
+    Heartbeat,
+    Info,
+    MessageError,
+    MessageHeader,
+    ObjectId,
+    ObjectRepresentation,
+    ReadData,
+    ServiceBinary,
+    Status,
+    StatusAgent,
+    Submessage,
+    Time,
+    Timestamp,
+    TimestampReply,
+    TopicBinary,
+    WriteData,
+    encode_submessage,
+    iter_raw_submessages,
+)
+from firmware_ref.xrce.streams import (
+    BestEffortInputStream,
+    BestEffortOutputStream,
+    Delivery,
+    ReliableInputStream,
+    ReliableOutputStream,
+    StreamFullError,
+    is_best_effort_stream,
+    is_reliable_stream,
+)
+
+US_PER_MS = 1_000
+SAMPLE_IDENTITY_SIZE = 24  # GUID 16 + sequence number (i32 high, u32 low)
+
+
+class XrceSessionError(RuntimeError):
+    """An operation needs an established session (or a known entity) and has none."""
+
+
+# --- events --------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class SessionKey:
+    """Who a session is: the frame's source address, the XRCE session id and client key."""
+
+    src_addr: int
+    session_id: int
+    client_key: bytes
+
+
+@dataclass(frozen=True)
+class Event:
+    peer: SessionKey
+
+
+@dataclass(frozen=True)
+class SessionEstablished(Event):
+    pass
+
+
+@dataclass(frozen=True)
+class SessionRejected(Event):
+    status: int
+
+
+@dataclass(frozen=True)
+class ConnectFailed(Event):
+    attempts: int
+
+
+@dataclass(frozen=True)
+class SessionLost(Event):
+    reason: str
+
+
+@dataclass(frozen=True)
+class SessionClosed(Event):
+    pass
+
+
+@dataclass(frozen=True)
+class EntityCreated(Event):
+    request_id: int
+    object_id: ObjectId
+    status: int
+
+
+@dataclass(frozen=True)
+class EntityFailed(Event):
+    request_id: int
+    object_id: ObjectId
+    status: int  # 0xFF: no STATUS before the timeout
+
+
+@dataclass(frozen=True)
+class EntityDeleted(Event):
+    object_id: ObjectId
+
+
+@dataclass(frozen=True)
+class DataReceived(Event):
+    """Client side: a DATA for one of our READ_DATA requests."""
+
+    request_id: int
+    object_id: ObjectId
+    data: bytes
+    stream_id: int
+
+
+@dataclass(frozen=True)
+class DataWritten(Event):
+    """Agent side: a client wrote a sample to one of its datawriters (or repliers)."""
+
+    object_id: ObjectId
+    topic_name: str
+    type_name: str
+    data: bytes
+
+
+@dataclass(frozen=True)
+class ReadRequested(Event):
+    request_id: int
+    reader_id: ObjectId
+    topic_name: str
+
+
+@dataclass(frozen=True)
+class TimeSynced(Event):
+    offset_ns: int
+    round_trip_ns: int
+
+
+STATUS_TIMEOUT = 0xFF
+
+
+# --- shared plumbing -------------------------------------------------------------------------
+
+
+@dataclass
+class LinkStats:
+    messages_in: int = 0
+    messages_out: int = 0
+    bytes_out: int = 0
+    frames_out: int = 0
+    malformed_messages: int = 0
+    dropped_writes: int = 0
+
+
+class _Streams:
+    """One side's streams of one session; both ends of the link use the same machinery."""
+
+    def __init__(
+        self, out_history: int, out_capacity: int, in_window: int, heartbeat_period_us: int
+    ) -> None:
+        self.out_history = out_history
+        self.out_capacity = out_capacity
+        self.in_window = in_window
+        self.heartbeat_period_us = heartbeat_period_us
+        self.out_be: dict[int, BestEffortOutputStream] = {}
+        self.out_rel: dict[int, ReliableOutputStream] = {}
+        self.in_be: dict[int, BestEffortInputStream] = {}
+        self.in_rel: dict[int, ReliableInputStream] = {}
+        self.ack_pending: set[int] = set()
+
+    def output_reliable(self, stream_id: int) -> ReliableOutputStream:
+        stream = self.out_rel.get(stream_id)
+        if stream is None:
+            stream = ReliableOutputStream(
+                stream_id, self.out_history, self.out_capacity, self.heartbeat_period_us
+            )
+            self.out_rel[stream_id] = stream
+        return stream
+
+    def output_best_effort(self, stream_id: int) -> BestEffortOutputStream:
+        return self.out_be.setdefault(stream_id, BestEffortOutputStream(stream_id))
+
+    def input_reliable(self, stream_id: int) -> ReliableInputStream:
+        return self.in_rel.setdefault(stream_id, ReliableInputStream(stream_id, self.in_window))
+
+    def input_best_effort(self, stream_id: int) -> BestEffortInputStream:
+        return self.in_be.setdefault(stream_id, BestEffortInputStream(stream_id))
+
+    def retransmissions(self) -> int:
+        return sum(s.retransmissions for s in self.out_rel.values())
+
+
+class _Endpoint:
+    """What ClientSession and the Agent's per-client proxy share: header, streams, framing out."""
+
+    def __init__(
+        self,
+        *,
+        local_addr: int,
+        remote_addr: int,
+        session_id: int,
+        client_key: bytes,
+        mtu: int,
+        out_history: int,
+        in_window: int,
+        heartbeat_period_us: int,
+        out: bytearray,
+        stats: LinkStats,
+    ) -> None:
+        self.local_addr = local_addr
+        self.remote_addr = remote_addr
+        self.session_id = session_id
+        self.client_key = client_key
+        self.mtu = mtu
+        self.header_size = MAX_HEADER_SIZE if session_id < SESSION_ID_WITHOUT_CLIENT_KEY else 4
+        self.streams = _Streams(out_history, mtu - self.header_size, in_window, heartbeat_period_us)
+        self._out = out
+        self.stats = stats
+
+    def header(self, stream_id: int, seq: int) -> MessageHeader:
+        key = self.client_key if self.session_id < SESSION_ID_WITHOUT_CLIENT_KEY else None
+        return MessageHeader(self.session_id, stream_id, seq, key)
+
+    def emit_message(self, stream_id: int, seq: int, body: bytes) -> None:
+        msg = self.header(stream_id, seq).encode() + body
+        frame = encode_frame(msg, self.local_addr, self.remote_addr)
+        self._out.extend(frame)
+        self.stats.messages_out += 1
+        self.stats.frames_out += 1
+        self.stats.bytes_out += len(frame)
+
+    def encode(self, sub: Submessage) -> bytes:
+        return encode_submessage(sub, origin_offset=self.header_size)
+
+    def send_control(self, subs: list[Submessage]) -> None:
+        body = bytearray()
+        for sub in subs:
+            body.extend(bytes((-len(body)) % 4))
+            body.extend(self.encode(sub))
+        self.emit_message(STREAM_ID_NONE, 0, bytes(body))
+
+    def send(self, stream_id: int, sub: Submessage, now_us: int, count_drop: bool = True) -> bool:
+        """Queue ``sub`` on ``stream_id``; False if a reliable history is full or a best-effort
+        message would exceed the MTU (the caller decides whether to retry or drop)."""
+        raw = self.encode(sub)
+        if stream_id == STREAM_ID_NONE:
+            self.send_control([sub])
+            return True
+        if is_best_effort_stream(stream_id):
+            if len(raw) > self.mtu - self.header_size:
+                self.stats.dropped_writes += count_drop
+                return False
+            seq = self.streams.output_best_effort(stream_id).next_seq()
+            self.emit_message(stream_id, seq, raw)
+            return True
+        stream = self.streams.output_reliable(stream_id)
+        try:
+            stream.write(raw)
+        except StreamFullError:
+            self.stats.dropped_writes += count_drop
+            return False
+        return True
+
+    def flush(self, now_us: int) -> None:
+        """Send new reliable messages, retransmissions, pending ACKNACKs and due HEARTBEATs."""
+        control: list[Submessage] = []
+        for stream_id in sorted(self.streams.ack_pending):
+            control.append(self.streams.input_reliable(stream_id).acknack())
+        self.streams.ack_pending.clear()
+        for stream in self.streams.out_rel.values():
+            for seq, body in stream.take_retransmissions():
+                self.emit_message(stream.stream_id, seq, body)
+            for seq, body in stream.take_new(now_us):
+                self.emit_message(stream.stream_id, seq, body)
+            hb = stream.heartbeat(now_us)
+            if hb is not None:
+                control.append(hb)
+        if control:
+            self.send_control(control)
+
+    def accept_message(self, header: MessageHeader, data: bytes) -> list[Delivery]:
+        """Stream-level admission of one message; returns what to process, in order."""
+        sid = header.stream_id
+        if sid == STREAM_ID_NONE:
+            return [Delivery(data, header.size)]
+        if is_best_effort_stream(sid):
+            if self.streams.input_best_effort(sid).accept(header.sequence_nr):
+                return [Delivery(data, header.size)]
+            return []
+        self.streams.ack_pending.add(sid)
+        return self.streams.input_reliable(sid).receive(header.sequence_nr, data, header.size)
+
+    def handle_stream_control(self, sub: Submessage) -> bool:
+        """HEARTBEAT / ACKNACK: True if handled."""
+        if isinstance(sub, Heartbeat):
+            if is_reliable_stream(sub.stream_id):
+                stream = self.streams.input_reliable(sub.stream_id)
+                stream.on_heartbeat(sub.first_unacked_seq_nr, sub.last_unacked_seq_nr)
+                self.streams.ack_pending.add(sub.stream_id)
+            return True
+        if isinstance(sub, AckNack):
+            if sub.stream_id in self.streams.out_rel:
+                self.streams.out_rel[sub.stream_id].on_acknack(
+                    sub.first_unacked_seq_num, sub.nack_bitmap
+                )
+            return True
+        return False
+
+    def reset_streams(self) -> None:
+        self.streams = _Streams(
+            self.streams.out_history,
+            self.streams.out_capacity,
+            self.streams.in_window,
+            self.streams.heartbeat_period_us,
+        )
+
+
+def decode_deliveries(deliveries: list[Delivery], stats: LinkStats) -> list[Submessage]:
+    subs: list[Submessage] = []
+    for d in deliveries:
+        try:
+            for raw in iter_raw_submessages(d.data, d.start):
+                subs.append(raw.decode())
+        except (MessageError, CdrError, ValueError):
+            stats.malformed_messages += 1
+    return subs
+
+
+# --- client ----------------------------------------------------------------------------------
+
+
+class ClientState(Enum):
+    DISCONNECTED = auto()
+    CONNECTING = auto()
+    ESTABLISHED = auto()
+
+
+@dataclass
+class _Pending:
+    object_id: ObjectId
+    deadline_us: int
+
+
+@dataclass
+class ClientConfig:
+    client_key: bytes = field(default=b"\x0a\x0b\x0c\x0d")
+    session_id: int = 0x81
+    local_addr: int = 0  # micro-ROS on ESP-IDF frames with 0 and 0
+    agent_addr: int = AGENT_ADDRESS
+    mtu: int = 512
+    output_history: int = 4
+    input_history: int = 4
+    heartbeat_period_us: int = 100 * US_PER_MS
+    connect_attempts: int = 10
+    connect_interval_us: int = 1_000 * US_PER_MS
+    entity_timeout_us: int = 1_000 * US_PER_MS
+    ping_after_silence_us: int = 500 * US_PER_MS
+    agent_timeout_us: int = 1_500 * US_PER_MS
+    auto_reconnect: bool = True
+    reconnect_delay_us: int = 500 * US_PER_MS
+
+
+class ClientSession:
+    """The micro-ROS client's XRCE session over a framed serial link."""
+
+    def __init__(self, config: ClientConfig | None = None) -> None:
+        self.config = cfg = config or ClientConfig()
+        if len(cfg.client_key) != 4 or cfg.client_key == b"\x00\x00\x00\x00":
+            raise ValueError("the client key must be 4 bytes and not all zero")
+        self._out = bytearray()
+        self.stats = LinkStats()
+        self.decoder = FrameDecoder(local_addr=cfg.local_addr, max_payload=cfg.mtu)
+        self.key = SessionKey(cfg.agent_addr, cfg.session_id, cfg.client_key)
+        self._ep = _Endpoint(
+            local_addr=cfg.local_addr,
+            remote_addr=cfg.agent_addr,
+            session_id=cfg.session_id,
+            client_key=cfg.client_key,
+            mtu=cfg.mtu,
+            out_history=cfg.output_history,
+            in_window=cfg.input_history,
+            heartbeat_period_us=cfg.heartbeat_period_us,
+            out=self._out,
+            stats=self.stats,
+        )
+        self.state = ClientState.DISCONNECTED
+        self._events: deque[Event] = deque()
+        self._attempts = 0
+        self._next_attempt_us: int | None = None
+        self._last_rx_us = 0
+        self._last_ping_us = 0
+        self._last_request_id = FIRST_REQUEST_ID - 1
+        self._pending: dict[int, _Pending] = {}
+        self._backlog: deque[tuple[int, Submessage]] = deque()
+        self._time_sync_sent_ns: int | None = None
+        self.sessions_established = 0
+
+    # -- public API --------------------------------------------------------------------------
+
+    @property
+    def framing_stats(self) -> FramingStats:
+        return self.decoder.stats
+
+    @property
+    def established(self) -> bool:
+        return self.state is ClientState.ESTABLISHED
+
+    def connect(self, now_us: int) -> None:
+        """Start (or restart) the CREATE_CLIENT / STATUS_AGENT handshake."""
+        self._ep.reset_streams()
+        self._pending.clear()
+        self._backlog.clear()
+        self.state = ClientState.CONNECTING
+        self._attempts = 0
+        self._next_attempt_us = now_us
+
+    def next_request_id(self) -> int:
+        self._last_request_id = (
+            FIRST_REQUEST_ID if self._last_request_id >= 0xFFFF else self._last_request_id + 1
+        )
+        return self._last_request_id
+
+    def create_entity(
+        self,
+        object_id: ObjectId,
+        representation: ObjectRepresentation,
+        now_us: int,
+        *,
+        stream_id: int = STREAM_ID_RELIABLE,
+        reuse: bool = True,
+        replace: bool = True,
+    ) -> int:
+        """CREATE on the reliable stream; an EntityCreated / EntityFailed event follows."""
+        self._require_established()
+        req = self.next_request_id()
+        self._pending[req] = _Pending(object_id, now_us + self.config.entity_timeout_us)
+        self._queue(stream_id, Create(req, object_id, representation, reuse, replace), now_us)
+        return req
+
+    def delete_entity(self, object_id: ObjectId, now_us: int) -> int:
+        self._require_established()
+        req = self.next_request_id()
+        self._pending[req] = _Pending(object_id, now_us + self.config.entity_timeout_us)
+        self._queue(STREAM_ID_RELIABLE, Delete(req, object_id), now_us)
+        return req
+
+    def write_data(
+        self, writer_id: ObjectId, data: bytes, now_us: int, stream_id: int = STREAM_ID_RELIABLE
+    ) -> bool:
+        """WRITE_DATA of one sample; False (and counted) if the stream cannot take it now."""
+        if not self.established:
+            self.stats.dropped_writes += 1
+            return False
+        ok = self._ep.send(stream_id, WriteData(self.next_request_id(), writer_id, data), now_us)
+        self._ep.flush(now_us)
+        return ok
+
+    def read_data(
+        self,
+        reader_id: ObjectId,
+        now_us: int,
+        *,
+        preferred_stream_id: int = STREAM_ID_RELIABLE,
+        max_samples: int = 0xFFFF,
+    ) -> int:
+        """READ_DATA with continuous delivery (what micro-ROS sends for subscriptions)."""
+        self._require_established()
+        req = self.next_request_id()
+        sub = ReadData(
+            req, reader_id, preferred_stream_id, delivery_control=DeliveryControl(max_samples)
+        )
+        self._queue(STREAM_ID_RELIABLE, sub, now_us)
+        return req
+
+    def sync_time(self, now_us: int, epoch_ns: int | None = None) -> None:
+        self._require_established()
+        t_ns = now_us * 1000 if epoch_ns is None else epoch_ns
+        self._time_sync_sent_ns = t_ns
+        self._ep.send_control([Timestamp(Time.from_ns(t_ns))])
+
+    def disconnect(self, now_us: int) -> None:
+        """Logout: DELETE of the client object; the agent answers with STATUS."""
+        if self.established:
+            self._ep.send_control([Delete(REQUEST_ID_LOGOUT, OBJECTID_CLIENT)])
+        self.state = ClientState.DISCONNECTED
+        self._next_attempt_us = None
+
+    def receive_data(self, data: bytes, now_us: int) -> None:
+        for frame in self.decoder.feed(data):
+            self._handle_message(frame.payload, now_us)
+        self._ep.flush(now_us)
+
+    def poll(self, now_us: int) -> None:
+        """Run timers: connect retries, entity timeouts, liveness pings, heartbeats."""
+        cfg = self.config
+        if self.state is not ClientState.ESTABLISHED:
+            if self._next_attempt_us is not None and now_us >= self._next_attempt_us:
+                if self.state is ClientState.DISCONNECTED:
+                    self.connect(now_us)
+                if self._attempts >= cfg.connect_attempts:
+                    self._events.append(ConnectFailed(self.key, self._attempts))
+                    self.state = ClientState.DISCONNECTED
+                    self._next_attempt_us = (
+                        now_us + cfg.reconnect_delay_us if cfg.auto_reconnect else None
+                    )
+                else:
+                    self._attempts += 1
+                    self._send_create_client()
+                    self._next_attempt_us = now_us + cfg.connect_interval_us
+            return
+        for req, pending in list(self._pending.items()):
+            if now_us >= pending.deadline_us:
+                del self._pending[req]
+                self._events.append(EntityFailed(self.key, req, pending.object_id, STATUS_TIMEOUT))
+        silent_us = now_us - self._last_rx_us
+        if silent_us >= cfg.agent_timeout_us:
+            self._lose(now_us, f"no reply from the agent for {silent_us // US_PER_MS} ms")
+            return
+        if silent_us >= cfg.ping_after_silence_us and (
+            now_us - self._last_ping_us >= cfg.ping_after_silence_us
+        ):
+            self._last_ping_us = now_us
+            self._ep.send_control([GetInfo(REQUEST_ID_PING, OBJECTID_AGENT, INFO_ACTIVITY)])
+        self._drain_backlog(now_us)
+        self._ep.flush(now_us)
+
+    def data_to_send(self) -> bytes:
+        out = bytes(self._out)
+        self._out.clear()
+        return out
+
+    def next_event(self) -> Event | None:
+        return self._events.popleft() if self._events else None
+
+    def events(self) -> list[Event]:
+        out = list(self._events)
+        self._events.clear()
+        return out
+
+    def retransmissions(self) -> int:
+        return self._ep.streams.retransmissions()
+
+    # -- internals ---------------------------------------------------------------------------
+
+    def _require_established(self) -> None:
+        if not self.established:
+            raise XrceSessionError("no XRCE session with the agent; wait for SessionEstablished")
+
+    def _queue(self, stream_id: int, sub: Submessage, now_us: int) -> None:
+        # Requests (CREATE, READ_DATA, DELETE) are never dropped: they wait for room.
+        if self._backlog or not self._ep.send(stream_id, sub, now_us, count_drop=False):
+            self._backlog.append((stream_id, sub))
+        self._ep.flush(now_us)
+
+    def _drain_backlog(self, now_us: int) -> None:
+        while self._backlog:
+            stream_id, sub = self._backlog[0]
+            if not self._ep.send(stream_id, sub, now_us, count_drop=False):
+                return
+            self._backlog.popleft()
+
+    def _send_create_client(self) -> None:
+        cfg = self.config
+        sub = CreateClient(cfg.client_key, cfg.session_id, cfg.mtu - 4)
+        # CREATE_CLIENT travels with the session id's "no key" bit only (0x80 or 0x00).
+        sid = cfg.session_id & SESSION_ID_WITHOUT_CLIENT_KEY
+        key = None if sid >= SESSION_ID_WITHOUT_CLIENT_KEY else cfg.client_key
+        msg = MessageHeader(sid, STREAM_ID_NONE, 0, key).encode()
+        body = encode_submessage(sub, origin_offset=len(msg))
+        body += bytes((-len(body)) % 4)
+        frame = encode_frame(msg + body, cfg.local_addr, cfg.agent_addr)
+        self._out.extend(frame)
+        self.stats.messages_out += 1
+        self.stats.frames_out += 1
+        self.stats.bytes_out += len(frame)
+
+    def _lose(self, now_us: int, reason: str) -> None:
+        self._events.append(SessionLost(self.key, reason))
+        self._ep.reset_streams()
+        self._pending.clear()
+        self._backlog.clear()
+        self.state = ClientState.DISCONNECTED
+        self._next_attempt_us = now_us if self.config.auto_reconnect else None
+
+    def _handle_message(self, data: bytes, now_us: int) -> None:
+        try:
+            header = MessageHeader.decode(data)
+        except (MessageError, ValueError):
+            self.stats.malformed_messages += 1
+            return
+        cfg = self.config
+        if header.session_id not in (cfg.session_id, cfg.session_id & 0x80):
+            return
+        if header.client_key is not None and header.client_key != cfg.client_key:
+            return
+        self.stats.messages_in += 1
+        if self.state is not ClientState.ESTABLISHED:
+            for sub in decode_deliveries([Delivery(data, header.size)], self.stats):
+                if isinstance(sub, StatusAgent):
+                    self._on_status_agent(sub, now_us)
+            return
+        self._last_rx_us = now_us
+        subs = decode_deliveries(self._ep.accept_message(header, data), self.stats)
+        for sub in subs:
+            self._dispatch(sub, now_us)
+
+    def _on_status_agent(self, sub: StatusAgent, now_us: int) -> None:
+        if self.state is not ClientState.CONNECTING:
+            return
+        if sub.status != STATUS_OK:
+            self._events.append(SessionRejected(self.key, sub.status))
+            self.state = ClientState.DISCONNECTED
+            self._next_attempt_us = None
+            return
+        self.state = ClientState.ESTABLISHED
+        self._ep.reset_streams()
+        self._last_rx_us = now_us
+        self._last_ping_us = now_us
+        self.sessions_established += 1
+        self._events.append(SessionEstablished(self.key))
+
+    def _dispatch(self, sub: Submessage, now_us: int) -> None:
+        if self._ep.handle_stream_control(sub):
+            return
+        if isinstance(sub, Status):
+            if sub.request_id == REQUEST_ID_LOGOUT and sub.object_id == OBJECTID_CLIENT:
+                self._events.append(SessionClosed(self.key))
+                return
+            pending = self._pending.pop(sub.request_id, None)
+            if pending is None:
+                return
+            if sub.ok:
+                self._events.append(
+                    EntityCreated(self.key, sub.request_id, sub.object_id, sub.status)
+                )
+            else:
+                self._events.append(
+                    EntityFailed(self.key, sub.request_id, sub.object_id, sub.status)
+                )
+        elif isinstance(sub, Data):
+            self._events.append(
+                DataReceived(self.key, sub.request_id, sub.object_id, sub.data, STREAM_ID_RELIABLE)
+            )
+        elif isinstance(sub, TimestampReply) and self._time_sync_sent_ns is not None:
+            t0 = sub.originate_timestamp.to_ns()
+            t1 = sub.receive_timestamp.to_ns()
+            t2 = sub.transmit_timestamp.to_ns()
+            t3 = now_us * 1000
+            self._events.append(
+                TimeSynced(self.key, ((t1 - t0) + (t2 - t3)) // 2, (t3 - t0) - (t2 - t1))
+            )
+            self._time_sync_sent_ns = None
+        elif isinstance(sub, StatusAgent):
+            # A STATUS_AGENT while established: the agent restarted and answered a stale
+            # CREATE_CLIENT; nothing to do, our session is the same key.
+            return
+
+
+# --- agent -----------------------------------------------------------------------------------
+
+
+@dataclass
+class AgentEntity:
+    object_id: ObjectId
+    representation: ObjectRepresentation
+    parent: ObjectId | None
+    binary: BinaryObject | None
+    topic_name: str = ""
+    type_name: str = ""
+
+
+@dataclass
+class _ReadRequest:
+    request_id: int
+    stream_id: int
+    remaining: int  # 0xFFFF: unlimited
+
+
+@dataclass
+class TopicInfo:
+    name: str
+    type_name: str
+    writers: list[tuple[SessionKey, ObjectId]] = field(default_factory=list)
+    readers: list[tuple[SessionKey, ObjectId]] = field(default_factory=list)
+
+
+class AgentSession:
+    """The agent's state for one client: its streams and the entities it created."""
+
+    def __init__(
+        self, key: SessionKey, mtu: int, agent: Agent, out: bytearray, stats: LinkStats
+    ) -> None:
+        self.key = key
+        self.agent = agent
+        self.endpoint = _Endpoint(
+            local_addr=agent.local_addr,
+            remote_addr=key.src_addr,
+            session_id=key.session_id,
+            client_key=key.client_key,
+            mtu=mtu,
+            out_history=agent.output_history,
+            in_window=agent.input_window,
+            heartbeat_period_us=agent.heartbeat_period_us,
+            out=out,
+            stats=stats,
+        )
+        self.entities: dict[ObjectId, AgentEntity] = {}
+        self.read_requests: dict[ObjectId, _ReadRequest] = {}
+        self.backlog: deque[tuple[int, Submessage]] = deque()
+        self.last_rx_us = 0
+
+    def retransmissions(self) -> int:
+        return self.endpoint.streams.retransmissions()
+
+    def _reply(self, in_stream: int, sub: Submessage, now_us: int) -> None:
+        """Answer on the output stream with the id the request came in on."""
+        if self.backlog or not self.endpoint.send(in_stream, sub, now_us, count_drop=False):
+            self.backlog.append((in_stream, sub))
+
+    def drain(self, now_us: int) -> None:
+        while self.backlog:
+            stream_id, sub = self.backlog[0]
+            if not self.endpoint.send(stream_id, sub, now_us, count_drop=False):
+                break
+            self.backlog.popleft()
+        self.endpoint.flush(now_us)
+
+    def handle(self, sub: Submessage, in_stream: int, now_us: int) -> None:
+        if self.endpoint.handle_stream_control(sub):
+            return
+        if isinstance(sub, Create):
+            status = self._create(sub)
+            self._reply(in_stream, Status(sub.request_id, sub.object_id, status), now_us)
+            if status == STATUS_OK:
+                self.agent._events.append(
+                    EntityCreated(self.key, sub.request_id, sub.object_id, status)
+                )
+        elif isinstance(sub, Delete):
+            if sub.object_id == OBJECTID_CLIENT:
+                self.endpoint.send_control([Status(sub.request_id, sub.object_id, STATUS_OK)])
+                self.agent._close(self, "client logged out")
+                return
+            status = self._delete(sub.object_id)
+            self._reply(in_stream, Status(sub.request_id, sub.object_id, status), now_us)
+        elif isinstance(sub, GetInfo):
+            self.endpoint.send_control(
+                [Info(sub.request_id, sub.object_id, STATUS_OK, 0, None, AgentActivity(1))]
+            )
+        elif isinstance(sub, ReadData):
+            entity = self.entities.get(sub.object_id)
+            if entity is None or sub.object_id.kind not in (
+                OBJK_DATAREADER,
+                OBJK_REPLIER,
+                OBJK_REQUESTER,
+            ):
+                self._reply(
+                    in_stream,
+                    Status(sub.request_id, sub.object_id, STATUS_ERR_UNKNOWN_REFERENCE),
+                    now_us,
+                )
+                return
+            dc = sub.delivery_control
+            remaining = 1 if dc is None else (dc.max_samples or 1)
+            self.read_requests[sub.object_id] = _ReadRequest(
+                sub.request_id, sub.preferred_stream_id, remaining
+            )
+            self.agent._events.append(
+                ReadRequested(self.key, sub.request_id, sub.object_id, entity.topic_name)
+            )
+        elif isinstance(sub, WriteData):
+            entity = self.entities.get(sub.object_id)
+            if entity is None:
+                self._reply(
+                    in_stream,
+                    Status(sub.request_id, sub.object_id, STATUS_ERR_UNKNOWN_REFERENCE),
+                    now_us,
+                )
+                return
+            self.agent._on_client_write(self, entity, sub.data, now_us)
+        elif isinstance(sub, Timestamp):
+            t_ns = self.agent.epoch_ns(now_us)
+            self.endpoint.send_control(
+                [TimestampReply(Time.from_ns(t_ns), Time.from_ns(t_ns), sub.transmit_timestamp)]
+            )
+
+    def _create(self, sub: Create) -> int:
+        rep = sub.representation
+        oid = sub.object_id
+        if rep.kind != oid.kind:
+            return STATUS_ERR_INVALID_DATA
+        if rep.format != REPRESENTATION_IN_BINARY:
+            # XML and reference representations need a DDS profile library the rig lacks.
+            return STATUS_ERR_INCOMPATIBLE
+        try:
+            binary = rep.decoded()
+        except (CdrError, ValueError):
+            return STATUS_ERR_INVALID_DATA
+        parent = rep.parent
+        expected_parent = {
+            OBJK_TOPIC: OBJK_PARTICIPANT,
+            OBJK_PUBLISHER: OBJK_PARTICIPANT,
+            OBJK_SUBSCRIBER: OBJK_PARTICIPANT,
+            OBJK_REQUESTER: OBJK_PARTICIPANT,
+            OBJK_REPLIER: OBJK_PARTICIPANT,
+            OBJK_DATAWRITER: OBJK_PUBLISHER,
+            OBJK_DATAREADER: OBJK_SUBSCRIBER,
+        }.get(oid.kind)
+        if expected_parent is not None and (
+            parent is None or parent.kind != expected_parent or parent not in self.entities
+        ):
+            return STATUS_ERR_UNKNOWN_REFERENCE
+        topic_name = type_name = ""
+        if isinstance(binary, TopicBinary):
+            topic_name, type_name = binary.topic_name, binary.type_name or ""
+        elif isinstance(binary, DataWriterBinary | DataReaderBinary):
+            topic = self.entities.get(binary.topic_id)
+            if topic is None or binary.topic_id.kind != OBJK_TOPIC:
+                return STATUS_ERR_UNKNOWN_REFERENCE
+            topic_name, type_name = topic.topic_name, topic.type_name
+        elif isinstance(binary, ServiceBinary):
+            topic_name, type_name = binary.service_name, binary.request_type
+        existing = self.entities.get(oid)
+        if existing is not None:
+            if sub.reuse and existing.representation == rep:
+                return STATUS_OK
+            if not sub.replace:
+                return STATUS_ERR_ALREADY_EXISTS
+            self._delete(oid)
+        self.entities[oid] = AgentEntity(oid, rep, parent, binary, topic_name, type_name)
+        return STATUS_OK
+
+    def _delete(self, oid: ObjectId) -> int:
+        if oid not in self.entities:
+            return STATUS_ERR_UNKNOWN_REFERENCE
+        doomed = [oid]
+        while doomed:
+            current = doomed.pop()
+            self.entities.pop(current, None)
+            self.read_requests.pop(current, None)
+            self.agent._events.append(EntityDeleted(self.key, current))
+            doomed.extend(
+                e.object_id
+                for e in self.entities.values()
+                if e.parent == current
+                or (
+                    isinstance(e.binary, DataWriterBinary | DataReaderBinary)
+                    and e.binary.topic_id == current
+                )
+            )
+        return STATUS_OK
+
+    def deliver(self, reader: ObjectId, data: bytes, now_us: int) -> bool:
+        """DATA to ``reader`` if it has an active READ_DATA; False if none or no room."""
+        req = self.read_requests.get(reader)
+        if req is None:
+            return False
+        ok = self.endpoint.send(req.stream_id, Data(req.request_id, reader, data), now_us)
+        if ok and req.remaining != 0xFFFF:
+            req.remaining -= 1
+            if req.remaining <= 0:
+                del self.read_requests[reader]
+        return ok
+
+
+class Agent:
+    """The XRCE agent core: accepts sessions on one framed link and routes their samples."""
+
+    def __init__(
+        self,
+        *,
+        local_addr: int = AGENT_ADDRESS,
+        heartbeat_period_us: int = 200 * US_PER_MS,
+        input_window: int = 16,
+        output_history: int = 16,
+        max_frame_payload: int = 0xFFFF,
+        epoch_offset_ns: int = 0,
+    ) -> None:
+        self.local_addr = local_addr
+        self.heartbeat_period_us = heartbeat_period_us
+        self.input_window = input_window
+        self.output_history = output_history
+        self.epoch_offset_ns = epoch_offset_ns
+        self.decoder = FrameDecoder(local_addr=local_addr, max_payload=max_frame_payload)
+        self.stats = LinkStats()
+        self._out = bytearray()
+        self._events: deque[Event] = deque()
+        self.sessions: dict[tuple[int, int], AgentSession] = {}
+        self._service_seq = 0
+        self._pending_calls: dict[int, str] = {}
+
+    @property
+    def framing_stats(self) -> FramingStats:
+        return self.decoder.stats
+
+    def epoch_ns(self, now_us: int) -> int:
+        return self.epoch_offset_ns + now_us * 1000
+
+    def receive_data(self, data: bytes, now_us: int) -> None:
+        for frame in self.decoder.feed(data):
+            self._handle_message(frame.src_addr, frame.payload, now_us)
+        for session in list(self.sessions.values()):
+            session.drain(now_us)
+
+    def poll(self, now_us: int) -> None:
+        for session in list(self.sessions.values()):
+            session.drain(now_us)
+
+    def data_to_send(self) -> bytes:
+        out = bytes(self._out)
+        self._out.clear()
+        return out
+
+    def next_event(self) -> Event | None:
+        return self._events.popleft() if self._events else None
+
+    def events(self) -> list[Event]:
+        out = list(self._events)
+        self._events.clear()
+        return out
+
+    def retransmissions(self) -> int:
+        return sum(s.retransmissions() for s in self.sessions.values())
+
+    def topic_graph(self) -> dict[str, TopicInfo]:
+        graph: dict[str, TopicInfo] = {}
+        for session in self.sessions.values():
+            for ent in session.entities.values():
+                if ent.object_id.kind not in (OBJK_DATAWRITER, OBJK_DATAREADER):
+                    continue
+                info = graph.setdefault(ent.topic_name, TopicInfo(ent.topic_name, ent.type_name))
+                side = info.writers if ent.object_id.kind == OBJK_DATAWRITER else info.readers
+                side.append((session.key, ent.object_id))
+        return graph
+
+    def publish(self, topic_name: str, data: bytes, now_us: int) -> int:
+        """Deliver a sample to every reader of ``topic_name``; returns how many got it."""
+        count = 0
+        for session in self.sessions.values():
+            for ent in list(session.entities.values()):
+                if ent.object_id.kind == OBJK_DATAREADER and ent.topic_name == topic_name:
+                    count += session.deliver(ent.object_id, data, now_us)
+            session.endpoint.flush(now_us)
+        return count
+
+    def call_service(self, service_name: str, request: bytes, now_us: int) -> int | None:
+        """Send a request to the client's replier for ``service_name``; returns the sequence
+        number its reply (a DataWritten event on the replier, SampleIdentity first) carries."""
+        for session in self.sessions.values():
+            for ent in session.entities.values():
+                if ent.object_id.kind == OBJK_REPLIER and ent.topic_name == service_name:
+                    self._service_seq += 1
+                    seq = self._service_seq
+                    identity = sample_identity(b"rig-agent\x00\x00\x00", seq)
+                    if session.deliver(ent.object_id, identity + request, now_us):
+                        session.endpoint.flush(now_us)
+                        return seq
+                    return None
+        return None
+
+    def _close(self, session: AgentSession, reason: str) -> None:
+        self.sessions.pop((session.key.src_addr, session.key.session_id), None)
+        self._events.append(SessionClosed(session.key))
+
+    def _handle_message(self, src: int, data: bytes, now_us: int) -> None:
+        try:
+            header = MessageHeader.decode(data)
+        except (MessageError, ValueError):
+            self.stats.malformed_messages += 1
+            return
+        self.stats.messages_in += 1
+        if header.stream_id == STREAM_ID_NONE:
+            raws = []
+            try:
+                raws = list(iter_raw_submessages(data, header.size))
+            except MessageError:
+                self.stats.malformed_messages += 1
+                return
+            if raws and raws[0].submessage_id == CreateClient.SUBMESSAGE_ID:
+                try:
+                    sub = raws[0].decode()
+                except (MessageError, CdrError, ValueError):
+                    self.stats.malformed_messages += 1
+                    return
+                if isinstance(sub, CreateClient):
+                    self._create_client(src, header, sub, now_us)
+                return
+        sid = header.session_id
+        session = self.sessions.get((src, sid))
+        if session is None:
+            # Unknown session (e.g. we restarted): drop, as eProsima's agent does; the client
+            # notices the silence and logs in again.
+            return
+        if header.client_key is not None and header.client_key != session.key.client_key:
+            return
+        session.last_rx_us = now_us
+        deliveries = session.endpoint.accept_message(header, data)
+        for sub in decode_deliveries(deliveries, self.stats):
+            session.handle(sub, header.stream_id, now_us)
+            if (src, sid) not in self.sessions:
+                return
+
+    def _create_client(
+        self, src: int, header: MessageHeader, sub: CreateClient, now_us: int
+    ) -> None:
+        status = STATUS_OK
+        if sub.cookie != XRCE_COOKIE:
+            status = STATUS_ERR_INVALID_DATA
+        elif sub.version[0] != XRCE_VERSION_MAJOR:
+            status = STATUS_ERR_INCOMPATIBLE
+        elif sub.client_key == b"\x00\x00\x00\x00":
+            status = STATUS_ERR_INVALID_DATA
+        key = SessionKey(src, sub.session_id, sub.client_key)
+        if status == STATUS_OK:
+            old = self.sessions.get((src, sub.session_id))
+            if old is not None:
+                # Same link and session id: the board rebooted (or retried its login), so the
+                # old session's streams and entities are gone on its side too.
+                self.sessions.pop((src, sub.session_id))
+                self._events.append(SessionLost(old.key, "client logged in again"))
+            mtu = max(64, min(sub.mtu, 0xFFFF))
+            session = AgentSession(key, mtu, self, self._out, self.stats)
+            session.last_rx_us = now_us
+            self.sessions[(src, sub.session_id)] = session
+            self._events.append(SessionEstablished(key))
+        reply_key = sub.client_key if sub.session_id < SESSION_ID_WITHOUT_CLIENT_KEY else None
+        msg = MessageHeader(sub.session_id, STREAM_ID_NONE, 0, reply_key).encode()
+        reply = StatusAgent(status)
+        frame = encode_frame(
+            msg + encode_submessage(reply, origin_offset=len(msg)), self.local_addr, src
+        )
+        self._out.extend(frame)
+        self.stats.messages_out += 1
+        self.stats.frames_out += 1
+        self.stats.bytes_out += len(frame)
+
+    def _on_client_write(
+        self, session: AgentSession, entity: AgentEntity, data: bytes, now_us: int
+    ) -> None:
+        self._events.append(
+            DataWritten(session.key, entity.object_id, entity.topic_name, entity.type_name, data)
+        )
+        if entity.object_id.kind == OBJK_DATAWRITER:
+            self.publish(entity.topic_name, data, now_us)
+
+
+def sample_identity(guid_prefix: bytes, seq: int, entity_id: bytes = b"\x00\x00\x01\x03") -> bytes:
+    """A 24-byte SampleIdentity: GUID (12-byte prefix + 4-byte entity id), seq i32 hi, u32 lo,
+    little endian as rmw_microxrcedds serializes it."""
+    prefix = (guid_prefix + bytes(12))[:12]
+    return (
+        prefix
+        + entity_id
+        + (seq >> 32).to_bytes(4, "little", signed=True)
+        + (seq & 0xFFFFFFFF).to_bytes(4, "little")
+    )
+
+
+def split_sample_identity(data: bytes) -> tuple[int, bytes]:
+    """(sequence number, payload) of a service request/reply sample."""
+    if len(data) < SAMPLE_IDENTITY_SIZE:
+        raise MessageError(f"service sample of {len(data)} bytes lacks its 24-byte identity")
+    high = int.from_bytes(data[16:20], "little", signed=True)
+    low = int.from_bytes(data[20:24], "little")
+    return (high << 32) | low, data[SAMPLE_IDENTITY_SIZE:]
+
+
+__all__ = [
+    "STREAM_ID_BEST_EFFORT",
+    "STREAM_ID_RELIABLE",
+    "Agent",
+    "AgentSession",
+    "ClientConfig",
+    "ClientSession",
+    "ClientState",
+    "ConnectFailed",
+    "DataReceived",
+    "DataWritten",
+    "EntityCreated",
+    "EntityDeleted",
+    "EntityFailed",
+    "Event",
+    "ReadRequested",
+    "SessionClosed",
+    "SessionEstablished",
+    "SessionKey",
+    "SessionLost",
+    "SessionRejected",
+    "TimeSynced",
+    "TopicInfo",
+    "XrceSessionError",
+]
