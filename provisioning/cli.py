@@ -1,16 +1,347 @@
-"""The ``provision-keys`` command line (filled in by the provisioning issue)."""
+"""The ``provision-keys`` command line: a thin shell over :mod:`provisioning.flow` and
+:mod:`provisioning.inspect`.
+
+It parses options, finds the Wi-Fi password (option, file, environment or hidden prompt),
+shows progress and turns every failure into one line; it must not hold provisioning logic.
+"""
 
 from __future__ import annotations
 
+import os
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
 import click
 
-from rig.errors import run_cli
+from firmware_ref.partitions import DEFAULT_NVS_SIZE
+from provisioning.errors import ProvisioningError, ValidationError
+from provisioning.flasher import AFTER_MODES, BEFORE_MODES, EsptoolBoard
+from provisioning.flow import DTLS_PORT, ProvisionRequest, ProvisionResult, dry_run, provision_board
+from provisioning.identity import MacAddress
+from provisioning.inspect import (
+    Source,
+    inspect_bytes,
+    load_file,
+    looks_like_port,
+    render_json,
+    render_text,
+)
+from provisioning.keys import DEFAULT_KEY_BYTES
+from provisioning.validate import (
+    read_operators_file,
+    validate_passphrase,
+    validate_speed_limit,
+    validate_wifi,
+)
+from rig.errors import UsageError, UserError, run_cli
+
+PASSWORD_ENV = "PROVISION_KEYS_WIFI_PASSWORD"
 
 
-@click.group(invoke_without_command=True)
-def cli() -> None:
-    """Provision an ESP32-S3 robot board: DTLS PSKs, Wi-Fi, operators, speed limit."""
+class ConsoleReporter:
+    """Steps and progress on stderr; a bar on a terminal, a few plain lines otherwise."""
+
+    def __init__(self, quiet: bool = False, verbose: bool = False) -> None:
+        self.quiet = quiet
+        self.verbose = verbose
+        self._tty = sys.stderr.isatty()
+        self._last: dict[str, int] = {}
+
+    def step(self, message: str) -> None:
+        if not self.quiet:
+            click.echo(message, err=True)
+
+    def log(self, message: str) -> None:
+        if self.verbose:
+            click.echo(message, err=True)
+
+    def progress(self, phase: str, done: int, total: int) -> None:
+        if self.quiet or total <= 0:
+            return
+        pct = min(100, done * 100 // total)
+        if self._tty:
+            bar = "#" * (pct // 4)
+            end = "\n" if done >= total else ""
+            line = f"\r{phase:>9} [{bar:<25}] {pct:3d}% {done}/{total} B{end}"
+            click.echo(line, err=True, nl=False)
+            return
+        # Plain logs (CI, pipes): a line per quarter, not one per block.
+        quarter = pct // 25
+        if self._last.get(phase, -1) < quarter:
+            self._last[phase] = quarter
+            click.echo(f"{phase}: {pct}% ({done}/{total} bytes)", err=True)
 
 
-def main() -> None:
-    run_cli(lambda: cli.main(standalone_mode=True))
+def _read_password_file(path: str) -> str:
+    try:
+        text = sys.stdin.read() if path == "-" else Path(path).read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ValidationError(
+            f"cannot read --wifi-password-file {path}: {exc.strerror or exc}"
+        ) from None
+    except UnicodeDecodeError:
+        raise ValidationError(f"--wifi-password-file {path} is not UTF-8 text") from None
+    # Only the line ending goes: spaces are legal in a passphrase.
+    return text.rstrip("\r\n")
+
+
+def resolve_password(
+    ssid: str | None, password: str | None, password_file: str | None, interactive: bool
+) -> str | None:
+    """One password source: option, file (``-`` = stdin), environment, then a hidden prompt."""
+    given = [s for s in (password, password_file) if s is not None]
+    if len(given) > 1:
+        raise ValidationError(
+            "give the Wi-Fi password once: --wifi-password or --wifi-password-file"
+        )
+    if password is not None:
+        return password
+    if password_file is not None:
+        return _read_password_file(password_file)
+    env = os.environ.get(PASSWORD_ENV)
+    if env is not None:
+        return env
+    if ssid is not None and interactive:
+        value: str = click.prompt(
+            f"Wi-Fi password for {ssid!r}",
+            hide_input=True,
+            confirmation_prompt=True,
+            err=True,
+        )
+        validate_passphrase(value)
+        return value
+    return None
+
+
+def _summary(result: ProvisionResult, dry: bool) -> str:
+    where = f"nvs {result.partition.offset:#x}+{result.partition.size:#x}"
+    if dry:
+        head = f"built the NVS image for {result.identity} ({where}) offline; no port touched"
+    elif result.rotated:
+        head = (
+            f"rotated the robot key of {result.identity}: {where} written and verified; "
+            f"kept {len(result.kept_keys)} other keys"
+        )
+    else:
+        head = f"provisioned {result.identity} (MAC {result.mac}): {where} written and verified"
+    ops = sum(1 for e in result.credentials.identities if e.role == "operator")
+    lines = [head, f"identities: robot + {ops} operator(s)"]
+    if result.credentials_path is not None:
+        lines.append(f"credentials: {result.credentials_path} (mode 0600)")
+    else:
+        lines.append(
+            "credentials: not exported (no --credentials-out); read them back later with "
+            "`provision-keys inspect PORT --show-secrets`"
+        )
+    return "\n".join(lines)
+
+
+class SizeType(click.ParamType[int, Any]):
+    """A byte count in decimal or 0x-hex (``0x6000``)."""
+
+    name = "SIZE"
+
+    def convert(self, value: Any, param: click.Parameter | None, ctx: click.Context | None) -> int:
+        if isinstance(value, int):
+            return value
+        try:
+            return int(str(value), 0)
+        except ValueError:
+            self.fail(f"{value!r} is not a size: give bytes, e.g. 0x6000 or 24576", param, ctx)
+
+
+CONTEXT = {"help_option_names": ["-h", "--help"], "max_content_width": 100}
+
+
+@click.group(invoke_without_command=True, context_settings=CONTEXT)
+@click.option("--port", "-p", metavar="PORT", help="Serial device or pyserial URL (socket://HOST:N).")
+@click.option("--baud", "-b", type=click.IntRange(9600, 5_000_000), default=None,
+              help="Switch to this baud rate after connecting (default: stay at 115200).")
+@click.option("--wifi-ssid", metavar="SSID", help="Station SSID (1-32 bytes UTF-8).")
+@click.option("--wifi-password", metavar="PASS",
+              help="WPA2 passphrase (8-63 printable ASCII) or 64 hex digits. Visible to other "
+                   f"users in `ps`: prefer --wifi-password-file, ${PASSWORD_ENV} or the prompt.")
+@click.option("--wifi-password-file", metavar="FILE",
+              help="Read the Wi-Fi password from FILE ('-' = stdin; one line).")
+@click.option("--operator", "operators", multiple=True, metavar="NAME",
+              help="Provision operator NAME (identity op-NAME, own key); repeatable.")
+@click.option("--operators-file", type=click.Path(dir_okay=False, path_type=Path),
+              help="Operator names, one per line ('#' comments).")
+@click.option("--speed-limit", type=float, metavar="MPS",
+              help="Speed limit in m/s, > 0 and <= 1.2 (stored as mm/s).")
+@click.option("--rotate", is_flag=True, help="New robot key; keep every other NVS key as it is.")
+@click.option("--key-bytes", type=int, default=DEFAULT_KEY_BYTES, show_default=True,
+              help="PSK length in bytes (16..64).")
+@click.option("--credentials-out", type=click.Path(dir_okay=False, path_type=Path),
+              help="Write the client credentials JSON here (mode 0600).")
+@click.option("--force", is_flag=True, help="Overwrite an existing --credentials-out/--image-out.")
+@click.option("--host", metavar="HOST", help="Robot address to record in the credentials file.")
+@click.option("--dtls-port", type=click.IntRange(1, 65535), default=DTLS_PORT, show_default=True,
+              help="DTLS port to record in the credentials file.")
+@click.option("--dry-run", is_flag=True, help="Build the image offline (needs --mac, --image-out).")
+@click.option("--mac", metavar="MAC", help="Board MAC for --dry-run (AA:BB:CC:DD:EE:FF).")
+@click.option("--image-out", type=click.Path(dir_okay=False, path_type=Path),
+              help="Where --dry-run writes the NVS partition image (mode 0600).")
+@click.option("--nvs-size", type=SizeType(), default=DEFAULT_NVS_SIZE,
+              show_default=True, help="NVS partition size for --dry-run (e.g. 0x6000).")
+@click.option("--no-stub", is_flag=True, help="Talk to the ROM loader only (no flasher stub).")
+@click.option("--before", type=click.Choice(BEFORE_MODES), default="no-reset", show_default=True,
+              help="esptool reset before connecting (default-reset for auto-reset boards).")
+@click.option("--after", type=click.Choice(AFTER_MODES), default="no-reset", show_default=True,
+              help="esptool reset after provisioning (hard-reset boots the new settings).")
+@click.option("--quiet", "-q", is_flag=True, help="Only the final summary and errors.")
+@click.option("--verbose", "-v", is_flag=True, help="Also show esptool's own messages.")
+@click.pass_context
+def cli(ctx: click.Context, /, **opts: Any) -> None:
+    """Provision an ESP32-S3 robot board: DTLS PSKs, Wi-Fi, operators, speed limit.
+
+    Builds the whole NVS image first, flashes it with esptool, reads it back and verifies
+    it. A failure leaves the board untouched or fully provisioned, and says which.
+    """
+    if ctx.invoked_subcommand is not None:
+        if opts["port"] is not None or opts["dry_run"]:
+            raise UsageError(
+                f"`{ctx.invoked_subcommand}` takes its own arguments: put them after it"
+            )
+        return
+    run_provision(**opts)
+
+
+def run_provision(**opts: Any) -> None:
+    reporter = ConsoleReporter(quiet=opts["quiet"], verbose=opts["verbose"])
+    dry = bool(opts["dry_run"])
+    port: str | None = opts["port"]
+    mac_text: str | None = opts["mac"]
+    image_out: Path | None = opts["image_out"]
+    if dry:
+        if port is not None:
+            raise UsageError("--dry-run touches no port: drop --port (or drop --dry-run)")
+        if mac_text is None or image_out is None:
+            raise UsageError("--dry-run needs --mac MAC and --image-out FILE")
+    else:
+        if port is None:
+            raise UsageError(
+                "give --port PORT (a serial device or socket://HOST:N), or --dry-run "
+                "--mac MAC --image-out FILE; see --help"
+            )
+        if mac_text is not None or image_out is not None:
+            raise UsageError("--mac and --image-out belong to --dry-run; the board gives its MAC")
+
+    names = list(opts["operators"])
+    if opts["operators_file"] is not None:
+        names.extend(read_operators_file(opts["operators_file"]))
+    password = resolve_password(
+        opts["wifi_ssid"],
+        opts["wifi_password"],
+        opts["wifi_password_file"],
+        interactive=sys.stdin.isatty(),
+    )
+    wifi = validate_wifi(opts["wifi_ssid"], password)
+    speed = validate_speed_limit(opts["speed_limit"]) if opts["speed_limit"] is not None else None
+    request = ProvisionRequest(
+        operator_names=tuple(names),
+        speed_lim_mm_s=speed,
+        wifi_ssid=wifi[0] if wifi else None,
+        wifi_password=wifi[1] if wifi else None,
+        rotate=bool(opts["rotate"]),
+        key_bytes=int(opts["key_bytes"]),
+        credentials_out=opts["credentials_out"],
+        force=bool(opts["force"]),
+        host=opts["host"],
+        dtls_port=opts["dtls_port"],
+    )
+    if dry:
+        assert mac_text is not None and image_out is not None
+        result = dry_run(request, MacAddress.parse(mac_text), image_out, opts["nvs_size"])
+        click.echo(_summary(result, dry=True))
+        click.echo(f"image: {image_out} (mode 0600; it holds the keys)")
+        return
+    assert port is not None
+    request.check()  # refuse bad input before the port is even opened
+    reporter.step(f"connecting to {port}")
+    board = EsptoolBoard(
+        port,
+        opts["baud"],
+        stub=not opts["no_stub"],
+        before=opts["before"],
+        after=opts["after"],
+        log=reporter.log,
+    )
+    with board:
+        info = board.info
+        reporter.step(
+            f"connected: {info.chip}, {info.flash_size // (1024 * 1024)} MB flash, "
+            f"{'stub' if info.stub else 'ROM loader'}"
+        )
+        result = provision_board(board, request, reporter)
+    click.echo(_summary(result, dry=False))
+
+
+@cli.command("inspect", context_settings=CONTEXT)
+@click.argument("target", metavar="IMAGE_OR_PORT")
+@click.option("--json", "as_json", is_flag=True,
+              help="One JSON object {namespace: {key: {type, value}}}.")
+@click.option("--show-secrets", is_flag=True, help="Print PSKs and the Wi-Fi password in clear.")
+@click.option("--baud", "-b", type=click.IntRange(9600, 5_000_000), default=None,
+              help="Baud rate after connecting (a port only).")
+@click.option("--no-stub", is_flag=True, help="ROM loader only (a port only).")
+@click.option("--before", type=click.Choice(BEFORE_MODES), default="no-reset", show_default=True)
+def inspect_cmd(
+    target: str, as_json: bool, show_secrets: bool, baud: int | None, no_stub: bool, before: str
+) -> None:
+    """Dump every namespace and key of an NVS image, a flash dump or a board.
+
+    Secrets (PSKs, the Wi-Fi password) are redacted unless --show-secrets.
+    """
+    path = Path(target)
+    if path.is_file():
+        source = load_file(path)
+    elif looks_like_port(target):
+        source = _read_board(target, baud, not no_stub, before)
+    else:
+        raise ProvisioningError(
+            f"{target} is neither a file nor a port: give an NVS image, a flash dump or a "
+            "serial port / socket:// URL"
+        )
+    layout = inspect_bytes(source)
+    if as_json:
+        click.echo(render_json(layout, show_secrets))
+    else:
+        click.echo(render_text(layout, source.description, show_secrets))
+
+
+def _read_board(port: str, baud: int | None, stub: bool, before: str) -> Source:
+    from provisioning.flow import SilentReporter, read_nvs_partition
+
+    with EsptoolBoard(port, baud, stub=stub, before=before) as board:
+        part, data = read_nvs_partition(board, SilentReporter())
+    return Source(f"{port} (MAC {board.mac}, nvs at {part.offset:#x}, {part.size:#x} bytes)", data)
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    def entry() -> None:
+        try:
+            cli.main(args=argv, prog_name="provision-keys", standalone_mode=False)
+        except click.exceptions.Abort:
+            raise KeyboardInterrupt from None
+        except click.ClickException as exc:
+            raise UsageError(f"{exc.format_message()} (see provision-keys --help)") from None
+        except UserError:
+            raise
+        except KeyboardInterrupt:
+            raise
+        except Exception as exc:
+            # A bug: say where, never the exception text or a traceback (locals may hold keys).
+            tb = exc.__traceback__
+            while tb is not None and tb.tb_next is not None:
+                tb = tb.tb_next
+            where = f"{tb.tb_frame.f_code.co_filename}:{tb.tb_lineno}" if tb else "?"
+            raise ProvisioningError(
+                f"internal error {type(exc).__name__} at {where}; the board state is unknown: "
+                "run `provision-keys inspect PORT` and report this"
+            ) from None
+
+    run_cli(entry)
+

@@ -196,3 +196,46 @@ def generate_image(csv_text: str, size: int) -> bytes:
             "report this as a bug"
         )
     return image
+
+
+def read_layout(partition_image: bytes) -> Layout:
+    """Every namespace and key of an NVS partition image, read with ``firmware_ref.nvs``."""
+    from provisioning._nvs_adapter import read_entries
+
+    return read_entries(partition_image)
+
+
+def _same(a: NvsValue, b: NvsValue) -> bool:
+    return a.type == b.type and a.value == b.value
+
+
+def compare_layouts(want: Layout, got: Layout) -> list[str]:
+    """Differences between two stores as ``namespace/key: what`` lines, values never shown."""
+    problems: list[str] = []
+    for ns, keys in want.items():
+        for key, item in keys.items():
+            seen = got.get(ns, {}).get(key)
+            if seen is None:
+                problems.append(f"{ns}/{key}: missing")
+            elif seen.type != item.type:
+                problems.append(f"{ns}/{key}: type {seen.type}, expected {item.type}")
+            elif not _same(seen, item):
+                problems.append(f"{ns}/{key}: value differs")
+    for ns, keys in got.items():
+        for key in keys:
+            if key not in want.get(ns, {}):
+                problems.append(f"{ns}/{key}: not expected")
+    return problems
+
+
+def build_image(layout: Layout, size: int) -> bytes:
+    """The complete partition image for ``layout``, proven to read back value for value."""
+    image = generate_image(render_csv(layout), size)
+    problems = compare_layouts(layout, read_layout(image))
+    if problems:
+        raise ImageBuildError(
+            "the generated NVS image does not read back as intended ("
+            + "; ".join(problems[:5])
+            + "): report this as a bug"
+        )
+    return image

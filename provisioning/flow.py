@@ -1,0 +1,426 @@
+"""The provisioning run: validate, read the board, build and check the image, flash, verify.
+
+The strategy behind ``provision-keys`` (the CLI is a thin shell over :func:`provision_board`
+and :func:`dry_run`). It talks to a board only through :class:`provisioning.flasher.Board`,
+so tests drive it with an in-memory board; it prints nothing itself (a :class:`Reporter`
+does), and no key or password ever reaches a message.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Protocol
+
+from firmware_ref.partitions import (
+    DEFAULT_NVS_SIZE,
+    PARTITION_TABLE_MAX_LEN,
+    PARTITION_TABLE_OFFSET,
+    Partition,
+    PartitionError,
+    PartitionTable,
+)
+from firmware_ref.settings import PskIdentity
+from provisioning.credentials import CredentialEntry, Credentials, StagedCredentials, check_target
+from provisioning.errors import (
+    BoardError,
+    BoardState,
+    ImageBuildError,
+    ProvisioningError,
+    ValidationError,
+)
+from provisioning.flasher import BOARD_ERRORS, Board, ProgressFn, md5_hex
+from provisioning.identity import MacAddress, robot_identity
+from provisioning.image import (
+    NS_OPERATORS,
+    NS_SAFETY,
+    NS_SECURITY,
+    Layout,
+    NvsValue,
+    ProvisioningPlan,
+    build_image,
+    check_partition_size,
+    read_layout,
+)
+from provisioning.keys import DEFAULT_KEY_BYTES, RandomSource, check_key_bytes, generate_psk
+from provisioning.validate import validate_operators
+
+DTLS_PORT = 5684
+WRITE_ATTEMPTS = 2  # one retry of write + verify on the same link before giving up
+
+
+@dataclass(frozen=True)
+class ProvisionRequest:
+    """What the user asked for, already validated by :mod:`provisioning.validate`."""
+
+    operator_names: tuple[str, ...] = ()
+    speed_lim_mm_s: int | None = None
+    wifi_ssid: str | None = None
+    wifi_password: str | None = field(default=None, repr=False)
+    rotate: bool = False
+    key_bytes: int = DEFAULT_KEY_BYTES
+    credentials_out: Path | None = None
+    force: bool = False
+    host: str | None = None
+    dtls_port: int | None = DTLS_PORT
+
+    def check(self) -> None:
+        check_key_bytes(self.key_bytes)
+        validate_operators(self.operator_names)
+        if (self.wifi_ssid is None) != (self.wifi_password is None):
+            raise ValidationError("give both --wifi-ssid and a Wi-Fi password, or neither")
+        if self.rotate and (
+            self.operator_names or self.speed_lim_mm_s is not None or self.wifi_ssid is not None
+        ):
+            raise ValidationError(
+                "--rotate changes only the robot key and keeps everything else: drop the "
+                "Wi-Fi, operator and speed-limit options (or provision without --rotate)"
+            )
+        if self.credentials_out is not None:
+            check_target(self.credentials_out, self.force)
+
+
+class Reporter(Protocol):
+    def step(self, message: str) -> None: ...
+
+    def progress(self, phase: str, done: int, total: int) -> None: ...
+
+
+class SilentReporter:
+    def step(self, message: str) -> None:
+        pass
+
+    def progress(self, phase: str, done: int, total: int) -> None:
+        pass
+
+
+@dataclass(frozen=True)
+class ProvisionResult:
+    mac: MacAddress
+    identity: str
+    partition: Partition
+    image: bytes = field(repr=False)
+    credentials: Credentials
+    credentials_path: Path | None
+    rotated: bool
+    kept_keys: tuple[str, ...]
+    seconds: dict[str, float]
+
+
+def _progress(reporter: Reporter, phase: str) -> ProgressFn:
+    return lambda done, total: reporter.progress(phase, done, total)
+
+
+# -- planning ---------------------------------------------------------------------
+
+
+def plan_fresh(
+    request: ProvisionRequest,
+    mac: MacAddress,
+    existing: Layout | None,
+    source: RandomSource | None = None,
+) -> ProvisioningPlan:
+    """A new store from the request; only the relay-fault latch survives from ``existing``.
+
+    SAFE-RELAY: a permanent relay fault is cleared only by physical service, so
+    re-provisioning must not silently clear it.
+    """
+    gen: Callable[[int], bytes] = (
+        (lambda n: generate_psk(n, source)) if source is not None else generate_psk
+    )
+    identities = validate_operators(request.operator_names)
+    safety = (existing or {}).get(NS_SAFETY, {})
+    faults = safety.get("relay_faults")
+    latch = safety.get("relay_latch")
+    return ProvisioningPlan(
+        robot=PskIdentity(robot_identity(mac), gen(request.key_bytes)),
+        operators=tuple(PskIdentity(i, gen(request.key_bytes)) for i in identities),
+        speed_lim_mm_s=request.speed_lim_mm_s,
+        wifi_ssid=request.wifi_ssid,
+        wifi_password=request.wifi_password,
+        relay_faults=int(faults.value) if faults is not None and faults.type == "u8" else None,
+        relay_latch=int(latch.value) if latch is not None and latch.type == "u8" else None,
+    )
+
+
+def plan_rotation(
+    request: ProvisionRequest,
+    mac: MacAddress,
+    existing: Layout,
+    source: RandomSource | None = None,
+) -> Layout:
+    """The board's store with only ``security/dtls_psk`` replaced (written last)."""
+    identity = robot_identity(mac)
+    security = existing.get(NS_SECURITY, {})
+    current_id = security.get("dtls_id")
+    if current_id is None or "dtls_psk" not in security:
+        raise ValidationError(
+            "--rotate found no robot key on the board (security/dtls_psk is missing, or an "
+            "earlier run was cut short): provision it without --rotate"
+        )
+    if current_id.value != identity:
+        raise ValidationError(
+            f"the board's NVS names identity {current_id.value!r} but its MAC gives "
+            f"{identity}: provision it without --rotate"
+        )
+    key = generate_psk(request.key_bytes, source) if source else generate_psk(request.key_bytes)
+    layout: Layout = {ns: dict(keys) for ns, keys in existing.items() if ns != NS_SECURITY}
+    new_security = {k: v for k, v in security.items() if k not in ("dtls_id", "dtls_psk")}
+    new_security["dtls_id"] = NvsValue("string", identity)
+    new_security["dtls_psk"] = NvsValue("blob", key)
+    layout[NS_SECURITY] = new_security
+    return layout
+
+
+def credentials_from_layout(
+    layout: Layout, mac: MacAddress, request: ProvisionRequest
+) -> Credentials:
+    """Robot and operator identities with their keys, as the NVS store holds them."""
+    security = layout[NS_SECURITY]
+    robot_key = security["dtls_psk"].value
+    assert isinstance(robot_key, bytes)
+    entries = [CredentialEntry(str(security["dtls_id"].value), robot_key, "robot")]
+    ops = layout.get(NS_OPERATORS, {})
+    count_item = ops.get("count")
+    count = int(count_item.value) if count_item is not None else 0
+    for n in range(count):
+        ident, key = ops.get(f"id{n}"), ops.get(f"key{n}")
+        if ident is None or key is None or not isinstance(key.value, bytes):
+            raise ImageBuildError(
+                f"operators/count says {count} but operator {n} is incomplete: re-provision "
+                "without --rotate"
+            )
+        entries.append(CredentialEntry(str(ident.value), key.value, "operator"))
+    return Credentials(
+        identities=tuple(entries), host=request.host, dtls_port=request.dtls_port, mac=str(mac)
+    )
+
+
+# -- offline ----------------------------------------------------------------------
+
+
+def write_secret_file(path: Path, data: bytes, force: bool) -> None:
+    """An image holds the keys: create it 0600, never over an existing file unless forced."""
+    if path.exists() and not force:
+        raise ProvisioningError(f"{path} already exists: choose another name or add --force")
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+        try:
+            os.fchmod(fd, 0o600)
+            os.write(fd, data)
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+        os.replace(tmp, path)
+    except OSError as exc:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise ProvisioningError(f"cannot write {path}: {exc.strerror or exc}") from None
+
+
+def dry_run(
+    request: ProvisionRequest,
+    mac: MacAddress,
+    image_out: Path,
+    nvs_size: int = DEFAULT_NVS_SIZE,
+    source: RandomSource | None = None,
+) -> ProvisionResult:
+    """Build the image for ``mac`` offline and write it (and the credentials) to files."""
+    request.check()
+    if request.rotate:
+        raise ValidationError(
+            "--rotate needs the board's current NVS: run it with --port, not --dry-run"
+        )
+    check_partition_size(nvs_size)
+    plan = plan_fresh(request, mac, None, source)
+    layout = plan.layout()
+    t0 = time.perf_counter()
+    image = build_image(layout, nvs_size)
+    creds = credentials_from_layout(layout, mac, request)
+    staged = (
+        StagedCredentials(request.credentials_out, creds, request.force)
+        if request.credentials_out is not None
+        else None
+    )
+    try:
+        write_secret_file(image_out, image, request.force)
+    except BaseException:
+        if staged is not None:
+            staged.discard()
+        raise
+    path = staged.commit() if staged is not None else None
+    return ProvisionResult(
+        mac=mac,
+        identity=plan.robot.identity,
+        partition=Partition("nvs", 0x01, 0x02, 0x9000, nvs_size),
+        image=image,
+        credentials=creds,
+        credentials_path=path,
+        rotated=False,
+        kept_keys=(),
+        seconds={"build": time.perf_counter() - t0},
+    )
+
+
+# -- online -----------------------------------------------------------------------
+
+
+def read_nvs_partition(board: Board, reporter: Reporter) -> tuple[Partition, bytes]:
+    """Find the NVS partition in the board's table at 0x8000 and read it."""
+    try:
+        table_bytes = board.read_flash(PARTITION_TABLE_OFFSET, PARTITION_TABLE_MAX_LEN)
+    except BOARD_ERRORS as exc:
+        raise BoardError(f"reading the partition table failed: {exc}") from None
+    try:
+        table = PartitionTable.from_binary(table_bytes, "the board's partition table at 0x8000")
+        part = table.find("data", "nvs", "nvs")
+    except PartitionError as exc:
+        raise BoardError(str(exc)) from None
+    if part.encrypted:
+        raise BoardError(
+            "the board's nvs partition is flagged encrypted: provision-keys writes plain NVS; "
+            "use a partition table without the encrypted flag"
+        )
+    try:
+        check_partition_size(part.size)
+    except ImageBuildError as exc:
+        raise BoardError(str(exc)) from None
+    reporter.step(f"nvs partition at {part.offset:#x}, {part.size:#x} bytes; reading it")
+    try:
+        current = board.read_flash(part.offset, part.size, _progress(reporter, "reading"))
+    except BOARD_ERRORS as exc:
+        raise BoardError(f"reading the nvs partition failed: {exc}") from None
+    return part, current
+
+
+def _existing_layout(current: bytes, reporter: Reporter, rotate: bool) -> Layout | None:
+    if current == b"\xff" * len(current):
+        return {}
+    try:
+        return read_layout(current)
+    except ImageBuildError as exc:
+        if rotate:
+            raise BoardError(
+                f"--rotate cannot read the board's NVS ({exc}); it may hold a partial image "
+                "from an interrupted run: provision it without --rotate"
+            ) from None
+        reporter.step(
+            "warning: the board's current NVS is unreadable; a relay-fault latch on it (if "
+            "any) cannot be carried over"
+        )
+        return None
+
+
+def provision_board(
+    board: Board,
+    request: ProvisionRequest,
+    reporter: Reporter | None = None,
+    source: RandomSource | None = None,
+) -> ProvisionResult:
+    """Provision ``board``; on failure a :class:`BoardError` says what the board now holds."""
+    rep: Reporter = reporter or SilentReporter()
+    request.check()
+    seconds: dict[str, float] = {}
+    t = time.perf_counter()
+    mac = board.mac
+    identity = robot_identity(mac)
+    rep.step(f"board MAC {mac}, identity {identity}")
+    part, current = read_nvs_partition(board, rep)
+    seconds["read"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    existing = _existing_layout(current, rep, request.rotate)
+    kept: tuple[str, ...] = ()
+    if request.rotate:
+        assert existing is not None
+        layout = plan_rotation(request, mac, existing, source)
+        kept = tuple(
+            f"{ns}/{key}"
+            for ns, keys in layout.items()
+            for key in keys
+            if (ns, key) != (NS_SECURITY, "dtls_psk")
+        )
+    else:
+        layout = plan_fresh(request, mac, existing, source).layout()
+    try:
+        image = build_image(layout, part.size)
+    except ImageBuildError as exc:
+        raise BoardError(str(exc)) from None
+    creds = credentials_from_layout(layout, mac, request)
+    staged = (
+        StagedCredentials(request.credentials_out, creds, request.force)
+        if request.credentials_out is not None
+        else None
+    )
+    seconds["build"] = time.perf_counter() - t
+    try:
+        seconds.update(_flash_and_verify(board, part, image, rep))
+    except BaseException:
+        if staged is not None:
+            staged.discard()
+        raise
+    path: Path | None = None
+    if staged is not None:
+        try:
+            path = staged.commit()
+        except ProvisioningError as exc:
+            raise ProvisioningError(f"{exc} ({BoardState.PROVISIONED.value})") from None
+    return ProvisionResult(
+        mac=mac,
+        identity=identity,
+        partition=part,
+        image=image,
+        credentials=creds,
+        credentials_path=path,
+        rotated=request.rotate,
+        kept_keys=kept,
+        seconds=seconds,
+    )
+
+
+def _flash_and_verify(
+    board: Board, part: Partition, image: bytes, rep: Reporter
+) -> dict[str, float]:
+    seconds = {"write": 0.0, "verify": 0.0}
+    problem = ""
+    for attempt in range(1, WRITE_ATTEMPTS + 1):
+        t = time.perf_counter()
+        try:
+            board.write_flash(part.offset, image, _progress(rep, "flashing"))
+        except BOARD_ERRORS as exc:
+            raise BoardError(
+                f"writing the nvs partition failed: {exc}", BoardState.PARTIAL
+            ) from None
+        except KeyboardInterrupt:
+            raise BoardError("interrupted while writing", BoardState.PARTIAL) from None
+        seconds["write"] += time.perf_counter() - t
+        t = time.perf_counter()
+        try:
+            back = board.read_flash(part.offset, part.size, _progress(rep, "verifying"))
+            device_md5 = board.flash_md5(part.offset, part.size)
+        except BOARD_ERRORS as exc:
+            raise BoardError(
+                f"reading the nvs partition back failed: {exc}", BoardState.PARTIAL
+            ) from None
+        except KeyboardInterrupt:
+            raise BoardError("interrupted while verifying", BoardState.PARTIAL) from None
+        seconds["verify"] += time.perf_counter() - t
+        want = md5_hex(image)
+        if back == image and device_md5 == want:
+            return seconds
+        bad = next((i for i, (a, b) in enumerate(zip(back, image, strict=True)) if a != b), None)
+        problem = (
+            f"first differing byte at {part.offset + bad:#x}"
+            if bad is not None
+            else "the board's MD5 of the partition differs from the image's"
+        )
+        if attempt < WRITE_ATTEMPTS:
+            rep.step(f"verify failed ({problem}); writing again")
+    raise BoardError(
+        f"the nvs partition did not read back as written ({problem})", BoardState.PARTIAL
+    )
