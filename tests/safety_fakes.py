@@ -64,6 +64,8 @@ class Plant:
     ina_fails: bool = False
     current_a: float = 0.5
     bus_voltage_v: float = 7.4
+    relay_operate_us: int = RELAY_OPERATE_US
+    relay_release_us: int = RELAY_RELEASE_US
 
     def _coil_energised(self, i: int) -> tuple[bool, int]:
         energised = self.outputs.coils[i] and not self.button_pressed
@@ -76,7 +78,7 @@ class Plant:
         if self.relay_fault[i] == "stuck_closed":
             return True
         energised, changed = self._coil_energised(i)
-        delay = RELAY_OPERATE_US if energised else RELAY_RELEASE_US
+        delay = self.relay_operate_us if energised else self.relay_release_us
         if self.clock.now_us() - changed >= delay:
             return energised
         return not energised

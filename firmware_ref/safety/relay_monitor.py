@@ -67,10 +67,12 @@ class RelayMonitor:
         if coils != self.commanded:
             self.commanded = coils
             self._settle_from_us = now_us
+            self.agreeing = False  # must be confirmed afresh after the change
 
     def button_edge(self, pressed: bool, now_us: int) -> None:
         self.button_pressed = pressed
         self._settle_from_us = now_us
+        self.agreeing = False
 
     @property
     def expected(self) -> Pair:
