@@ -1,4 +1,4 @@
-"""SAFE-CLAMP on the pure clamp and on the core: twist scaling, the limit's checks and persistence."""
+"""SAFE-CLAMP on the pure clamp and on the core: twist scaling, the limit checks, persistence."""
 
 from __future__ import annotations
 
