@@ -9,7 +9,7 @@ from __future__ import annotations
 from typing import TYPE_CHECKING, cast
 
 from firmware_ref.hal import FlashError
-from firmware_ref.nvs.errors import NvsError
+from firmware_ref.nvs.errors import NvsError, NvsNotFound
 from firmware_ref.nvs.storage import Nvs
 from provisioning.errors import ImageBuildError
 from rig.sim.flash import MemoryFlash
@@ -32,7 +32,12 @@ def read_entries(partition_image: bytes) -> Layout:
         nvs = Nvs(flash, read_only=True)
         layout: Layout = {}
         for info in nvs.entries():
-            _, value = nvs.get(info.namespace, info.key)
+            try:
+                _, value = nvs.get(info.namespace, info.key)
+            except NvsNotFound:
+                # A damaged item (bad data CRC) is erased on read, as on the device: it is
+                # simply not in the store any more.
+                continue
             layout.setdefault(info.namespace, {})[info.key] = NvsValue(
                 cast("NvsType", info.type), value
             )
