@@ -121,7 +121,7 @@ class MemoryClient:
         self._read_app()
 
     def _read_app(self) -> None:
-        if self.buffer._handshake_state is not tls.HandshakeStep.HANDSHAKE_OVER:  # type: ignore[comparison-overlap]
+        if not self.done:
             return
         while True:
             try:
@@ -134,7 +134,12 @@ class MemoryClient:
 
     def handshake(self, max_rounds: int = 20) -> None:
         """Run the handshake to completion; raises TLSError if the server refuses."""
-        for _ in range(max_rounds):
+        if not self.handshake_rounds(max_rounds):
+            raise TLSError(msg="handshake did not finish")
+
+    def handshake_rounds(self, rounds: int) -> bool:
+        """Up to ``rounds`` client flights with the server's answers; True once finished."""
+        for _ in range(rounds):
             replies: list[bytes] = []
             while True:
                 try:
@@ -145,17 +150,22 @@ class MemoryClient:
                 except tls.WantReadError:
                     replies += self._send_pending()
                     break
-                if self.buffer._handshake_state is tls.HandshakeStep.HANDSHAKE_OVER:  # type: ignore[comparison-overlap]
+                if self.done:
                     replies += self._send_pending()
                     for d in replies:
                         self.buffer.receive_from_network(d)
                     self._read_app()
-                    return
+                    return True
             if not replies:
                 raise TLSError(msg="server sent nothing back")
             for d in replies:
                 self.buffer.receive_from_network(d)
-        raise TLSError(msg="handshake did not finish")
+        return self.done
+
+    @property
+    def done(self) -> bool:
+        state: object = self.buffer._handshake_state
+        return state is tls.HandshakeStep.HANDSHAKE_OVER
 
     def send_payload(self, payload: bytes) -> None:
         self.buffer.write(payload)

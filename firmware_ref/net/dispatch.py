@@ -82,11 +82,10 @@ class ControlDispatcher:
             return self._error_reply(exc, cp.ResultCode.MALFORMED, session, resumed)
         if not replay.accept(request.seq):
             self.counters.replayed += 1
-            return self._reply(
-                request.seq, request.TYPE, cp.ResultCode.REPLAYED, session, resumed
-            )
-        result, token = self.handle_request(request, session=session, identity=identity,
-                                            source=source)
+            return self._reply(request.seq, request.TYPE, cp.ResultCode.REPLAYED, session, resumed)
+        result, token = self.handle_request(
+            request, session=session, identity=identity, source=source
+        )
         return self._reply(request.seq, request.TYPE, result, session, resumed, token)
 
     def handle_request(

@@ -53,11 +53,13 @@ class NetStack:
         self.dispatcher = ControlDispatcher(target, self.authority)
         self.plaintext = PlaintextControl(self.dispatcher, self.config.allow_plaintext_ctrl)
         self.telemetry = TelemetryStream(
-            clock, self.telemetry_payload, self.config.udp_telemetry_period_us
+            clock, self._udp_telemetry_payload, self.config.udp_telemetry_period_us
         )
         self.dtls: DtlsServer | None = None
         self.dtls_dropped_unprovisioned = 0
-        self._telemetry_seq = 0
+        # each stream numbers its own datagrams, so a listener can count the ones it missed
+        self._udp_seq = 0
+        self._dtls_seq = 0
         if psk_store:
             self.provision(psk_store)
 
@@ -71,7 +73,7 @@ class NetStack:
                 self.clock,
                 self.dispatcher,
                 self.config.dtls,
-                telemetry_payload=self.telemetry_payload,
+                telemetry_payload=self._dtls_telemetry_payload,
             )
         else:
             self.dtls.set_psk_store(psk_store)
@@ -86,12 +88,20 @@ class NetStack:
             + self.dtls_dropped_unprovisioned
         )
 
-    def telemetry_payload(self) -> bytes:
-        self._telemetry_seq = (self._telemetry_seq + 1) & cp.MAX_SEQ
+    def _udp_telemetry_payload(self) -> bytes:
+        self._udp_seq = (self._udp_seq + 1) & cp.MAX_SEQ
+        return self.telemetry_payload(self._udp_seq)
+
+    def _dtls_telemetry_payload(self) -> bytes:
+        self._dtls_seq = (self._dtls_seq + 1) & cp.MAX_SEQ
+        return self.telemetry_payload(self._dtls_seq)
+
+    def telemetry_payload(self, seq: int = 0) -> bytes:
+        """One encoded telemetry datagram of the current state (same bytes on every channel)."""
         return cp.encode(
             build_telemetry(
                 self.dispatcher.target.status(),
-                self._telemetry_seq,
+                seq,
                 authority_holder=self.authority.holder_identity(),
                 sessions=0 if self.dtls is None else self.dtls.session_count,
                 datagrams_dropped=self.datagrams_dropped,

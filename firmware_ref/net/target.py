@@ -59,8 +59,7 @@ class ControlTarget(Protocol):
     """The operations a control channel may ask of the firmware; ``source`` tags the channel
     and peer for the firmware's log (for example ``"dtls:robot-AABBCCDDEEFF"``)."""
 
-    def cmd_vel(self, source: str, vx_mps: float, vy_mps: float, wz_radps: float) -> ResultCode:
-        ...
+    def cmd_vel(self, source: str, vx_mps: float, vy_mps: float, wz_radps: float) -> ResultCode: ...
 
     def confirm_reset(self, source: str) -> ResultCode: ...
 
