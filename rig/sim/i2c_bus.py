@@ -30,7 +30,8 @@ class I2CDevice(Protocol):
         ...
 
     def i2c_read(self, length: int) -> bytes:
-        """The master clocks out ``length`` bytes from the current register pointer."""
+        """The master clocks out ``length`` bytes from the current register pointer
+        (raising :class:`I2CNack` here means the chip did not ACK its address)."""
         ...
 
 
@@ -123,18 +124,25 @@ class SimI2CBus:
         except I2CNack:
             raise _eremoteio() from None
 
-    def _write_then_read(self, address: int, register: int, length: int) -> bytes:
-        _check_byte("register", register)
-        device = self._select(address)
-        self._write(device, bytes([register]))
-        data = device.i2c_read(length)
+    @staticmethod
+    def _read(device: I2CDevice, length: int) -> bytes:
+        try:
+            data = device.i2c_read(length)
+        except I2CNack:
+            raise _eremoteio() from None
         if len(data) != length:
             raise AssertionError(f"device model returned {len(data)} bytes for {length}")
         return data
 
+    def _write_then_read(self, address: int, register: int, length: int) -> bytes:
+        _check_byte("register", register)
+        device = self._select(address)
+        self._write(device, bytes([register]))
+        return self._read(device, length)
+
     # -- smbus2 API -------------------------------------------------------------------
     def read_byte(self, i2c_addr: int) -> int:
-        return self._select(i2c_addr).i2c_read(1)[0]
+        return self._read(self._select(i2c_addr), 1)[0]
 
     def write_byte(self, i2c_addr: int, value: int) -> None:
         _check_byte("value", value)

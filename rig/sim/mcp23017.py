@@ -1,11 +1,13 @@
 """Register-accurate model of the MCP23017 16-bit I2C I/O expander (Microchip DS20001952).
 
 Knows the chip's registers, pins and interrupt logic; what drives its pins (relay mirror
-contacts, DRV8833 nFAULT) is connected from outside through :meth:`SimMcp23017.drive_pin`.
+contacts, DRV8833 nFAULT) is connected from outside (:meth:`SimMcp23017.drive_pin` for a
+fixed level, :meth:`SimMcp23017.connect_pin` for a part whose level is asked at each access).
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from enum import IntEnum
 
 from rig.sim.i2c_bus import I2CNack
@@ -66,6 +68,7 @@ class SimMcp23017:
 
     def __init__(self) -> None:
         self._driven: list[list[bool | None]] = [[None] * 8, [None] * 8]
+        self._sources: dict[tuple[int, int], Callable[[], bool | None]] = {}
         self.power_on_reset()
 
     # -- power and reset --------------------------------------------------------------
@@ -79,8 +82,20 @@ class SimMcp23017:
     # -- pins, as the rest of the board sees them -------------------------------------
     def drive_pin(self, port: int, pin: int, level: bool | None) -> None:
         """An external part drives a pin high/low, or releases it (``None``: open drain off)."""
+        self._sources.pop((port, pin), None)
         self._driven[port][pin] = level
         self._sample_inputs(port)
+
+    def connect_pin(self, port: int, pin: int, source: Callable[[], bool | None]) -> None:
+        """Wire a part to a pin: ``source()`` gives its level (None: released) when asked, so
+        a line that changes between physics steps reads exactly right at any instant."""
+        self._sources[(port, pin)] = source
+        self._sample_inputs(port)
+
+    def sample_inputs(self) -> None:
+        """Re-evaluate connected lines for interrupt-on-change (the board's physics tick)."""
+        self._sample_inputs(PORT_A)
+        self._sample_inputs(PORT_B)
 
     def pin_output(self, port: int, pin: int) -> bool | None:
         """The level the chip drives on an output pin, ``None`` if the pin is an input."""
@@ -90,16 +105,20 @@ class SimMcp23017:
 
     def _pin_levels(self, port: int) -> int:
         regs = self._regs[port]
-        levels = 0
+        iodir = regs[Reg.IODIR]
+        # Outputs show their latch, undriven inputs their pull-up (or 0 when floating).
+        levels = (regs[Reg.OLAT] & ~iodir | regs[Reg.GPPU] & iodir) & 0xFF
+        driven = self._driven[port]
         for pin in range(8):
             bit = 1 << pin
-            if not regs[Reg.IODIR] & bit:
-                level = bool(regs[Reg.OLAT] & bit)
-            else:
-                driven = self._driven[port][pin]
-                level = driven if driven is not None else bool(regs[Reg.GPPU] & bit)
-            if level:
+            if not iodir & bit:
+                continue
+            source = self._sources.get((port, pin))
+            level = source() if source is not None else driven[pin]
+            if level is True:
                 levels |= bit
+            elif level is False:
+                levels &= ~bit
         return levels
 
     def _gpio_value(self, port: int) -> int:
@@ -110,6 +129,8 @@ class SimMcp23017:
     def _sample_inputs(self, port: int) -> None:
         """Interrupt-on-change logic, run whenever a pin level might have changed."""
         regs = self._regs[port]
+        if not regs[Reg.GPINTEN] & regs[Reg.IODIR]:
+            return  # no pin can interrupt; GPINTEN writes resynchronise the reference
         now = self._pin_levels(port)
         previous = self._last_pins[port]
         self._last_pins[port] = now
@@ -197,10 +218,13 @@ class SimMcp23017:
             return
         if kind == Reg.GPIO:
             kind = Reg.OLAT  # writing GPIO writes the output latch
+        if kind in (Reg.GPINTEN, Reg.IODIR):
+            self._last_pins[port] = self._pin_levels(port)  # changes count from now on
         regs[kind] = value
         self._sample_inputs(port)
 
     def i2c_write(self, data: bytes) -> None:
+        self.sample_inputs()
         if not data:
             return
         if self._decode(data[0]) is None:
@@ -213,6 +237,7 @@ class SimMcp23017:
             self._advance()
 
     def i2c_read(self, length: int) -> bytes:
+        self.sample_inputs()
         out = bytearray()
         for _ in range(length):
             decoded = self._decode(self._pointer)
