@@ -1,0 +1,28 @@
+from pathlib import Path
+
+import pytest
+
+from rig.emulator.state_dir import StateDir, StateDirError
+from rig.errors import UserError
+
+
+def test_mac_is_chosen_once_and_kept(tmp_path: Path) -> None:
+    first = StateDir(tmp_path).mac()
+    assert str(first).startswith("7C:DF:A1:")
+    assert StateDir(tmp_path).mac() == first
+
+
+def test_requested_mac_wins_and_is_remembered(tmp_path: Path) -> None:
+    assert str(StateDir(tmp_path).mac("aa:bb:cc:dd:ee:ff")) == "AA:BB:CC:DD:EE:FF"
+    assert str(StateDir(tmp_path).mac()) == "AA:BB:CC:DD:EE:FF"
+
+
+def test_damaged_board_file_is_a_clear_error(tmp_path: Path) -> None:
+    (tmp_path / "board.json").write_text("{nope")
+    with pytest.raises(StateDirError, match="damaged"):
+        StateDir(tmp_path).mac()
+
+
+def test_bad_mac_is_refused(tmp_path: Path) -> None:
+    with pytest.raises(UserError, match="not 6 hex bytes"):
+        StateDir(tmp_path).mac("AA:BB")
