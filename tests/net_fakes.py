@@ -113,7 +113,9 @@ class MemoryClient:
         if not data:
             return []
         self.sent.append(data)
-        return [d for a, d in self.server.datagram_received(self.addr, data) if a == self.addr]
+        out = self.server.datagram_received(self.addr, data)
+        assert all(d for _, d in out), "the server must never send a zero-length datagram"
+        return [d for a, d in out if a == self.addr]
 
     def deliver(self, datagrams: list[bytes]) -> None:
         for d in datagrams:
