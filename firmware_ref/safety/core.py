@@ -297,6 +297,7 @@ class SafetyCore:
             ) from None
         self.speed_limit_mps = limit
         self.last_request = f"speed limit {limit:.3f} m/s set by {source}"
+        self._drive(self.clock.now_us())  # a lower limit applies now, not at the next cycle
         return limit
 
     @property
