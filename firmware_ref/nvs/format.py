@@ -256,8 +256,14 @@ def pad_payload(payload: bytes) -> bytes:
     return payload + b"\xff" * ((ENTRY_SIZE - rest) % ENTRY_SIZE)
 
 
-def bitmap_get(bitmap: bytes | bytearray, index: int) -> EntryState:
-    return EntryState((bitmap[index // 4] >> (2 * (index % 4))) & 0b11)
+def bitmap_get(bitmap: bytes | bytearray, index: int) -> int:
+    """Entry ``index``'s 2-bit state (compare with :class:`EntryState`; a plain int for speed)."""
+    return (bitmap[index // 4] >> (2 * (index % 4))) & 0b11
+
+
+def bitmap_states(bitmap: bytes | bytearray) -> list[int]:
+    """All 126 entry states at once."""
+    return [(bitmap[i >> 2] >> ((i & 3) << 1)) & 0b11 for i in range(ENTRY_COUNT)]
 
 
 def bitmap_set(bitmap: bytearray, index: int, state: EntryState) -> None:

@@ -59,6 +59,7 @@ from firmware_ref.nvs.format import (
     PageState,
     bitmap_get,
     bitmap_set,
+    bitmap_states,
     bitmap_word_offset,
     blob_index_entry,
     decode_primitive,
@@ -98,6 +99,22 @@ class _Page:
         self.erased = 0
         # item headers by entry index, ascending (writes and copies only ever append)
         self.items: dict[int, Entry] = {}
+        # (ns, key, chunk) -> indices holding it, ascending (two only between write and erase)
+        self._by_key: dict[tuple[int, bytes, int], list[int]] = {}
+
+    def add(self, index: int, entry: Entry) -> None:
+        self.items[index] = entry
+        self._by_key.setdefault((entry.ns, entry.key, entry.chunk_index), []).append(index)
+
+    def _remove(self, index: int) -> Entry | None:
+        entry = self.items.pop(index, None)
+        if entry is not None:
+            slot = (entry.ns, entry.key, entry.chunk_index)
+            indices = self._by_key[slot]
+            indices.remove(index)
+            if not indices:
+                del self._by_key[slot]
+        return entry
 
     def __repr__(self) -> str:
         return f"<page {self.number} {self.state.name} seq={self.seq} used={self.used}>"
@@ -178,14 +195,11 @@ class _Page:
 
     def _load_entry_table(self, raw: bytes) -> None:
         self.bitmap = bytearray(raw[BITMAP_OFFSET : BITMAP_OFFSET + 32])
-        for i in range(ENTRY_COUNT):
-            state = bitmap_get(self.bitmap, i)
-            if state == EntryState.WRITTEN:
-                if self.first_used is None:
-                    self.first_used = i
-                self.used += 1
-            elif state == EntryState.ERASED:
-                self.erased += 1
+        states = bitmap_states(self.bitmap)
+        self.used = states.count(EntryState.WRITTEN)
+        self.erased = states.count(EntryState.ERASED)
+        if self.used:
+            self.first_used = states.index(EntryState.WRITTEN)
         if self.state == PageState.ACTIVE:
             self._load_active(raw)
         else:
@@ -245,12 +259,12 @@ class _Page:
                 continue
             if entry.is_variable_length and not self._span_written(i, entry.span):
                 # A string or chunk whose data never got marked written: drop it whole.
-                self.items[i] = entry
+                self.add(i, entry)
                 self.erase_entry_and_span(i)
                 i += entry.span
                 continue
             duplicate = self.find(entry.ns, entry.key, entry.chunk_index)
-            self.items[i] = entry
+            self.add(i, entry)
             if duplicate is not None:
                 # The later copy is the newer one: the cut came between write and erase.
                 self.erase_entry_and_span(duplicate)
@@ -268,7 +282,7 @@ class _Page:
                 self.erase_entry_and_span(i)
                 i += 1
                 continue
-            self.items[i] = entry
+            self.add(i, entry)
             if entry.is_variable_length and not self._span_written(i, entry.span):
                 self.erase_entry_and_span(i)
             i += entry.span
@@ -281,15 +295,14 @@ class _Page:
     # -- entries -------------------------------------------------------------------------
 
     def find(self, ns: int, key: bytes, chunk: int) -> int | None:
-        for index, entry in self.items.items():
-            if entry.ns == ns and entry.chunk_index == chunk and entry.key == key:
-                return index
-        return None
+        """The lowest entry index holding (ns, key, chunk), like ESP-IDF's hash-list lookup."""
+        indices = self._by_key.get((ns, key, chunk))
+        return indices[0] if indices else None
 
     def erase_entry_and_span(self, index: int) -> None:
         state = bitmap_get(self.bitmap, index)
         span = 1
-        entry = self.items.pop(index, None)
+        entry = self._remove(index)
         if state == EntryState.WRITTEN and entry is not None:
             span = entry.span
             for j in range(index, index + span):
@@ -357,7 +370,7 @@ class _Page:
             raise _PageFull
         index = self.next_free
         self._write_entry(entry.to_bytes())
-        self.items[index] = entry
+        self.add(index, entry)
         if payload:
             whole = len(payload) - len(payload) % ENTRY_SIZE
             if whole:
@@ -382,7 +395,7 @@ class _Page:
             other.initialize()
         raw = self.flash.read(self.base + entry_offset(0), ENTRY_COUNT * ENTRY_SIZE)
         for index, entry in list(self.items.items()):
-            other.items[other.next_free] = entry
+            other.add(other.next_free, entry)
             for j in range(index, index + entry.span):
                 other._write_entry(raw[j * ENTRY_SIZE : (j + 1) * ENTRY_SIZE])
 
