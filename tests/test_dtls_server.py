@@ -10,6 +10,8 @@ import contextlib
 import os
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from mbedtls import tls
 from mbedtls.exceptions import TLSError
 from net_fakes import OPERATOR_ID, OTHER_ID, ROBOT_ID, FakeTarget, MemoryClient, make_store
@@ -397,6 +399,17 @@ def test_garbage_on_the_dtls_port_is_dropped_and_counted(datagram: bytes) -> Non
     assert c.velocity(0.1).result is cp.ResultCode.ACCEPTED
 
 
+def test_garbage_during_a_handshake_is_counted_and_the_handshake_survives() -> None:
+    rig = Rig()
+    c = rig.client(connect=False)
+    c.handshake_rounds(2)
+    for _ in range(50):
+        assert rig.server.datagram_received(c.addr, os.urandom(1400)) == []
+    assert rig.server.counters.records_rejected == 50
+    c.handshake()
+    assert c.velocity(0.1).result is cp.ResultCode.ACCEPTED
+
+
 def test_truncated_client_hellos_leave_no_state() -> None:
     rig = Rig()
     hello = client_hello()
@@ -413,3 +426,37 @@ def test_no_key_material_in_reprs() -> None:
     for key in rig.store.values():
         assert key.hex() not in text
         assert repr(key) not in text
+
+
+_FUZZ_RIG = Rig()
+_FUZZ_HELLO = client_hello()
+
+
+@given(
+    st.lists(
+        st.tuples(
+            st.integers(1, 65535),
+            st.one_of(
+                st.binary(max_size=300),
+                st.binary(max_size=200).map(lambda b: b"\x16\xfe\xfd\x00\x00" + b),
+                st.integers(0, len(_FUZZ_HELLO) - 1).map(
+                    lambda i: (
+                        _FUZZ_HELLO[:i] + bytes([_FUZZ_HELLO[i] ^ 0x5A]) + _FUZZ_HELLO[i + 1 :]
+                    )
+                ),
+            ),
+        ),
+        max_size=20,
+    )
+)
+@settings(max_examples=200, deadline=None)
+def test_fuzzed_datagrams_from_strangers_never_raise_or_keep_state(
+    datagrams: list[tuple[int, bytes]],
+) -> None:
+    server = _FUZZ_RIG.server
+    for port, data in datagrams:
+        for addr, out in server.datagram_received(("192.0.2.1", port), data):
+            assert out and addr == ("192.0.2.1", port)
+    # without a valid cookie nothing may stay behind
+    assert server.per_client_state_count == 0
+    assert _FUZZ_RIG.target.calls == []

@@ -364,12 +364,16 @@ class DtlsServer:
                 conn.identity = asked
 
     def _continue_handshake(self, conn: _Connection, data: bytes) -> list[Datagram]:
+        before = _handshake_state(conn.buffer)
         try:
             conn.buffer.receive_from_network(data)
         except TLSError:
             self.counters.records_rejected += 1
             return []
-        return self._advance(conn)
+        out = self._advance(conn)
+        if not out and _handshake_state(conn.buffer) is before:
+            self.counters.records_rejected += 1  # Mbed TLS discarded it: garbage or forged
+        return out
 
     def _advance(self, conn: _Connection) -> list[Datagram]:
         """Run handshake steps until Mbed TLS needs the peer's next flight, or it is done."""
