@@ -816,6 +816,16 @@ class TransportLocator:
 
 
 @dataclass(frozen=True)
+class AgentRepresentation:
+    """AGENT_Representation: what INFO's configuration part says about the agent."""
+
+    cookie: bytes = XRCE_COOKIE
+    version: bytes = XRCE_VERSION
+    vendor_id: bytes = XRCE_VENDOR_EPROSIMA
+    properties: Properties | None = None
+
+
+@dataclass(frozen=True)
 class AgentActivity:
     """AGENT_ActivityInfo: availability and the agent's locators (the ping reply)."""
 
@@ -832,7 +842,7 @@ class Info(Submessage):
     object_id: ObjectId
     status: int = STATUS_OK
     implementation_status: int = 0
-    agent_config: StatusAgent | None = None  # AGENT_Representation (cookie/version/vendor)
+    agent_config: AgentRepresentation | None = None
     activity: AgentActivity | None = None
 
     def write_payload(self, w: CdrWriter) -> None:
@@ -867,7 +877,7 @@ class Info(Submessage):
                 raise MessageError(f"INFO configuration of kind {kind:#x} is not supported")
             cookie, version, vendor = r.read_raw(4), r.read_raw(2), r.read_raw(2)
             props = _read_properties(r) if r.read_bool() else None
-            config = StatusAgent(status, impl, cookie, version, vendor, props)
+            config = AgentRepresentation(cookie, version, vendor, props)
         activity = None
         if r.read_bool():
             kind = r.read_u8()

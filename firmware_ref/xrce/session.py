@@ -401,8 +401,11 @@ class ClientConfig:
     connect_attempts: int = 10
     connect_interval_us: int = 1_000 * US_PER_MS
     entity_timeout_us: int = 1_000 * US_PER_MS
-    ping_after_silence_us: int = 500 * US_PER_MS
-    agent_timeout_us: int = 1_500 * US_PER_MS
+    # Silence first triggers pings (GET_INFO, answered by INFO) every ping period; only
+    # after ~10 unanswered pings is the agent declared lost, so a noisy link is not mistaken
+    # for a dead agent.
+    ping_after_silence_us: int = 200 * US_PER_MS
+    agent_timeout_us: int = 2_000 * US_PER_MS
     auto_reconnect: bool = True
     reconnect_delay_us: int = 500 * US_PER_MS
 

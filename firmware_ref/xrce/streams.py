@@ -145,6 +145,11 @@ class ReliableOutputStream:
 
     def write(self, submessage: bytes) -> None:
         """Queue one encoded submessage; raises :class:`StreamFullError` if it cannot fit."""
+        if len(submessage) > self.max_fragmented_size():
+            raise StreamFullError(
+                f"submessage of {len(submessage)} bytes exceeds what stream"
+                f" {self.stream_id:#04x} can fragment ({self.max_fragmented_size()} bytes)"
+            )
         if not self.can_write(len(submessage)):
             raise StreamFullError(
                 f"stream {self.stream_id:#04x} history full ({self.history} unacknowledged)"

@@ -1,0 +1,374 @@
+"""Sans-I/O end to end: ClientSession <-> Agent through framing over an in-memory lossy link.
+
+Session behaviour follows eProsima's client (``session.c``: CREATE_CLIENT with the 0x80
+"no key" header, 10 attempts 1 s apart; ``session_info.c``: request ids from 10, logout 0x0002)
+and agent (``Root.cpp``: key 0 / bad cookie -> 0x85, other major version -> 0x86; STATUS for
+each CREATE; reliable window 16, heartbeat 200 ms from ``config.hpp.in`` defaults).
+"""
+
+from __future__ import annotations
+
+import pytest
+from xrce_link import Bench, make_bench
+
+from firmware_ref.xrce.framing import FrameDecoder, encode_frame
+from firmware_ref.xrce.messages import (
+    OBJK_DATAREADER,
+    OBJK_DATAWRITER,
+    OBJK_PARTICIPANT,
+    OBJK_PUBLISHER,
+    OBJK_REPLIER,
+    OBJK_SUBSCRIBER,
+    OBJK_TOPIC,
+    QOS_HISTORY_KEEP_LAST,
+    QOS_RELIABLE,
+    STATUS_ERR_INCOMPATIBLE,
+    STATUS_ERR_INVALID_DATA,
+    STATUS_ERR_UNKNOWN_REFERENCE,
+    CreateClient,
+    DataReaderBinary,
+    DataWriterBinary,
+    EndpointQos,
+    MessageHeader,
+    ObjectId,
+    ObjectRepresentation,
+    ParticipantBinary,
+    PublisherBinary,
+    ReplierBinary,
+    StatusAgent,
+    SubscriberBinary,
+    TopicBinary,
+    decode_message,
+    encode_message,
+)
+from firmware_ref.xrce.session import (
+    Agent,
+    ClientConfig,
+    ClientSession,
+    ConnectFailed,
+    DataReceived,
+    DataWritten,
+    EntityCreated,
+    EntityFailed,
+    SessionClosed,
+    SessionEstablished,
+    SessionLost,
+    TimeSynced,
+    XrceSessionError,
+    split_sample_identity,
+)
+from firmware_ref.xrce.types import (
+    STRING,
+    TRIGGER,
+    TWIST,
+    service_reply_topic,
+    service_request_topic,
+    topic_name,
+)
+
+pytestmark = pytest.mark.req("NET-UROS")
+
+P = ObjectId(0, OBJK_PARTICIPANT)
+T_OUT = ObjectId(0, OBJK_TOPIC)
+T_IN = ObjectId(1, OBJK_TOPIC)
+PUB = ObjectId(0, OBJK_PUBLISHER)
+SUB = ObjectId(0, OBJK_SUBSCRIBER)
+DW = ObjectId(0, OBJK_DATAWRITER)
+DR = ObjectId(0, OBJK_DATAREADER)
+SRV = ObjectId(0, OBJK_REPLIER)
+RELIABLE_QOS = EndpointQos(QOS_RELIABLE | QOS_HISTORY_KEEP_LAST, 10)
+
+
+def _establish(b: Bench, timeout_us: int = 5_000_000) -> None:
+    b.client.connect(b.now_us)
+    assert b.run_until(lambda: b.client.established, timeout_us), "session never established"
+
+
+NODE_ENTITIES = [
+    (P, ObjectRepresentation.binary(ParticipantBinary("esp32_node"))),
+    (
+        T_OUT,
+        ObjectRepresentation.binary(
+            TopicBinary(topic_name("/chatter"), STRING.dds_type_name), parent=P
+        ),
+    ),
+    (
+        T_IN,
+        ObjectRepresentation.binary(
+            TopicBinary(topic_name("/cmd_vel"), TWIST.dds_type_name), parent=P
+        ),
+    ),
+    (PUB, ObjectRepresentation.binary(PublisherBinary(), parent=P)),
+    (SUB, ObjectRepresentation.binary(SubscriberBinary(), parent=P)),
+    (DW, ObjectRepresentation.binary(DataWriterBinary(T_OUT, RELIABLE_QOS), parent=PUB)),
+    (DR, ObjectRepresentation.binary(DataReaderBinary(T_IN, RELIABLE_QOS), parent=SUB)),
+    (
+        SRV,
+        ObjectRepresentation.binary(
+            ReplierBinary(
+                "/confirm_reset",
+                TRIGGER.request.dds_type_name,
+                TRIGGER.response.dds_type_name,
+                service_request_topic("/confirm_reset"),
+                service_reply_topic("/confirm_reset"),
+            ),
+            parent=P,
+        ),
+    ),
+]
+
+
+def _create_node(b: Bench, timeout_us: int = 1_000_000) -> list[int]:
+    """One CREATE at a time, each awaiting its STATUS, as rclc / rmw_microxrcedds do."""
+    reqs = []
+    for object_id, rep in NODE_ENTITIES:
+        req = b.client.create_entity(object_id, rep, b.now_us)
+        assert b.run_until(lambda req=req: req in _created(b), timeout_us), b.client_events
+        reqs.append(req)
+    return reqs
+
+
+def _created(b: Bench) -> set[int]:
+    return {e.request_id for e in b.client_events if isinstance(e, EntityCreated)}
+
+
+def _received(b: Bench) -> list[bytes]:
+    return [e.data for e in b.client_events if isinstance(e, DataReceived) and e.object_id == DR]
+
+
+def _written(b: Bench) -> list[bytes]:
+    return [e.data for e in b.agent_events if isinstance(e, DataWritten) and e.object_id == DW]
+
+
+def test_login_wire_bytes_match_the_reference() -> None:
+    client = ClientSession(ClientConfig(client_key=bytes.fromhex("AAAABBBB"), local_addr=1))
+    client.connect(0)
+    client.poll(0)
+    # Fact sheet section 1: the observed login frame from client address 1, byte for byte.
+    assert client.data_to_send() == bytes.fromhex(
+        "7E 01 00 18 00 80 00 00 00 00 01 10 00 58 52 43 45 01 00 01 0F AA AA BB BB 81 00"
+        " FC 01 3D 01"
+    )
+    agent = Agent()
+    client.connect(0)
+    client.poll(0)
+    agent.receive_data(client.data_to_send(), 0)
+    (frame,) = FrameDecoder(local_addr=1).feed(agent.data_to_send())
+    # Fact sheet section 3: STATUS_AGENT reply.
+    assert frame.payload == bytes.fromhex("81000000 04010B00 0000 58524345 0100 010F 00")
+
+
+def test_establish_create_and_exchange_on_a_clean_link() -> None:
+    b = make_bench()
+    _establish(b)
+    reqs = _create_node(b)
+    assert reqs == list(range(10, 18))  # request ids start at 10
+    graph = b.agent.topic_graph()
+    assert set(graph) == {"rt/chatter", "rt/cmd_vel"}
+    assert graph["rt/cmd_vel"].type_name == "geometry_msgs::msg::dds_::Twist_"
+    b.client.read_data(DR, b.now_us)
+    b.run(20_000)
+    cmd = TWIST.encode({"linear": {"x": 0.5}, "angular": {"z": 0.1}})
+    assert b.agent.publish("rt/cmd_vel", cmd, b.now_us) == 1
+    b.run(20_000)
+    assert _received(b) == [cmd]
+    sample = STRING.encode({"data": "hello"})
+    assert b.client.write_data(DW, sample, b.now_us)
+    b.run(20_000)
+    assert _written(b) == [sample]
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_lossy_link_reliable_data_arrives_complete_and_in_order(seed: int) -> None:
+    # 1 % of bytes get one bit flipped, 0.2 % of bytes vanish, in both directions.
+    # At this noise a 230-byte CREATE needs ~10 tries; micro-ROS's 1 s creation timeout would
+    # give up, so the node under test waits longer (docs/xrce.md, "noisy links").
+    config = ClientConfig(entity_timeout_us=10_000_000)
+    b = make_bench(seed=seed, bit_error_rate=0.01, drop_rate=0.002, config=config)
+    _establish(b, timeout_us=20_000_000)
+    _create_node(b, timeout_us=10_000_000)
+    b.client.read_data(DR, b.now_us)
+    b.run(500_000)
+    down = [TWIST.encode({"linear": {"x": i / 100}}) for i in range(40)]
+    up = [STRING.encode({"data": f"sample {i}"}) for i in range(40)]
+    for i in range(40):
+        # A full history (4 slots client side, 16 agent side) refuses the sample; a reliable
+        # publisher waits for ACKNACKs to free a slot and tries again.
+        while b.agent.publish("rt/cmd_vel", down[i], b.now_us) == 0:
+            b.step(1_000)
+        while not b.client.write_data(DW, up[i], b.now_us):
+            b.step(1_000)
+        b.step(2_000)
+    assert b.run_until(lambda: len(_received(b)) >= 40 and len(_written(b)) >= 40, 30_000_000)
+    assert _received(b) == down
+    assert _written(b) == up
+    assert b.up.corrupted > 0 and b.down.corrupted > 0
+    assert b.agent.framing_stats.crc_errors + b.client.framing_stats.crc_errors > 0
+    assert b.agent.retransmissions() + b.client.retransmissions() > 0
+    assert not any(isinstance(e, SessionLost) for e in b.client_events)
+
+
+def test_fragmented_messages_reassemble_both_ways_under_loss() -> None:
+    config = ClientConfig(mtu=128, output_history=8, input_history=8, entity_timeout_us=10_000_000)
+    b = make_bench(seed=7, bit_error_rate=0.005, config=config)
+    _establish(b, timeout_us=20_000_000)
+    _create_node(b, timeout_us=10_000_000)
+    b.client.read_data(DR, b.now_us)
+    b.run(300_000)
+    big_down = bytes(range(256)) * 2  # 512 bytes: 5 fragments at the client's 128-byte MTU
+    big_up = STRING.encode({"data": "x" * 700})
+    assert b.agent.publish("rt/cmd_vel", big_down, b.now_us) == 1
+    assert b.client.write_data(DW, big_up, b.now_us)
+    assert b.run_until(lambda: _received(b) and _written(b), 20_000_000)
+    assert _received(b) == [big_down]
+    assert _written(b) == [big_up]
+
+
+def test_service_call_round_trip() -> None:
+    b = make_bench()
+    _establish(b)
+    _create_node(b)
+    read_req = b.client.read_data(SRV, b.now_us)
+    b.run(20_000)
+    seq = b.agent.call_service("/confirm_reset", TRIGGER.request.encode({}), b.now_us)
+    assert seq == 1
+    b.run(20_000)
+    (request,) = [e for e in b.client_events if isinstance(e, DataReceived) and e.object_id == SRV]
+    assert request.request_id == read_req
+    got_seq, body = split_sample_identity(request.data)
+    assert got_seq == seq and TRIGGER.request.decode(body) == {
+        "structure_needs_at_least_one_member": 0
+    }
+    reply = request.data[:24] + TRIGGER.response.encode({"success": True, "message": "NORMAL"})
+    b.client.write_data(SRV, reply, b.now_us)
+    b.run(20_000)
+    (written,) = [e for e in b.agent_events if isinstance(e, DataWritten) and e.object_id == SRV]
+    reply_seq, reply_body = split_sample_identity(written.data)
+    assert reply_seq == seq
+    assert TRIGGER.response.decode(reply_body) == {"success": True, "message": "NORMAL"}
+    assert written.topic_name == "/confirm_reset"
+
+
+def test_create_with_unknown_parent_fails_with_status() -> None:
+    b = make_bench()
+    _establish(b)
+    rep = ObjectRepresentation.binary(PublisherBinary(), parent=ObjectId(9, OBJK_PARTICIPANT))
+    req = b.client.create_entity(PUB, rep, b.now_us)
+    b.run(20_000)
+    fails = [e for e in b.client_events if isinstance(e, EntityFailed)]
+    assert [(e.request_id, e.status) for e in fails] == [(req, STATUS_ERR_UNKNOWN_REFERENCE)]
+
+
+def test_entity_times_out_when_the_agent_is_gone() -> None:
+    b = make_bench()
+    _establish(b)
+    b.agent_alive = False
+    req = b.client.create_entity(P, ObjectRepresentation.binary(ParticipantBinary("n")), b.now_us)
+    b.run(1_100_000)
+    fails = [e for e in b.client_events if isinstance(e, EntityFailed)]
+    assert [(e.request_id, e.status) for e in fails] == [(req, 0xFF)]
+
+
+def test_connect_gives_up_after_ten_attempts_one_second_apart() -> None:
+    client = ClientSession(ClientConfig(auto_reconnect=False))
+    client.connect(0)
+    sent_at: list[int] = []
+    for t in range(0, 12_000_000, 10_000):
+        client.poll(t)
+        if client.data_to_send():
+            sent_at.append(t)
+    assert sent_at == [i * 1_000_000 for i in range(10)]
+    assert client.events() == [ConnectFailed(client.key, 10)]
+
+
+def test_operations_need_a_session() -> None:
+    client = ClientSession()
+    with pytest.raises(XrceSessionError, match="SessionEstablished"):
+        client.create_entity(P, ObjectRepresentation.binary(ParticipantBinary()), 0)
+    assert not client.write_data(DW, b"x", 0)
+    assert client.stats.dropped_writes == 1
+    with pytest.raises(ValueError, match="not all zero"):
+        ClientSession(ClientConfig(client_key=bytes(4)))
+
+
+def test_agent_restart_is_detected_and_the_session_re_established() -> None:
+    b = make_bench()
+    _establish(b)
+    b.agent = Agent()  # the agent process restarted: it knows nothing of us
+    lost_at = None
+    for _ in range(5_000):
+        b.step(1_000)
+        if lost_at is None and any(isinstance(e, SessionLost) for e in b.client_events):
+            lost_at = b.now_us
+        if lost_at is not None and b.client.established:
+            break
+    assert lost_at is not None and b.client.established
+    assert b.client.sessions_established == 2
+    assert any(isinstance(e, SessionEstablished) for e in b.agent_events)
+
+
+def test_board_reboot_replaces_the_old_session_on_the_agent() -> None:
+    b = make_bench()
+    _establish(b)
+    _create_node(b)
+    assert b.agent.topic_graph()
+    b.client = ClientSession(ClientConfig(client_key=b"\x01\x02\x03\x04"))  # rebooted board
+    _establish(b)
+    lost = [e for e in b.agent_events if isinstance(e, SessionLost)]
+    assert len(lost) == 1 and lost[0].reason == "client logged in again"
+    assert b.agent.topic_graph() == {}
+    assert len(b.agent.sessions) == 1
+
+
+def _raw_login(create: CreateClient) -> bytes:
+    msg = encode_message(MessageHeader(0x80, 0, 0), [create], pad_end=True)
+    return encode_frame(msg, 1, 0)
+
+
+@pytest.mark.parametrize(
+    ("create", "status"),
+    [
+        (CreateClient(bytes(4), 0x81, 508), STATUS_ERR_INVALID_DATA),
+        (CreateClient(b"abcd", 0x81, 508, cookie=b"XRCF"), STATUS_ERR_INVALID_DATA),
+        (CreateClient(b"abcd", 0x81, 508, version=b"\x02\x00"), STATUS_ERR_INCOMPATIBLE),
+    ],
+)
+def test_agent_rejects_bad_logins(create: CreateClient, status: int) -> None:
+    agent = Agent()
+    agent.receive_data(_raw_login(create), 0)
+    (frame,) = FrameDecoder(local_addr=1).feed(agent.data_to_send())
+    assert decode_message(frame.payload)[1] == [StatusAgent(status)]
+    assert agent.sessions == {}
+
+
+def test_agent_keeps_clients_apart_by_source_address() -> None:
+    agent = Agent()
+    agent.receive_data(_raw_login(CreateClient(b"abcd", 0x81, 508)), 0)
+    agent.receive_data(
+        encode_frame(
+            encode_message(MessageHeader(0x80, 0, 0), [CreateClient(b"abcd", 0x81, 508)]), 2, 0
+        ),
+        0,
+    )
+    assert sorted(agent.sessions) == [(1, 0x81), (2, 0x81)]
+
+
+def test_logout_closes_the_session() -> None:
+    b = make_bench()
+    _establish(b)
+    b.client.disconnect(b.now_us)
+    b.run(10_000)
+    assert any(isinstance(e, SessionClosed) for e in b.agent_events)
+    assert b.agent.sessions == {}
+
+
+def test_time_sync() -> None:
+    b = make_bench()
+    b.agent.epoch_offset_ns = 5_000_000_000
+    _establish(b)
+    b.client.sync_time(b.now_us)
+    b.run(5_000)
+    (synced,) = [e for e in b.client_events if isinstance(e, TimeSynced)]
+    # The agent's clock runs 5 s ahead of the client's; the in-memory link takes one step.
+    assert abs(synced.offset_ns - 5_000_000_000) <= 1_000_000
+    assert 0 <= synced.round_trip_ns <= 2_000_000
