@@ -460,3 +460,14 @@ def test_fuzzed_datagrams_from_strangers_never_raise_or_keep_state(
     # without a valid cookie nothing may stay behind
     assert server.per_client_state_count == 0
     assert _FUZZ_RIG.target.calls == []
+
+
+def test_an_oversized_record_is_one_malformed_request_not_two() -> None:
+    rig = Rig()
+    c = rig.client()
+    tail = cp.encode(cp.Velocity(9, 0.5, 0, 0))
+    c.inbox.clear()
+    c.send_payload(bytes(1280) + tail)  # a valid request just past a 1280-byte read
+    replies = [m for m in map(cp.decode, c.inbox) if isinstance(m, cp.Reply)]
+    assert [r.result for r in replies] == [cp.ResultCode.MALFORMED]
+    assert rig.target.calls == []

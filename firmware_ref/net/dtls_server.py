@@ -46,7 +46,9 @@ DTLS_CIPHERS: tuple[str, ...] = (
 # Largest datagram read from the DTLS port; the biggest legitimate one (a ClientHello) is
 # far smaller, and the ESP32's lwIP receive buffer is one Ethernet MTU.
 MAX_DTLS_DATAGRAM = 1500
-DTLS_MTU = 1200
+# Read whole records: a shorter read would hand the rest of an oversized record back as if
+# it were a request of its own.
+_MAX_RECORD_PLAINTEXT = 16384
 
 _CONTENT_HANDSHAKE = 22
 _HANDSHAKE_CLIENT_HELLO = 1
@@ -415,7 +417,7 @@ class DtlsServer:
             conn.buffer.receive_from_network(data)
             while True:
                 try:
-                    payload = conn.buffer.read(cp.MAX_DATAGRAM_SIZE + 1024)
+                    payload = conn.buffer.read(_MAX_RECORD_PLAINTEXT)
                 except tls.WantReadError:
                     break
                 except tls.WantWriteError:
