@@ -48,19 +48,21 @@ class FirmwareConfig:
 
     # speed limiting and the open-loop duty map
     thermal_warning_speed_factor: float = 0.5
-    motor_max_rim_speed_mps: float = 1.5
+    # open-loop duty map: rim speed at full duty on the nominal 7.4 V pack (45 rad/s x 30 mm)
+    motor_max_rim_speed_mps: float = 1.35
 
     # thermal model of the DRV8833 pair (docs/safety.md, SAFE-THERMAL)
     thermal_ambient_c: float = 25.0
-    thermal_gain_c_per_a2: float = 1.8
-    thermal_tau_s: float = 10.0
+    thermal_gain_c_per_a2: float = 5.6
+    thermal_tau_s: float = 8.0
     thermal_warning_c: float = 70.0
     thermal_warning_clear_c: float = 60.0
     thermal_critical_c: float = 85.0
     thermal_critical_clear_c: float = 75.0
 
-    # instantaneous power-stage limits (INA219 on the battery side of the relay)
-    overcurrent_limit_a: float = 6.0
+    # instantaneous power-stage limits (INA219 on the battery side of the relay); 4 A is above
+    # all four motors stalled (4 x 0.9 A), so only a short or a wiring fault trips it
+    overcurrent_limit_a: float = 4.0
     brownout_v: float = 6.0
     brownout_clear_v: float = 6.4
 

@@ -454,10 +454,10 @@ def test_unreadable_mcp23017_counts_as_a_fault_reading() -> None:
 
 # SAFE-THERMAL -------------------------------------------------------------------------------
 def test_thermal_model_matches_the_first_order_solution() -> None:
-    model = ThermalModel(ambient_c=25.0, gain_c_per_a2=1.8, tau_s=10.0)
-    for _ in range(1000):  # 10 s in 10 ms steps at 4 A
-        model.update(4.0, 10_000)
-    steady = 25.0 + 1.8 * 16
+    model = ThermalModel(ambient_c=25.0, gain_c_per_a2=5.6, tau_s=10.0)
+    for _ in range(1000):  # 10 s in 10 ms steps at 3 A
+        model.update(3.0, 10_000)
+    steady = 25.0 + 5.6 * 9
     expected = steady + (25.0 - steady) * math.exp(-1.0)
     assert model.temperature_c == pytest.approx(expected, rel=1e-9)
 
@@ -471,8 +471,8 @@ def _time_to_reach(target_c: float, current_a: float, cfg: FirmwareConfig) -> fl
 def test_warning_halves_the_limit_and_clears_with_hysteresis() -> None:
     rig = booted()
     cfg = rig.config
-    rig.plant.current_a = 5.5  # steady state 79.5 C: above warning, below critical
-    t_warn = _time_to_reach(cfg.thermal_warning_c, 5.5, cfg)
+    rig.plant.current_a = 3.2  # steady state 82.3 C: above warning, below critical
+    t_warn = _time_to_reach(cfg.thermal_warning_c, 3.2, cfg)
     rig.run_ms(t_warn * 1000 - 200)
     assert not rig.core.power.warning
     rig.run_ms(400)
@@ -495,8 +495,8 @@ def test_warning_halves_the_limit_and_clears_with_hysteresis() -> None:
 def test_critical_shuts_down_and_reset_waits_for_the_clear_threshold() -> None:
     rig = booted()
     cfg = rig.config
-    rig.plant.current_a = 5.9
-    t_crit = _time_to_reach(cfg.thermal_critical_c, 5.9, cfg)
+    rig.plant.current_a = 3.6  # all four wheels stalled: steady state 97.6 C
+    t_crit = _time_to_reach(cfg.thermal_critical_c, 3.6, cfg)
     rig.run_ms(t_crit * 1000 - 100)
     assert rig.core.state is S.SAFETY_NORMAL
     rig.run_ms(200)
@@ -517,10 +517,10 @@ def test_critical_shuts_down_and_reset_waits_for_the_clear_threshold() -> None:
 def test_instantaneous_over_current_is_a_driver_fault() -> None:
     rig = booted()
     rig.run_until(ms(205))
-    rig.plant.current_a = 6.0  # at the limit: fine
+    rig.plant.current_a = 4.0  # at the limit: fine
     rig.run_until(ms(210))
     assert rig.core.state is S.SAFETY_NORMAL
-    rig.plant.current_a = 6.5
+    rig.plant.current_a = 4.5
     rig.run_until(ms(220))
     assert rig.core.state is S.SAFETY_DRIVER_FAULT and rig.core.reason is R.OVERCURRENT
     rig.plant.current_a = 0.0

@@ -17,9 +17,10 @@ from firmware_ref.hal import US_PER_S
 class ThermalModel:
     """dT/dt = (T_ambient + G * I^2 - T) / tau, integrated exactly for a current held over dt.
 
-    ``G`` (C/A^2) is the steady-state rise per squared supply ampere: with the supply current
-    split over four H-bridges, each chip dissipates 2 * (I/4)^2 * R_ds(on) (R_ds(on) HS+LS about
-    0.36 ohm), times R_theta_JA about 40 C/W -> G = 0.36 * 40 / 8 = 1.8 C/A^2.
+    ``G`` (C/A^2) is the steady-state rise per squared supply ampere. The INA219 sees the sum
+    of the four bridge currents; split evenly, each DRV8833 dissipates 2 * (I/4)^2 * R_ds(on).
+    With R_ds(on) (high + low side) 0.5 ohm hot and R_theta_JA 90 C/W for the package on a
+    small two-layer board: G = 0.5 * 90 / 8 = 5.6 C/A^2. Calibrate both on a real board.
     """
 
     def __init__(self, ambient_c: float, gain_c_per_a2: float, tau_s: float) -> None:

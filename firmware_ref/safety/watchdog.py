@@ -45,6 +45,13 @@ class Watchdog:
 
     feed = safety_feed_watchdog
 
+    def disarm(self) -> None:
+        """Power-down only: a running firmware never disarms its watchdog."""
+        if self._timer is not None:
+            self._timer.cancel()
+        self._timer = None
+        self.armed = False
+
     def _expired(self) -> None:
         self._timer = None
         self.last_expiry_us = self._scheduler.clock.now_us()
