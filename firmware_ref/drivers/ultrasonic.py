@@ -19,17 +19,21 @@ MAX_RANGE_M = 4.0
 MIN_CYCLE_US = 60_000
 
 
-def echo_width_to_m(width_us: int) -> float | None:
-    """Distance for one echo width, clamped / rejected to the module's range."""
-    distance = width_us * 1e-6 * SPEED_OF_SOUND_MPS / 2.0
-    if distance > MAX_RANGE_M:
-        return None
-    return max(MIN_RANGE_M, distance)
-
-
 def distance_to_echo_width_us(distance_m: float) -> int:
     """The echo width an obstacle at ``distance_m`` produces (the inverse, for models)."""
     return round(distance_m * 2.0 / SPEED_OF_SOUND_MPS * 1e6)
+
+
+# Compared in whole microseconds, as the RMT measures, so 4.0 m itself is in range.
+MAX_ECHO_WIDTH_US = distance_to_echo_width_us(MAX_RANGE_M)
+
+
+def echo_width_to_m(width_us: int) -> float | None:
+    """Distance for one echo width, clamped / rejected to the module's range."""
+    if width_us > MAX_ECHO_WIDTH_US:
+        return None
+    distance = width_us * 1e-6 * SPEED_OF_SOUND_MPS / 2.0
+    return min(MAX_RANGE_M, max(MIN_RANGE_M, distance))
 
 
 class Ultrasonic:

@@ -125,10 +125,12 @@ class SimBno055:
             self._mode = self._switch[0]
             self._page0[REG_OPR_MODE] = self._mode
             self._switch = None
+            self._next_output_us = now  # the new mode's outputs appear at once
         self._accumulate(now)
         if now >= self._next_output_us:
             self._refresh_outputs()
             self._next_output_us = now - (now % OUTPUT_PERIOD_US) + OUTPUT_PERIOD_US
+        self._refresh_status()
 
     def _accumulate(self, until_us: int) -> None:
         dt = until_us - self._last_update_us
@@ -188,6 +190,10 @@ class SimBno055:
                 _put16(p, REG_LIA_DATA + 2 * i, v * acc_scale)
             _put16(p, REG_GRV_DATA + 4, GRAVITY_MPS2 * acc_scale)
         p[REG_TEMP] = 25
+
+    def _refresh_status(self) -> None:
+        p = self._page0
+        mode = self._mode
         sys, gyr, acc, mag = self.calib_levels()
         p[REG_CALIB_STAT] = sys << 6 | gyr << 4 | acc << 2 | mag
         if mode == MODE_CONFIG:
