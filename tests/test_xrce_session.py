@@ -25,10 +25,12 @@ from firmware_ref.xrce.messages import (
     STATUS_ERR_INCOMPATIBLE,
     STATUS_ERR_INVALID_DATA,
     STATUS_ERR_UNKNOWN_REFERENCE,
+    STREAM_ID_BEST_EFFORT,
     CreateClient,
     DataReaderBinary,
     DataWriterBinary,
     EndpointQos,
+    Info,
     MessageHeader,
     ObjectId,
     ObjectRepresentation,
@@ -291,20 +293,104 @@ def test_operations_need_a_session() -> None:
         ClientSession(ClientConfig(client_key=bytes(4)))
 
 
-def test_agent_restart_is_detected_and_the_session_re_established() -> None:
+def _lost_and_back(b: Bench, limit_us: int) -> tuple[int, int, str]:
+    """(time to SessionLost, time to re-established, reason) measured from now."""
+    start = b.now_us
+    lost_at = None
+    reason = ""
+    while b.now_us - start < limit_us:
+        b.step(1_000)
+        lost = [e for e in b.client_events if isinstance(e, SessionLost)]
+        if lost_at is None and lost:
+            lost_at, reason = b.now_us - start, lost[0].reason
+        if lost_at is not None and b.client.established:
+            return lost_at, b.now_us - start, reason
+    raise AssertionError(f"not re-established within {limit_us} us: {b.client_events}")
+
+
+def test_agent_restart_is_detected_by_ping_and_the_session_re_established() -> None:
     b = make_bench()
     _establish(b)
     b.agent = Agent()  # the agent process restarted: it knows nothing of us
-    lost_at = None
-    for _ in range(5_000):
-        b.step(1_000)
-        if lost_at is None and any(isinstance(e, SessionLost) for e in b.client_events):
-            lost_at = b.now_us
-        if lost_at is not None and b.client.established:
-            break
-    assert lost_at is not None and b.client.established
+    lost_us, back_us, reason = _lost_and_back(b, 5_000_000)
+    # The first ping after 200 ms of silence gets INFO with implementation_status 0.
+    assert lost_us <= 210_000 and back_us <= 220_000
+    assert reason == "the agent no longer knows this client (agent restarted)"
     assert b.client.sessions_established == 2
     assert any(isinstance(e, SessionEstablished) for e in b.agent_events)
+
+
+def test_dead_agent_is_detected_by_silence_and_logged_in_again_when_back() -> None:
+    b = make_bench()
+    _establish(b)
+    b.agent_alive = False
+    b.run(2_100_000)
+    lost = [e for e in b.client_events if isinstance(e, SessionLost)]
+    assert len(lost) == 1 and lost[0].reason.startswith("no reply from the agent for 2000 ms")
+    b.agent = Agent()
+    b.agent_alive = True
+    assert b.run_until(lambda: b.client.established, 2_000_000)
+
+
+def test_same_key_login_keeps_entities_and_resets_streams() -> None:
+    b = make_bench()
+    _establish(b)
+    _create_node(b)
+    b.client.connect(b.now_us)  # the client lost us (e.g. a timeout) and logs in again
+    assert b.run_until(lambda: b.client.established, 1_000_000)
+    assert not [e for e in b.agent_events if isinstance(e, SessionLost)]
+    assert set(b.agent.topic_graph()) == {"rt/chatter", "rt/cmd_vel"}
+    # Re-creating with reuse|replace (what the node does after a re-login) succeeds.
+    before = len(_created(b))
+    _create_node(b)
+    assert len(_created(b)) == before + len(NODE_ENTITIES)
+
+
+def test_ping_without_session_is_answered_like_eprosima() -> None:
+    agent = Agent()
+    ping = encode_frame(bytes.fromhex("80000000 02010800 000A FFFD 02000000"), 1, 0)
+    agent.receive_data(ping, 0)
+    (frame,) = FrameDecoder(local_addr=1).feed(agent.data_to_send())
+    header, subs = decode_message(frame.payload)
+    assert header == MessageHeader(0x80, 0, 0)  # echoed
+    (info,) = subs
+    assert isinstance(info, Info)
+    assert (info.request_id, info.status, info.implementation_status) == (0x000A, 0, 0)
+    assert info.activity is not None and info.activity.availability == 1
+
+
+def test_best_effort_streams_carry_data_and_report_their_id() -> None:
+    b = make_bench()
+    _establish(b)
+    _create_node(b)
+    b.client.read_data(DR, b.now_us, preferred_stream_id=STREAM_ID_BEST_EFFORT)
+    b.run(10_000)
+    b.agent.publish("rt/cmd_vel", TWIST.encode(TWIST.default()), b.now_us)
+    assert b.client.write_data(DW, STRING.encode({"data": "be"}), b.now_us, STREAM_ID_BEST_EFFORT)
+    b.run(10_000)
+    (got,) = [e for e in b.client_events if isinstance(e, DataReceived)]
+    assert got.stream_id == STREAM_ID_BEST_EFFORT
+    assert _written(b) == [STRING.encode({"data": "be"})]
+    # A best-effort sample larger than the MTU cannot be fragmented: dropped and counted.
+    assert not b.client.write_data(DW, bytes(600), b.now_us, STREAM_ID_BEST_EFFORT)
+    assert b.client.stats.dropped_writes == 1
+
+
+def test_agent_heartbeats_every_200_ms_while_unacknowledged() -> None:
+    b = make_bench()
+    _establish(b)
+    _create_node(b)
+    b.client.read_data(DR, b.now_us)
+    b.run(10_000)
+    session = next(iter(b.agent.sessions.values()))
+    stream = session.endpoint.streams.out_rel[0x80]
+    start_hb = stream.heartbeats_sent
+    # The client goes deaf: the agent sends, nobody acknowledges.
+    b.agent.publish("rt/cmd_vel", TWIST.encode(TWIST.default()), b.now_us)
+    t0 = b.now_us
+    for t in range(1, 1001):
+        b.agent.poll(t0 + t * 1_000)
+    assert stream.heartbeats_sent - start_hb == 5  # at 200, 400, 600, 800, 1000 ms
 
 
 def test_board_reboot_replaces_the_old_session_on_the_agent() -> None:
@@ -315,7 +401,7 @@ def test_board_reboot_replaces_the_old_session_on_the_agent() -> None:
     b.client = ClientSession(ClientConfig(client_key=b"\x01\x02\x03\x04"))  # rebooted board
     _establish(b)
     lost = [e for e in b.agent_events if isinstance(e, SessionLost)]
-    assert len(lost) == 1 and lost[0].reason == "client logged in again"
+    assert len(lost) == 1 and lost[0].reason == "replaced by a new login from the same address"
     assert b.agent.topic_graph() == {}
     assert len(b.agent.sessions) == 1
 

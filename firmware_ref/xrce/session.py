@@ -29,6 +29,7 @@ from firmware_ref.xrce.messages import (
     REPRESENTATION_IN_BINARY,
     REQUEST_ID_LOGOUT,
     REQUEST_ID_PING,
+    SESSION_ID_NONE_WITH_KEY,
     SESSION_ID_WITHOUT_CLIENT_KEY,
     STATUS_ERR_ALREADY_EXISTS,
     STATUS_ERR_INCOMPATIBLE,
@@ -42,6 +43,7 @@ from firmware_ref.xrce.messages import (
     XRCE_VERSION_MAJOR,
     AckNack,
     AgentActivity,
+    AgentRepresentation,
     BinaryObject,
     Create,
     CreateClient,
@@ -652,7 +654,9 @@ class ClientSession:
         self._last_rx_us = now_us
         subs = decode_deliveries(self._ep.accept_message(header, data), self.stats)
         for sub in subs:
-            self._dispatch(sub, now_us)
+            self._dispatch(sub, header.stream_id, now_us)
+            if not self.established:  # the agent said it lost us: the rest is stale
+                return
 
     def _on_status_agent(self, sub: StatusAgent, now_us: int) -> None:
         if self.state is not ClientState.CONNECTING:
@@ -669,7 +673,7 @@ class ClientSession:
         self.sessions_established += 1
         self._events.append(SessionEstablished(self.key))
 
-    def _dispatch(self, sub: Submessage, now_us: int) -> None:
+    def _dispatch(self, sub: Submessage, stream_id: int, now_us: int) -> None:
         if self._ep.handle_stream_control(sub):
             return
         if isinstance(sub, Status):
@@ -689,8 +693,11 @@ class ClientSession:
                 )
         elif isinstance(sub, Data):
             self._events.append(
-                DataReceived(self.key, sub.request_id, sub.object_id, sub.data, STREAM_ID_RELIABLE)
+                DataReceived(self.key, sub.request_id, sub.object_id, sub.data, stream_id)
             )
+        elif isinstance(sub, Info) and sub.request_id == REQUEST_ID_PING:
+            if sub.implementation_status == 0:
+                self._lose(now_us, "the agent no longer knows this client (agent restarted)")
         elif isinstance(sub, TimestampReply) and self._time_sync_sent_ns is not None:
             t0 = sub.originate_timestamp.to_ns()
             t1 = sub.receive_timestamp.to_ns()
@@ -794,7 +801,16 @@ class AgentSession:
             self._reply(in_stream, Status(sub.request_id, sub.object_id, status), now_us)
         elif isinstance(sub, GetInfo):
             self.endpoint.send_control(
-                [Info(sub.request_id, sub.object_id, STATUS_OK, 0, None, AgentActivity(1))]
+                [
+                    Info(
+                        sub.request_id,
+                        sub.object_id,
+                        STATUS_OK,
+                        1,
+                        AgentRepresentation(),
+                        AgentActivity(availability=1),
+                    )
+                ]
             )
         elif isinstance(sub, ReadData):
             entity = self.entities.get(sub.object_id)
@@ -1025,7 +1041,8 @@ class Agent:
             except MessageError:
                 self.stats.malformed_messages += 1
                 return
-            if raws and raws[0].submessage_id == CreateClient.SUBMESSAGE_ID:
+            first_id = raws[0].submessage_id if raws else None
+            if first_id in (CreateClient.SUBMESSAGE_ID, GetInfo.SUBMESSAGE_ID):
                 try:
                     sub = raws[0].decode()
                 except (MessageError, CdrError, ValueError):
@@ -1033,6 +1050,8 @@ class Agent:
                     return
                 if isinstance(sub, CreateClient):
                     self._create_client(src, header, sub, now_us)
+                elif isinstance(sub, GetInfo):
+                    self._answer_get_info(src, header, sub)
                 return
         sid = header.session_id
         session = self.sessions.get((src, sid))
@@ -1049,9 +1068,36 @@ class Agent:
             if (src, sid) not in self.sessions:
                 return
 
+    def _emit_raw(self, dst: int, header: MessageHeader, sub: Submessage) -> None:
+        msg = header.encode()
+        frame = encode_frame(
+            msg + encode_submessage(sub, origin_offset=len(msg)), self.local_addr, dst
+        )
+        self._out.extend(frame)
+        self.stats.messages_out += 1
+        self.stats.frames_out += 1
+        self.stats.bytes_out += len(frame)
+
+    def _answer_get_info(self, src: int, header: MessageHeader, sub: GetInfo) -> None:
+        """Ping (GET_INFO) works with or without a session, as in eProsima's Processor: the
+        reply echoes the header; implementation_status 1 says "I know a client at your
+        address", 0 that it does not (an agent restarted under an established client)."""
+        known = any(s.key.src_addr == src for s in self.sessions.values())
+        reply = Info(
+            sub.request_id,
+            sub.object_id,
+            STATUS_OK,
+            1 if known else 0,
+            AgentRepresentation(),
+            AgentActivity(availability=1),
+        )
+        self._emit_raw(src, header, reply)
+
     def _create_client(
         self, src: int, header: MessageHeader, sub: CreateClient, now_us: int
     ) -> None:
+        if header.session_id not in (SESSION_ID_NONE_WITH_KEY, SESSION_ID_WITHOUT_CLIENT_KEY):
+            return  # a login travels only with the "no session" header ids 0x00 / 0x80
         status = STATUS_OK
         if sub.cookie != XRCE_COOKIE:
             status = STATUS_ERR_INVALID_DATA
@@ -1061,27 +1107,37 @@ class Agent:
             status = STATUS_ERR_INVALID_DATA
         key = SessionKey(src, sub.session_id, sub.client_key)
         if status == STATUS_OK:
-            old = self.sessions.get((src, sub.session_id))
-            if old is not None:
-                # Same link and session id: the board rebooted (or retried its login), so the
-                # old session's streams and entities are gone on its side too.
-                self.sessions.pop((src, sub.session_id))
-                self._events.append(SessionLost(old.key, "client logged in again"))
-            mtu = max(64, min(sub.mtu, 0xFFFF))
-            session = AgentSession(key, mtu, self, self._out, self.stats)
-            session.last_rx_us = now_us
-            self.sessions[(src, sub.session_id)] = session
-            self._events.append(SessionEstablished(key))
+            self._login(key, sub, now_us)
         reply_key = sub.client_key if sub.session_id < SESSION_ID_WITHOUT_CLIENT_KEY else None
-        msg = MessageHeader(sub.session_id, STREAM_ID_NONE, 0, reply_key).encode()
-        reply = StatusAgent(status)
-        frame = encode_frame(
-            msg + encode_submessage(reply, origin_offset=len(msg)), self.local_addr, src
+        self._emit_raw(
+            src, MessageHeader(sub.session_id, STREAM_ID_NONE, 0, reply_key), StatusAgent(status)
         )
-        self._out.extend(frame)
-        self.stats.messages_out += 1
-        self.stats.frames_out += 1
-        self.stats.bytes_out += len(frame)
+
+    def _login(self, key: SessionKey, sub: CreateClient, now_us: int) -> None:
+        """eProsima's rules (Processor::process_create_client_submessage, Root::create_client):
+        one client per source address; a new key from that address replaces the old client
+        (the board rebooted); the same key and session id only resets the streams (a login
+        retried after a lost STATUS_AGENT, or the client re-logging in after losing us)."""
+        mtu = max(64, min(sub.mtu, 0xFFFF))
+        for skey, old in list(self.sessions.items()):
+            if old.key.src_addr != key.src_addr:
+                continue
+            if old.key == key:
+                old.endpoint.reset_streams()
+                old.endpoint.mtu = mtu
+                old.read_requests.clear()
+                old.backlog.clear()
+                old.last_rx_us = now_us
+                self._events.append(SessionEstablished(key))
+                return
+            del self.sessions[skey]
+            self._events.append(
+                SessionLost(old.key, "replaced by a new login from the same address")
+            )
+        session = AgentSession(key, mtu, self, self._out, self.stats)
+        session.last_rx_us = now_us
+        self.sessions[(key.src_addr, key.session_id)] = session
+        self._events.append(SessionEstablished(key))
 
     def _on_client_write(
         self, session: AgentSession, entity: AgentEntity, data: bytes, now_us: int
