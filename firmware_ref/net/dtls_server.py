@@ -166,6 +166,7 @@ class _Connection:
     last_rx_us: int
     number: int
     phase: _Phase = _Phase.HANDSHAKE
+    established_us: int | None = None
     identity: str | None = None
     cipher: str = ""
     resumed: bool = False
@@ -184,10 +185,17 @@ class SessionInfo:
     identity: str | None
     cipher: str
     established: bool
-    started_us: int
+    started_us: int  # the cookie-bearing ClientHello arrived
+    established_us: int | None  # the server's Finished went out
     last_rx_us: int
     holds_authority: bool
     resumed: bool
+
+    @property
+    def handshake_us(self) -> int | None:
+        """Server-side handshake time, cookie-bearing ClientHello to Finished (one round trip
+        plus both sides' processing): the same yardstick for any client."""
+        return None if self.established_us is None else self.established_us - self.started_us
 
 
 def _looks_like_client_hello(data: bytes) -> bool:
@@ -283,6 +291,7 @@ class DtlsServer:
                 cipher=c.cipher,
                 established=c.phase is _Phase.ESTABLISHED,
                 started_us=c.started_us,
+                established_us=c.established_us,
                 last_rx_us=c.last_rx_us,
                 holds_authority=self.authority.holds(c.session_key),
                 resumed=c.resumed,
@@ -402,6 +411,7 @@ class DtlsServer:
 
     def _established(self, conn: _Connection) -> None:
         conn.phase = _Phase.ESTABLISHED
+        conn.established_us = self.clock.now_us()
         conn.cipher = str(conn.buffer.cipher())
         self.counters.handshakes_completed += 1
         if conn.identity is None:  # pragma: no cover - a PSK handshake always asks for a key
