@@ -5,6 +5,8 @@ from __future__ import annotations
 import math
 
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
 from firmware_ref.drivers.drv8833 import Drv8833Motors
 from firmware_ref.drivers.encoders import COUNTS_PER_WHEEL_REV, WheelEncoders, wrap_delta
@@ -77,3 +79,13 @@ def test_speed_from_sim_encoders_matches_wheel_speed() -> None:
     for measured, actual in zip(speeds, truth, strict=True):
         assert measured == pytest.approx(actual, abs=2 * math.pi / 1320 / 0.01 + 0.01)
     assert enc.counts[3] < -32768
+
+
+@given(st.lists(st.integers(-32767, 32767), min_size=1, max_size=50))
+def test_cumulative_count_is_the_sum_of_increments(increments: list[int]) -> None:
+    counter = SimPulseCounter()
+    enc = WheelEncoders((counter, SimPulseCounter(), SimPulseCounter(), SimPulseCounter()))
+    for inc in increments:
+        counter.add_counts(inc)
+        enc.update(10_000)
+    assert enc.counts[0] == sum(increments)

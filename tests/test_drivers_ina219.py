@@ -5,6 +5,8 @@ from __future__ import annotations
 import errno
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from firmware_ref.drivers.ina219 import (
     DEFAULT_CALIBRATION,
@@ -95,3 +97,13 @@ def test_missing_chip_raises_oserror() -> None:
     with pytest.raises(OSError) as info:
         r.drv.read()
     assert info.value.errno == errno.EREMOTEIO
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.floats(-7.99, 7.99))
+def test_any_current_in_range_reads_back_within_one_lsb(amps: float) -> None:
+    r = Rig()
+    r.drv.init()
+    r.sim.inject_current(amps)
+    r.clock.advance_us(1064)
+    assert abs(r.drv.read().current_a - amps) <= DEFAULT_CALIBRATION.current_lsb_a

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from firmware_ref.hal import SteppedClock
 from rig.sim.i2c_bus import SimI2CBus
@@ -169,3 +171,32 @@ def test_injected_current_ramp(r: Rig) -> None:
     assert r.reg(4) == 3000
     r.ina.clear_injected_current()
     assert r.ina.true_current_a() == 0.0
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    amps=st.floats(-7.9, 7.9),
+    volts=st.floats(0.0, 15.9),
+    cal=st.integers(0, 0x7FFF).map(lambda v: v * 2),
+)
+def test_result_registers_follow_the_datasheet_formulas(
+    amps: float, volts: float, cal: int
+) -> None:
+    r = Rig()
+    r.write(0, 0x099F)  # PG /2, 16 V, 12-bit, continuous
+    r.write(5, cal)
+    r.current_a, r.bus_v = amps, volts
+    r.clock.set_us(1064)
+    shunt = r.reg(1)
+    shunt_signed = shunt - 0x10000 if shunt & 0x8000 else shunt
+    assert shunt_signed == round(amps * 0.01 / 10e-6)
+    bus = r.reg(2)
+    assert bus >> 3 == round(volts / 0.004)
+    current = int(shunt_signed * cal / 4096)
+    ovf = not -0x8000 <= current <= 0x7FFF
+    current = max(-0x8000, min(0x7FFF, current))
+    power = abs(current) * (bus >> 3) // 5000
+    ovf = ovf or power > 0xFFFF
+    assert r.reg(4) == current & 0xFFFF
+    assert r.reg(3) == min(power, 0xFFFF)
+    assert bool(bus & 1) == ovf

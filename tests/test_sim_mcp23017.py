@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
 from rig.sim.i2c_bus import SimI2CBus
 from rig.sim.mcp23017 import (
@@ -166,3 +168,33 @@ def test_power_on_reset_restores_defaults(chip: tuple[SimI2CBus, SimMcp23017]) -
     bus.write_byte_data(ADDR, 0x02, 0x03)
     mcp.power_on_reset()
     assert bus.read_byte_data(ADDR, 0x02) == 0
+
+
+# Registers that read back what was written (INTF/INTCAP are read-only, GPIO reads pins).
+_RW_BANK0 = [a for a in range(0x16) if a not in (0x0E, 0x0F, 0x10, 0x11, 0x12, 0x13)]
+
+
+@given(
+    start=st.sampled_from(_RW_BANK0),
+    data=st.lists(st.integers(0, 255), min_size=1, max_size=32),
+)
+def test_sequential_block_write_matches_a_reference_map(start: int, data: list[int]) -> None:
+    bus = SimI2CBus()
+    mcp = SimMcp23017()
+    bus.attach(ADDR, mcp)
+    # IOCON bytes keep BANK=0 and SEQOP=0 so the pointer keeps incrementing.
+    keep = ~(IOCON_BANK | IOCON_SEQOP) & 0xFE
+    data = [v & keep if (start + i) % 0x16 in (0x0A, 0x0B) else v for i, v in enumerate(data)]
+    expected = {a: (0xFF if a in (0, 1) else 0) for a in range(0x16)}
+    for i, value in enumerate(data):
+        pointer = (start + i) % 0x16
+        if pointer in (0x0A, 0x0B):
+            expected[0x0A] = expected[0x0B] = value
+        elif pointer in (0x12, 0x13):
+            expected[pointer + 2] = value  # GPIO writes land in OLAT
+        elif pointer not in (0x0E, 0x0F, 0x10, 0x11):
+            expected[pointer] = value
+    bus.write_i2c_block_data(ADDR, start, data)
+    for address in _RW_BANK0:
+        assert bus.read_byte_data(ADDR, address) == expected[address], hex(address)
+    assert bus.read_i2c_block_data(ADDR, 0x00, 0x0E) == [expected[a] for a in range(0x0E)]
