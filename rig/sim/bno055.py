@@ -229,7 +229,7 @@ class SimBno055:
             if value & 0x20:  # RST_SYS
                 self.power_on()
                 return
-            value &= 0xC1 & ~0x01  # self-test bit reads back 0 (tests pass instantly)
+            value &= 0x80  # only CLK_SEL sticks; self-test and RST_INT act and self-clear
         page[register] = value
         if register == REG_UNIT_SEL:
             self._refresh_outputs()
