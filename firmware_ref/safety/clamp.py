@@ -48,7 +48,7 @@ def validate_speed_limit(speed_limit_mps: float) -> float:
             f"speed limit {speed_limit_mps:g} m/s must be at least {SPEED_LIMIT_RESOLUTION_MPS} m/s"
             " (use an E-stop or soft stop to halt the robot)"
         )
-    return floored * SPEED_LIMIT_RESOLUTION_MPS
+    return floored / round(1 / SPEED_LIMIT_RESOLUTION_MPS)  # 700 / 1000 is exactly 0.7
 
 
 def restore_speed_limit(persisted_mps: float) -> tuple[float, bool]:

@@ -12,6 +12,9 @@ from typing import Literal
 from firmware_ref.config import DEFAULT_CONFIG, FirmwareConfig
 from firmware_ref.firmware import Firmware
 from firmware_ref.hal import Clock, SteppedClock, ms
+from firmware_ref.nvs.settings_store import NvsSettingsStore
+from firmware_ref.nvs.storage import Nvs
+from firmware_ref.partitions import DEFAULT_NVS_OFFSET, DEFAULT_NVS_SIZE, PartitionFlash
 from firmware_ref.scheduler import Scheduler, advance_to
 from firmware_ref.settings import MemorySettingsStore, SettingsStore
 from rig.emulator.clocks import MonotonicClock
@@ -25,6 +28,8 @@ class SimRunner:
 
     ``stepped``: time moves only in :meth:`run_for_us`, every event at its exact deadline.
     ``real``: :meth:`run_for_us` sleeps between deadlines on the OS monotonic clock.
+    ``nvs=True`` keeps the settings in real NVS pages on the board's emulated flash, so a
+    :meth:`power_cycle` reads back exactly what the firmware wrote.
     """
 
     def __init__(
@@ -34,13 +39,19 @@ class SimRunner:
         settings_store: SettingsStore | None = None,
         seed: int = 0,
         button_bounce: bool = True,
+        nvs: bool = False,
     ) -> None:
         self.clock_kind = clock
         self.clock: Clock = SteppedClock() if clock == "stepped" else MonotonicClock()
         self.scheduler = Scheduler(self.clock)
         self.config = config
-        self.store: SettingsStore = settings_store or MemorySettingsStore()
         self.board = SimBoard(self.clock, self.scheduler, seed=seed, button_bounce=button_bounce)
+        self.nvs = nvs
+        if nvs and settings_store is not None:
+            raise ValueError("give either settings_store or nvs=True, not both")
+        self.store: SettingsStore = (
+            self._mount_nvs() if nvs else settings_store or MemorySettingsStore()
+        )
         self.firmware = Firmware(self.board.io, self.scheduler, self.store, config)
         self.power_cycles = 0
 
@@ -62,9 +73,16 @@ class SimRunner:
         self.board.mcp.power_on_reset()
         self.board.ina.reset()
         self.board.imu.power_on()
+        if self.nvs:
+            self.store = self._mount_nvs()  # what nvs_flash_init does at the next boot
         self.firmware = Firmware(self.board.io, self.scheduler, self.store, self.config)
         self.power_cycles += 1
         return self.boot()
+
+    def _mount_nvs(self) -> SettingsStore:
+        """The settings in the emulated flash's NVS partition (default partition table)."""
+        window = PartitionFlash(self.board.flash, (DEFAULT_NVS_OFFSET, DEFAULT_NVS_SIZE))
+        return NvsSettingsStore(Nvs(window), relay_fault_limit=self.config.relay_fault_limit)
 
     def run_until_us(self, t_us: int) -> None:
         if isinstance(self.clock, SteppedClock):
