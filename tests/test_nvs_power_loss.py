@@ -187,6 +187,13 @@ SCENARIOS = [
     Scenario("integer update", setup_integer, ("safety", "relay_faults", "u8"), 3),
     Scenario("string update", setup_string, ("wifi", "ssid", "string"), "a new network name"),
     Scenario("multi-page blob update", setup_blob, ("certs", "bundle", "blob"), BLOB_NEW),
+    # new chunk 0x80 lands on the same ACTIVE page as the old chunk 0x00 and its index
+    Scenario(
+        "one-chunk blob update on the same page",
+        setup_integer,
+        ("security", "dtls_psk", "blob"),
+        bytes(range(100, 148)),
+    ),
     Scenario("update filling a page (reclaim)", setup_page_fill, ("safety", "counter", "u32"), 1),
     Scenario("new key in a new namespace", setup_absent, ("fresh", "key", "string"), "created"),
     Scenario("blob erase", setup_blob, ("certs", "bundle", "blob"), None),
