@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import errno
-import importlib.util
+import importlib.metadata
 import json
 import logging
 import os
@@ -36,12 +36,15 @@ def esptool_stub_entries(chip: str = "esp32s3") -> frozenset[int]:
     """Entry points of the flasher stubs shipped with the installed esptool (all versions).
 
     Lets the loader tell esptool's stub from other RAM code at MEM_END. Empty if esptool
-    is not importable or ships no stub for ``chip``.
+    is not installed or ships no stub for ``chip`` (callers then accept any entry).
     """
-    spec = importlib.util.find_spec("esptool")
-    if spec is None or spec.origin is None:
+    # Located through the distribution, not find_spec: next to a console script,
+    # sys.path[0] is the venv's bin/ and "esptool" would resolve to its esptool.py shim.
+    try:
+        dist = importlib.metadata.distribution("esptool")
+    except importlib.metadata.PackageNotFoundError:
         return frozenset()
-    stub_dir = Path(spec.origin).parent / "targets" / "stub_flasher"
+    stub_dir = Path(str(dist.locate_file("esptool/targets/stub_flasher")))
     entries: set[int] = set()
     for path in stub_dir.glob(f"*/{chip}.json"):
         try:
