@@ -95,7 +95,7 @@ class WireSafetyState(enum.IntEnum):
     SAFETY_RELAY_FAULT = 3
     SAFETY_DRIVER_FAULT = 4
     SAFETY_THERMAL_SHUTDOWN = 5
-    SAFETY_BOOTING = 6
+    SAFETY_SELF_TEST = 6  # boot or post-service relay self-test
     SAFETY_OTHER = 255
 
     @classmethod
