@@ -378,3 +378,27 @@ def test_corrupt_page_is_erased_when_it_is_next_used() -> None:
     for n in range(130):
         nvs.set_u8("ns", f"k{n}", n % 256)  # fills page 0, moves on to page 1
     assert Nvs(flash).get_u8("ns", "k129") == 129
+
+
+def test_nvs_flash_init_finds_mounts_and_recovers() -> None:
+    from firmware_ref.nvs import NvsNoFreePages
+    from firmware_ref.nvs.format import NVS_VERSION_2, PageHeader
+    from firmware_ref.nvs.mount import nvs_flash_init
+    from firmware_ref.partitions import PartitionTableMissing
+
+    flash = MemoryFlash(2 * 1024 * 1024)
+    with pytest.raises(PartitionTableMissing):
+        nvs_flash_init(flash)
+    write_partition_table(flash)
+    nvs_flash_init(flash).set_u8("ns", "k", 1)
+    assert nvs_flash_init(flash).get_u8("ns", "k") == 1
+    # every page FULL, none free: ESP_ERR_NVS_NO_FREE_PAGES, erased by the app template
+    for page in range(6):
+        at = 0x9000 + page * PAGE_SIZE
+        flash.erase(at, PAGE_SIZE)
+        flash.write(at, PageHeader(PageState.FULL, page, NVS_VERSION_2).to_bytes())
+    with pytest.raises(NvsNoFreePages):
+        nvs_flash_init(flash, erase_if_unusable=False)
+    nvs = nvs_flash_init(flash)
+    assert nvs.entries() == []
+    assert flash.read(0x8000, 2) == b"\xaa\x50"  # the table itself is untouched
