@@ -9,10 +9,13 @@ each CREATE; reliable window 16, heartbeat 200 ms from ``config.hpp.in`` default
 from __future__ import annotations
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from xrce_link import Bench, make_bench
 
 from firmware_ref.xrce.framing import FrameDecoder, encode_frame
 from firmware_ref.xrce.messages import (
+    OBJECTID_CLIENT,
     OBJK_DATAREADER,
     OBJK_DATAWRITER,
     OBJK_PARTICIPANT,
@@ -26,20 +29,33 @@ from firmware_ref.xrce.messages import (
     STATUS_ERR_INVALID_DATA,
     STATUS_ERR_UNKNOWN_REFERENCE,
     STREAM_ID_BEST_EFFORT,
+    AckNack,
+    Create,
     CreateClient,
+    Data,
     DataReaderBinary,
     DataWriterBinary,
+    Delete,
     EndpointQos,
+    Fragment,
+    GetInfo,
+    Heartbeat,
     Info,
     MessageHeader,
     ObjectId,
     ObjectRepresentation,
     ParticipantBinary,
     PublisherBinary,
+    ReadData,
     ReplierBinary,
+    Status,
     StatusAgent,
+    Submessage,
     SubscriberBinary,
+    Time,
+    Timestamp,
     TopicBinary,
+    WriteData,
     decode_message,
     encode_message,
 )
@@ -458,3 +474,74 @@ def test_time_sync() -> None:
     # The agent's clock runs 5 s ahead of the client's; the in-memory link takes one step.
     assert abs(synced.offset_ns - 5_000_000_000) <= 1_000_000
     assert 0 <= synced.round_trip_ns <= 2_000_000
+
+
+# --- fuzzing the sessions ------------------------------------------------------------------
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.binary(max_size=600))
+def test_fuzz_random_bytes_into_both_ends(data: bytes) -> None:
+    agent = Agent()
+    client = ClientSession()
+    client.connect(0)
+    client.poll(0)
+    for now in (1, 2):
+        agent.receive_data(data, now)
+        client.receive_data(data, now)
+        agent.poll(now)
+        client.poll(now)
+
+
+_FUZZ_SUBS = st.sampled_from(
+    [
+        CreateClient(b"abcd", 0x81, 508),
+        CreateClient(b"abcd", 0x01, 40),
+        *[Create(10 + i, oid, rep) for i, (oid, rep) in enumerate(NODE_ENTITIES)],
+        Create(30, ObjectId(3, OBJK_DATAWRITER), NODE_ENTITIES[0][1]),
+        ReadData(40, DR),
+        ReadData(41, SRV, preferred_stream_id=0x01, delivery_control=None),
+        WriteData(42, DW, b"\x05\x00\x00\x00abcd\x00"),
+        WriteData(43, SRV, bytes(30)),
+        Delete(44, PUB),
+        Delete(45, OBJECTID_CLIENT),
+        GetInfo(),
+        Heartbeat(0, 20, 0x80),
+        AckNack(3, 0xFFFF, 0x80),
+        Fragment(bytes(40), last=False),
+        Fragment(b"\x05\x01\x06\x00" + bytes(6), last=True),
+        Timestamp(Time(1, 2)),
+        Status(10, P),
+        Data(40, DR, b"\x01"),
+    ]
+)
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    st.lists(
+        st.tuples(
+            st.integers(0, 3),  # source address
+            st.sampled_from([0x00, 0x80, 0x81, 0x01]),  # session id
+            st.sampled_from([0x00, 0x01, 0x80, 0x81]),  # stream id
+            st.integers(0, 0xFFFF),  # sequence number
+            st.lists(_FUZZ_SUBS, min_size=1, max_size=3),
+        ),
+        max_size=25,
+    )
+)
+def test_fuzz_wellformed_but_hostile_messages_never_crash_the_agent(
+    messages: list[tuple[int, int, int, int, list[Submessage]]],
+) -> None:
+    agent = Agent()
+    now = 0
+    for src, sid, stream, seq, subs in messages:
+        key = b"abcd" if sid < 0x80 else None
+        msg = encode_message(MessageHeader(sid, stream, seq, key), subs)
+        now += 1_000
+        agent.receive_data(encode_frame(msg, src, 0), now)
+        agent.poll(now)
+        # Every reply the agent makes is a well-formed frame a client could decode.
+        for frame in FrameDecoder(local_addr=None).feed(agent.data_to_send()):
+            decode_message(frame.payload)
+    agent.poll(now + 1_000_000)

@@ -202,3 +202,39 @@ def test_broken_fragment_chain_is_dropped_not_stuck() -> None:
     got = inp.receive(1, _sub(1), 0)  # a plain message where the chain should continue
     assert inp.reassembly_errors == 1
     assert len(got) == 1 and got[0].data == _sub(1)
+
+
+@given(
+    st.lists(st.binary(min_size=1, max_size=150), min_size=1, max_size=30),
+    st.randoms(use_true_random=False),
+    st.floats(0.0, 0.5),
+)
+def test_reliable_pair_delivers_everything_in_order_over_random_loss(
+    payloads: list[bytes], rnd: random.Random, loss: float
+) -> None:
+    out = ReliableOutputStream(0x80, history=4, capacity=64, heartbeat_period_us=10)
+    inp = ReliableInputStream(0x80, window=16)
+    subs = [bytes([13 + 1, 1, len(p) & 0xFF, len(p) >> 8]) + p for p in payloads]  # id 14
+    pending = list(subs)
+    delivered: list[bytes] = []
+    now = 0
+    for _ in range(5_000):
+        now += 10
+        while pending and out.can_write(len(pending[0])):
+            out.write(pending.pop(0))
+        for seq, body in out.take_retransmissions() + out.take_new(now):
+            if rnd.random() >= loss:
+                for d in inp.receive(seq, body, 0):
+                    delivered.extend(
+                        d.data[r.payload_offset - 4 : r.payload_offset + len(r.payload)]
+                        for r in iter_raw_submessages(d.data, d.start)
+                    )
+        hb = out.heartbeat(now)
+        if hb is not None and rnd.random() >= loss:
+            inp.on_heartbeat(hb.first_unacked_seq_nr, hb.last_unacked_seq_nr)
+        ack = inp.acknack()
+        if rnd.random() >= loss:
+            out.on_acknack(ack.first_unacked_seq_num, ack.nack_bitmap)
+        if not pending and out.up_to_date and len(delivered) == len(subs):
+            break
+    assert delivered == subs
