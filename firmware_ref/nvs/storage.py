@@ -456,7 +456,9 @@ class Nvs:
 
     ``flash`` is the partition window (e.g. :class:`firmware_ref.partitions.PartitionFlash`).
     After a flash failure (a power cut in tests) the object refuses further use: build a
-    new one, which is what a reboot does.
+    new one, which is what a reboot does. ``read_only`` refuses the write API and accepts a
+    partition with no free page, but loading still repairs ``flash`` as ESP-IDF does (erased
+    half-written entries, a redone reclaim): give it a copy to keep the original bytes.
     """
 
     def __init__(self, flash: Flash, read_only: bool = False) -> None:
