@@ -192,3 +192,56 @@ def test_fuzz_corruption_is_counted_never_delivered_wrong() -> None:
     assert len(got) < len(payloads)
     assert dec.stats.bad_frames > 0
     assert dec.stats.frames_ok == len(got)
+
+
+def _reference_decode(data: bytes, local: int, max_payload: int) -> list[Frame]:
+    """A deliberately naive decoder: split on flags, unescape, then check each candidate."""
+    frames: list[Frame] = []
+    # A 7D right before a flag (an escape broken by the flag) just ends the chunk, which is
+    # eProsima's "7D 7E aborts" rule.
+    for chunk in data.split(b"\x7e")[1:]:
+        out = bytearray()
+        esc = False
+        for b in chunk:
+            if esc:
+                out.append(b ^ 0x20)
+                esc = False
+            elif b == 0x7D:
+                esc = True
+            else:
+                out.append(b)
+        if len(out) < 4 or out[1] != local:
+            continue
+        length = out[2] | (out[3] << 8)
+        if length > max_payload or len(out) < 6 + length:
+            continue
+        payload = bytes(out[4 : 4 + length])
+        crc = out[4 + length] | (out[5 + length] << 8)
+        if crc == crc16_arc(payload):
+            frames.append(Frame(out[0], out[1], payload))
+    return frames
+
+
+@settings(max_examples=300)
+@given(
+    st.lists(
+        st.one_of(
+            st.tuples(st.just("frame"), st.binary(max_size=80), st.integers(0, 2)),
+            st.tuples(st.just("noise"), st.binary(max_size=12), st.just(0)),
+        ),
+        max_size=12,
+    ),
+    st.lists(st.integers(0, 10_000), max_size=4),
+)
+def test_decoder_agrees_with_a_naive_reference(
+    parts: list[tuple[str, bytes, int]], flips: list[int]
+) -> None:
+    stream = bytearray()
+    for kind, data, dst in parts:
+        stream += encode_frame(data, 1, dst) if kind == "frame" else data
+    for f in flips:
+        if stream:
+            stream[f % len(stream)] ^= 1 << (f % 8)
+    got = FrameDecoder(local_addr=0, max_payload=64).feed(bytes(stream))
+    # The reference ignores bytes after a frame's CRC up to the next flag; so does ours.
+    assert got == _reference_decode(bytes(stream), 0, 64)

@@ -150,7 +150,24 @@ class FrameDecoder:
     def feed(self, data: bytes) -> list[Frame]:
         frames: list[Frame] = []
         self.stats.bytes_in += len(data)
-        for raw in data:
+        i, n = 0, len(data)
+        while i < n:
+            if self._state is _State.PAYLOAD and not self._escaped:
+                # Fast path: copy the run of payload bytes up to the next flag/escape at once.
+                end = min(n, i + self._length - len(self._buf))
+                stop = end
+                for special in (b"\x7e", b"\x7d"):
+                    k = data.find(special, i, stop)
+                    if k >= 0:
+                        stop = k
+                if stop > i:
+                    self._buf += data[i:stop]
+                    i = stop
+                    if len(self._buf) == self._length:
+                        self._state = _State.CRC_LO
+                    continue
+            raw = data[i]
+            i += 1
             if raw == FRAMING_BEGIN_FLAG:
                 self._abort_in_frame()
                 self._state = _State.SRC
