@@ -59,12 +59,8 @@ class FramingError(ValueError):
 
 
 def _escape_into(out: bytearray, data: bytes) -> None:
-    for byte in data:
-        if byte in (FRAMING_BEGIN_FLAG, FRAMING_ESC_FLAG):
-            out.append(FRAMING_ESC_FLAG)
-            out.append(byte ^ FRAMING_XOR_FLAG)
-        else:
-            out.append(byte)
+    # 7D first, so the 7D that escapes a 7E is not escaped again.
+    out += data.replace(b"\x7d", b"\x7d\x5d").replace(b"\x7e", b"\x7d\x5e")
 
 
 def encode_frame(payload: bytes, src_addr: int, dst_addr: int) -> bytes:
