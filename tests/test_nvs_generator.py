@@ -331,3 +331,74 @@ def test_the_port_keeps_writing_into_generator_images(tmp_path: Path) -> None:
     assert reread["text"]["counter"] == ("u32", 299)
     assert reread["text"]["long"] == dict(expected_from_rows(STRING_ROWS, tmp_path)["text"])["long"]
     assert reread["ints"] == expected_from_rows(INTEGER_ROWS, tmp_path)["ints"]
+
+
+# -- property: random content through the generator's Python API and through the port ------
+
+from hypothesis import HealthCheck, given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+_INT_RANGES = {
+    "u8": (0, 2**8 - 1),
+    "i8": (-(2**7), 2**7 - 1),
+    "u16": (0, 2**16 - 1),
+    "i16": (-(2**15), 2**15 - 1),
+    "u32": (0, 2**32 - 1),
+    "i32": (-(2**31), 2**31 - 1),
+    "u64": (0, 2**64 - 1),
+    "i64": (-(2**63), 2**63 - 1),
+}
+_names = st.text(alphabet="abcdefghijklmnopqrstuvwxyz_0123456789", min_size=1, max_size=15)
+_value = st.one_of(
+    *[st.tuples(st.just(name), st.integers(lo, hi)) for name, (lo, hi) in _INT_RANGES.items()],
+    st.tuples(st.just("string"), st.text(alphabet="xyz Ünicode", max_size=600)),
+    st.tuples(st.just("blob"), st.binary(max_size=5000)),
+)
+_content = st.dictionaries(
+    _names.filter(lambda n: not n.startswith(("sta.", "ap."))),
+    st.dictionaries(_names.filter(lambda n: "." not in n), _value, min_size=1, max_size=6),
+    min_size=1,
+    max_size=4,
+)
+
+
+def generate_in_process(values: NvsImage, size: int) -> bytes:
+    """Espressif's generator through its Python API (what provisioning uses), no CSV."""
+    import io
+
+    from esp_idf_nvs_partition_gen import nvs_partition_gen as gen
+
+    out = io.BytesIO()
+    nvs = gen.nvs_open(out, size - PAGE_SIZE, gen.Page.VERSION2)
+    for namespace, keys in values.items():
+        gen.write_entry(nvs, namespace, "namespace", "", "")
+        for key, (kind, value) in keys.items():
+            if kind == "blob":
+                assert isinstance(value, bytes)
+                gen.write_entry(nvs, key, "data", "hex2bin", value.hex())
+            else:
+                gen.write_entry(nvs, key, "data", kind, str(value))
+    gen.nvs_close(nvs)
+    return out.getvalue()
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(_content)
+def test_random_content_reads_the_same_from_both_writers(values: NvsImage) -> None:
+    size = 0x8000
+    try:
+        theirs = generate_in_process(values, size)
+    except Exception:  # the generator's own size errors (it raises bare RuntimeErrors)
+        theirs = None
+    try:
+        mine = build_image(values, size)
+    except Exception as exc:
+        from firmware_ref.nvs import NvsError
+
+        assert isinstance(exc, NvsError)
+        assert theirs is None or "full" in str(exc) or "room" in str(exc)
+        return
+    assert read_image(mine) == values
+    if theirs is not None:
+        assert len(theirs) == size
+        assert read_image(theirs) == values
