@@ -17,6 +17,8 @@ from rig.errors import run_cli
 COMMANDS: dict[str, str] = {
     "sim-demo": "rig.commands.sim_demo:sim_demo",
     "rom-server": "rig.commands.rom_server:rom_server",
+    "send": "rig.commands.send:send",
+    "telemetry": "rig.commands.telemetry:telemetry",
 }
 
 
