@@ -375,6 +375,17 @@ def test_ping_without_session_is_answered_like_eprosima() -> None:
     assert info.activity is not None and info.activity.availability == 1
 
 
+def test_logout_to_an_agent_that_forgot_us_is_still_confirmed() -> None:
+    agent = Agent()
+    logout = encode_message(MessageHeader(0x81, 0, 0), [Delete(0x0002, OBJECTID_CLIENT)])
+    agent.receive_data(encode_frame(logout, 1, 0), 0)
+    (frame,) = FrameDecoder(local_addr=1).feed(agent.data_to_send())
+    assert decode_message(frame.payload) == (
+        MessageHeader(0x81, 0, 0),
+        [Status(0x0002, OBJECTID_CLIENT, 0)],
+    )
+
+
 def test_best_effort_streams_carry_data_and_report_their_id() -> None:
     b = make_bench()
     _establish(b)
@@ -461,7 +472,11 @@ def test_logout_closes_the_session() -> None:
     b.client.disconnect(b.now_us)
     b.run(10_000)
     assert any(isinstance(e, SessionClosed) for e in b.agent_events)
+    assert [e for e in b.client_events if isinstance(e, SessionClosed)] == [
+        SessionClosed(b.client.key)
+    ]
     assert b.agent.sessions == {}
+    assert not b.client.established
 
 
 def test_time_sync() -> None:

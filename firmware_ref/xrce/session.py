@@ -445,6 +445,7 @@ class ClientSession:
         self._pending: dict[int, _Pending] = {}
         self._backlog: deque[tuple[int, Submessage]] = deque()
         self._time_sync_sent_ns: int | None = None
+        self._logout_pending = False
         self.sessions_established = 0
 
     # -- public API --------------------------------------------------------------------------
@@ -534,6 +535,7 @@ class ClientSession:
         """Logout: DELETE of the client object; the agent answers with STATUS."""
         if self.established:
             self._ep.send_control([Delete(REQUEST_ID_LOGOUT, OBJECTID_CLIENT)])
+            self._logout_pending = True
         self.state = ClientState.DISCONNECTED
         self._next_attempt_us = None
 
@@ -650,6 +652,9 @@ class ClientSession:
             for sub in decode_deliveries([Delivery(data, header.size)], self.stats):
                 if isinstance(sub, StatusAgent):
                     self._on_status_agent(sub, now_us)
+                elif self._logout_pending and _is_logout_status(sub):
+                    self._logout_pending = False
+                    self._events.append(SessionClosed(self.key))
             return
         self._last_rx_us = now_us
         subs = decode_deliveries(self._ep.accept_message(header, data), self.stats)
@@ -677,9 +682,6 @@ class ClientSession:
         if self._ep.handle_stream_control(sub):
             return
         if isinstance(sub, Status):
-            if sub.request_id == REQUEST_ID_LOGOUT and sub.object_id == OBJECTID_CLIENT:
-                self._events.append(SessionClosed(self.key))
-                return
             pending = self._pending.pop(sub.request_id, None)
             if pending is None:
                 return
@@ -711,6 +713,14 @@ class ClientSession:
             # A STATUS_AGENT while established: the agent restarted and answered a stale
             # CREATE_CLIENT; nothing to do, our session is the same key.
             return
+
+
+def _is_logout_status(sub: Submessage) -> bool:
+    return (
+        isinstance(sub, Status)
+        and sub.request_id == REQUEST_ID_LOGOUT
+        and sub.object_id == OBJECTID_CLIENT
+    )
 
 
 # --- agent -----------------------------------------------------------------------------------
@@ -1056,8 +1066,10 @@ class Agent:
         sid = header.session_id
         session = self.sessions.get((src, sid))
         if session is None:
-            # Unknown session (e.g. we restarted): drop, as eProsima's agent does; the client
-            # notices the silence and logs in again.
+            # Unknown session (e.g. we restarted): dropped, as eProsima's agent does, except a
+            # logout, which is confirmed so the client can finish (the ping above tells a
+            # client that we forgot it).
+            self._answer_unknown_logout(src, header, data)
             return
         if header.client_key is not None and header.client_key != session.key.client_key:
             return
@@ -1077,6 +1089,16 @@ class Agent:
         self.stats.messages_out += 1
         self.stats.frames_out += 1
         self.stats.bytes_out += len(frame)
+
+    def _answer_unknown_logout(self, src: int, header: MessageHeader, data: bytes) -> None:
+        try:
+            raw = next(iter_raw_submessages(data, header.size), None)
+            sub = raw.decode() if raw is not None else None
+        except (MessageError, CdrError, ValueError):
+            self.stats.malformed_messages += 1
+            return
+        if isinstance(sub, Delete) and sub.object_id.kind == OBJECTID_CLIENT.kind:
+            self._emit_raw(src, header, Status(sub.request_id, sub.object_id, STATUS_OK))
 
     def _answer_get_info(self, src: int, header: MessageHeader, sub: GetInfo) -> None:
         """Ping (GET_INFO) works with or without a session, as in eProsima's Processor: the
