@@ -402,3 +402,17 @@ def test_nvs_flash_init_finds_mounts_and_recovers() -> None:
     nvs = nvs_flash_init(flash)
     assert nvs.entries() == []
     assert flash.read(0x8000, 2) == b"\xaa\x50"  # the table itself is untouched
+
+
+def test_marked_entries_past_the_first_empty_one_are_retired() -> None:
+    # Bitmap states beyond the first empty entry (a data range marked last-first and cut):
+    # writing over them would AND the new item into an ERASED or garbage slot.
+    flash = BufferFlash(3 * PAGE_SIZE)
+    page = PageBuilder(flash, 0, PageState.ACTIVE, 0)
+    page.namespace(b"ns", 1)
+    page.mark(5, EntryState.ERASED)
+    page.mark(9, EntryState.WRITTEN)
+    nvs = Nvs(flash)
+    assert nvs._pages[0].next_free == 10
+    nvs.set_str("ns", "s", "x" * 300)  # would have spanned entries 1..11
+    assert Nvs(flash).get_str("ns", "s") == "x" * 300

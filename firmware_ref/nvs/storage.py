@@ -221,13 +221,14 @@ class _Page:
             if old != EntryState.ERASED:
                 self.erased += 1
             self.next_free += 1
-        # Stricter than ESP-IDF: anything not blank past that point (say a half-written
-        # item whose payload held a whole 0xFF entry) would be ANDed into the next write.
+        # Stricter than ESP-IDF: anything past that point that is not blank, or not marked
+        # empty (a half-written item whose payload held a whole 0xFF entry, a range of data
+        # states cut half way), would be ANDed into the next write: retire it now.
         dirty = [
             j
             for j in range(self.next_free, ENTRY_COUNT)
-            if bitmap_get(self.bitmap, j) == EntryState.EMPTY
-            and self._entry_at(raw, j) != _EMPTY_ENTRY
+            if bitmap_get(self.bitmap, j) != EntryState.EMPTY
+            or self._entry_at(raw, j) != _EMPTY_ENTRY
         ]
         if dirty:
             end = dirty[-1] + 1
