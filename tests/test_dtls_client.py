@@ -119,3 +119,17 @@ def test_handshake_timeout_when_nothing_answers() -> None:
                 client.connect()
         finally:
             client.close()
+
+
+def test_pump_keeps_a_watching_session_alive() -> None:
+    store = make_store()
+    stack = NetStack(MonotonicClock(), FakeTarget(), store)
+    with NetHost(stack, lock=threading.RLock()) as host:
+        client = DtlsControlClient(
+            "127.0.0.1", host.dtls_port, Credential(OPERATOR_ID, store[OPERATOR_ID])
+        )
+        with client:
+            client.pump(0.35, keepalive_s=0.1)
+            assert client.counters.sent >= 3  # pings, since the client sent nothing itself
+            assert client.counters.telemetry >= 2
+            assert client.ping(1).result is cp.ResultCode.ACCEPTED

@@ -27,6 +27,7 @@ from rig.errors import UserError
 ROLES = ("robot", "operator")
 MIN_KEY_BYTES = 16
 TELEMETRY_BACKLOG = 256
+KEEPALIVE_S = 20.0  # well inside the server's 60 s session idle timeout
 
 
 class CredentialsError(UserError):
@@ -81,8 +82,10 @@ def parse_credentials(text: str, origin: str = "credentials") -> Credentials:
     try:
         raw = json.loads(text)
     except json.JSONDecodeError as exc:
-        raise CredentialsError(f"{origin} is not JSON (line {exc.lineno}); "
-                               f"use the file provision-keys --credentials-out wrote") from None
+        raise CredentialsError(
+            f"{origin} is not JSON (line {exc.lineno}); "
+            f"use the file provision-keys --credentials-out wrote"
+        ) from None
     if not isinstance(raw, dict) or not isinstance(raw.get("identities"), list):
         raise CredentialsError(f"{origin} has no 'identities' list; it is not a credentials file")
     creds: list[Credential] = []
@@ -171,6 +174,7 @@ class DtlsControlClient:
         self.counters = ClientCounters()
         self.handshake_s: float | None = None
         self.connected = False
+        self._last_send = 0.0
 
     def __repr__(self) -> str:
         return f"<DtlsControlClient {self.identity}@{self.host}:{self.port}>"
@@ -285,6 +289,7 @@ class DtlsControlClient:
         self._buffer.write(payload)
         self._flush()
         self.counters.sent += 1
+        self._last_send = time.perf_counter()
 
     def request(self, message: cp.Request, timeout_s: float | None = None) -> cp.Reply:
         """Send ``message`` and wait for its reply; telemetry arriving meanwhile is kept."""
@@ -351,11 +356,14 @@ class DtlsControlClient:
                 raise DtlsTimeout(f"no telemetry from {self.host}:{self.port} in time")
         return self.telemetry.popleft()
 
-    def pump(self, duration_s: float) -> None:
-        """Receive (telemetry) for ``duration_s`` without sending anything."""
+    def pump(self, duration_s: float, keepalive_s: float = KEEPALIVE_S) -> None:
+        """Receive (telemetry) for ``duration_s``; sends a PING whenever nothing was sent for
+        ``keepalive_s``, since the robot drops sessions that stay silent (60 s)."""
         deadline = time.perf_counter() + duration_s
-        while time.perf_counter() < deadline:
-            self._receive_until(deadline)
+        while (now := time.perf_counter()) < deadline:
+            if now - self._last_send >= keepalive_s:
+                self.send_raw(cp.encode(cp.Ping(self.next_seq())))
+            self._receive_until(min(deadline, self._last_send + keepalive_s))
 
     # -- requests by name -----------------------------------------------------------------
 
