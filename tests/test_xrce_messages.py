@@ -19,6 +19,7 @@ import contextlib
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from xrce_vectors import FS_DATAWRITER, FS_PARTICIPANT, FS_PUBLISHER, FS_TOPIC
 
 from firmware_ref.xrce.cdr import CdrError
 from firmware_ref.xrce.messages import (
@@ -84,20 +85,6 @@ RELIABLE = MessageHeader(0x81, 0x80, 0)
 PARTICIPANT = ObjectId(0, OBJK_PARTICIPANT)
 TOPIC = ObjectId(0, OBJK_TOPIC)
 PUBLISHER = ObjectId(0, OBJK_PUBLISHER)
-
-# [FS] section 5, observed CREATE payloads (the submessage payload after its 4-byte header).
-FS_PARTICIPANT = (
-    H("000A 0001 01 03 0000 13000000 00 01 0000 0B000000") + b"esp32_node\x00" + H("00 0000")
-)
-FS_TOPIC = (
-    H("000B 0002 02 03 0000 3F000000 18000000")
-    + b"rt/emergency_stop_state\x00"
-    + H("00 01 0000 1B000000")
-    + b"std_msgs::msg::dds_::Bool_\x00"
-    + H("0001")
-)
-FS_PUBLISHER = H("000C 0003 03 03 0000 02000000 00 00 0001")
-FS_DATAWRITER = H("000D 0005 05 03 0000 0E000000 0002 01 00 0200 01 00 0A00 00 00 00 00 0003")
 
 
 def _payload_of(message: bytes, header_size: int = 4) -> tuple[int, int, bytes]:

@@ -560,3 +560,14 @@ def test_fuzz_wellformed_but_hostile_messages_never_crash_the_agent(
         for frame in FrameDecoder(local_addr=None).feed(agent.data_to_send()):
             decode_message(frame.payload)
     agent.poll(now + 1_000_000)
+
+
+def test_counters_for_rig_uros_stats() -> None:
+    b = make_bench(seed=4, bit_error_rate=0.01)
+    _establish(b, timeout_us=20_000_000)
+    b.run(1_000_000)
+    agent, client = b.agent.counters(), b.client.counters()
+    assert agent["frames_in"] > 0 and agent["bytes_in"] > 0
+    assert agent["crc_errors"] + client["crc_errors"] > 0
+    assert client["frames_out"] >= agent["frames_in"]
+    assert set(agent) == set(client)

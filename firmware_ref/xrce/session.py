@@ -201,6 +201,23 @@ class LinkStats:
     dropped_writes: int = 0
 
 
+def link_counters(stats: LinkStats, framing: FramingStats, retransmissions: int) -> dict[str, int]:
+    """The numbers ``rig uros stats`` shows, for either end of the link."""
+    return {
+        "frames_in": framing.frames_ok,
+        "bytes_in": framing.bytes_in,
+        "crc_errors": framing.crc_errors,
+        "bad_frames": framing.bad_frames,
+        "noise_bytes": framing.bytes_discarded,
+        "frames_out": stats.frames_out,
+        "bytes_out": stats.bytes_out,
+        "messages_in": stats.messages_in,
+        "malformed_messages": stats.malformed_messages,
+        "retransmissions": retransmissions,
+        "dropped_writes": stats.dropped_writes,
+    }
+
+
 class _Streams:
     """One side's streams of one session; both ends of the link use the same machinery."""
 
@@ -593,6 +610,9 @@ class ClientSession:
 
     def retransmissions(self) -> int:
         return self._ep.streams.retransmissions()
+
+    def counters(self) -> dict[str, int]:
+        return link_counters(self.stats, self.decoder.stats, self.retransmissions())
 
     # -- internals ---------------------------------------------------------------------------
 
@@ -996,6 +1016,9 @@ class Agent:
 
     def retransmissions(self) -> int:
         return sum(s.retransmissions() for s in self.sessions.values())
+
+    def counters(self) -> dict[str, int]:
+        return link_counters(self.stats, self.decoder.stats, self.retransmissions())
 
     def topic_graph(self) -> dict[str, TopicInfo]:
         graph: dict[str, TopicInfo] = {}
