@@ -89,6 +89,7 @@ MAX_DATA_BLOCK = 0x4000  # the stub's block size; the ROM's own buffer is no lar
 ROM_DEFAULT_CHIP_SIZE = 2 * 1024 * 1024  # the ROM assumes 2 MB until SPI_SET_PARAMS
 READ_FLASH_SLOW_MAX = 64
 STUB_GREETING = b"OHAI"
+READ_FLASH_MAX_IN_FLIGHT = 256
 
 
 class Failure(Enum):
@@ -818,7 +819,10 @@ class RomLoader:
             )
         self._check_flash_range(offset, length, Failure.FLASH_READ)
         self._reply(op)
-        self._read_stream = _ReadStream(offset, length, packet_size, max_unacked)
+        # esptool asks for 64 packets in flight; a hostile host cannot make us queue more
+        # than READ_FLASH_MAX_IN_FLIGHT of them.
+        in_flight = min(max_unacked, READ_FLASH_MAX_IN_FLIGHT)
+        self._read_stream = _ReadStream(offset, length, packet_size, in_flight)
         self._pump_read()
 
     def _pump_read(self) -> None:
