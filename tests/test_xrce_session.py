@@ -176,8 +176,9 @@ def test_login_wire_bytes_match_the_reference() -> None:
     assert frame.payload == bytes.fromhex("81000000 04010B00 0000 58524345 0100 010F 00")
 
 
-def test_establish_create_and_exchange_on_a_clean_link() -> None:
-    b = make_bench()
+@pytest.mark.parametrize("session_id", [0x81, 0x01])  # 0x01: the 8-byte header with the key
+def test_establish_create_and_exchange_on_a_clean_link(session_id: int) -> None:
+    b = make_bench(config=ClientConfig(session_id=session_id))
     _establish(b)
     reqs = _create_node(b)
     assert reqs == list(range(10, 18))  # request ids start at 10
