@@ -20,7 +20,7 @@ from firmware_ref.net.dtls_server import Address, Datagram
 from firmware_ref.net.stack import NetStack
 
 # The longest the loop sleeps: a stepped clock may jump at any moment, and stop() should be
-# prompt; 5 ms keeps the 10 Hz telemetry within a few percent of its period.
+# prompt; 5 ms keeps the 20 Hz telemetry within 10 % of its period even on a stepped clock.
 MAX_WAIT_S = 0.005
 RECV_BUFFER = 65536  # read whole datagrams, so oversized ones are seen (and counted) as such
 

@@ -299,7 +299,7 @@ def test_replayed_dtls_datagram_is_dropped(bench: Bench) -> None:
 
 
 @pytest.mark.req("NET-UDP")
-def test_udp_telemetry_to_the_listener_at_10_hz() -> None:
+def test_udp_telemetry_to_the_listener_at_20_hz() -> None:
     with TelemetryListener("127.0.0.1", 0) as listener:
         b = make_bench(telemetry_port=listener.port)
         try:
@@ -309,7 +309,7 @@ def test_udp_telemetry_to_the_listener_at_10_hz() -> None:
             rate = listener.measure_rate(1.0)
         finally:
             b.close()
-    assert 8.0 <= rate.rate_hz <= 12.0, rate.describe()
+    assert 17.0 <= rate.rate_hz <= 23.0, rate.describe()
     assert rate.seq_gaps == 0
     assert rate.undecodable == 0
 

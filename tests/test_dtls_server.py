@@ -189,7 +189,7 @@ def test_session_limit_is_four_and_every_session_gets_telemetry() -> None:
     assert rig.server.counters.refused_no_slot == 1
     assert rig.server.session_count == 4
     for step in range(1, 11):
-        rig.clock.advance_us(100 * US_PER_MS)
+        rig.clock.advance_us(50 * US_PER_MS)  # the 20 Hz period
         out = rig.server.poll()
         assert len(out) == 4, step
         for c in clients:

@@ -143,14 +143,14 @@ def test_random_plaintext_never_crashes_and_only_valid_requests_reach_the_target
 
 
 @pytest.mark.req("NET-UDP")
-def test_udp_telemetry_is_produced_at_10_hz_without_drift() -> None:
+def test_udp_telemetry_is_produced_at_20_hz_without_drift() -> None:
     clock, _target, net = stack(allow=False)
     sent: list[int] = []
     for _ in range(1000):
         clock.advance_us(US_PER_MS)
         if net.poll().telemetry is not None:
             sent.append(clock.now_us())
-    assert sent == [100 * US_PER_MS * k for k in range(1, 11)]
+    assert sent == [50 * US_PER_MS * k for k in range(1, 21)]
     t = decode_telemetry(net.telemetry_payload(7))
     assert t.seq == 7
     assert t.speed_limit_mps == 1.0
@@ -164,7 +164,7 @@ def test_a_stalled_caller_gets_one_telemetry_not_a_burst() -> None:
     clock.advance_us(US_PER_S)
     assert net.poll().telemetry is not None
     assert net.poll().telemetry is None
-    assert net.telemetry.next_deadline_us() == US_PER_S + 100 * US_PER_MS
+    assert net.telemetry.next_deadline_us() == US_PER_S + 50 * US_PER_MS
 
 
 def test_udp_telemetry_numbers_its_own_datagrams() -> None:
@@ -172,7 +172,7 @@ def test_udp_telemetry_numbers_its_own_datagrams() -> None:
     seqs = []
     payload = b""
     for _ in range(3):
-        clock.advance_us(100 * US_PER_MS)
+        clock.advance_us(50 * US_PER_MS)
         polled = net.poll().telemetry
         assert polled is not None
         payload = polled
@@ -193,3 +193,31 @@ def test_unprovisioned_stack_drops_dtls_and_counts() -> None:
     assert net.counters()["dtls.dropped_unprovisioned"] == 1
     with pytest.raises(ValueError, match="provision"):
         net.provision({})
+
+
+def test_config_follows_the_firmware_options_and_nvs_allowlist() -> None:
+    from firmware_ref.config import FirmwareConfig
+    from firmware_ref.settings import PersistedSettings, PskIdentity
+
+    config = FirmwareConfig().replace(
+        allow_plaintext_ctrl=True,
+        authority_idle_timeout_us=5 * US_PER_S,
+        dtls_max_sessions=3,
+        dtls_resume_window_us=7 * US_PER_S,
+        telemetry_rate_hz=25,
+    )
+    net_config = NetConfig.from_firmware(config, ("operator-alice",))
+    assert net_config.allow_plaintext_ctrl
+    assert net_config.authority == AuthorityConfig(
+        5 * US_PER_S, 7 * US_PER_S, frozenset({"operator-alice"})
+    )
+    assert net_config.dtls.max_sessions == 3 and net_config.dtls.max_handshakes == 2
+    assert net_config.dtls.telemetry_period_us == net_config.udp_telemetry_period_us == 40_000
+
+    clock, target = SteppedClock(), FakeTarget()
+    unprovisioned = NetStack.for_firmware(clock, target, PersistedSettings(), FirmwareConfig())
+    assert unprovisioned.dtls is None
+    settings = PersistedSettings(robot_psk=PskIdentity("robot-AABBCCDDEEFF", bytes(16)))
+    provisioned = NetStack.for_firmware(clock, target, settings, FirmwareConfig())
+    assert provisioned.dtls is not None
+    assert provisioned.authority.config.allowlist is None

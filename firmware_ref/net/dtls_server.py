@@ -11,7 +11,7 @@ with its record buffers): at most ``max_sessions`` (4) sessions, established and
 together, and at most ``max_handshakes`` (2) handshakes in progress. A handshake that has not
 finished after ``handshake_timeout_us`` (5 s) is dropped; an established session that has sent
 nothing for ``session_idle_timeout_us`` (60 s) is dropped (clients ping to stay). Telemetry goes
-to every established session every ``telemetry_period_us`` (100 ms, 10 Hz).
+to every established session every ``telemetry_period_us`` (50 ms, 20 Hz).
 
 Cookies first: a ClientHello from an address with no session gets a throw-away Mbed TLS
 context, cookie bound to the address; if that context answers with a HelloVerifyRequest the
@@ -74,7 +74,7 @@ class DtlsServerConfig:
     max_handshakes: int = 2
     handshake_timeout_us: int = 5 * US_PER_S
     session_idle_timeout_us: int = 60 * US_PER_S
-    telemetry_period_us: int = 100 * US_PER_MS
+    telemetry_period_us: int = 50 * US_PER_MS  # 20 Hz, CONFIG_ROBOT_TELEMETRY_RATE_HZ
     ciphers: tuple[str, ...] = DTLS_CIPHERS
 
     def __post_init__(self) -> None:

@@ -10,7 +10,8 @@ from __future__ import annotations
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 
-from firmware_ref.hal import Clock
+from firmware_ref.config import FirmwareConfig
+from firmware_ref.hal import US_PER_S, Clock
 from firmware_ref.net import control_proto as cp
 from firmware_ref.net.authority import AuthorityConfig, AuthorityManager
 from firmware_ref.net.dispatch import ControlDispatcher
@@ -21,6 +22,7 @@ from firmware_ref.net.udp_plain import (
     PlaintextControl,
     TelemetryStream,
 )
+from firmware_ref.settings import PersistedSettings
 
 
 @dataclass(frozen=True)
@@ -29,6 +31,28 @@ class NetConfig:
     authority: AuthorityConfig = field(default_factory=AuthorityConfig)
     dtls: DtlsServerConfig = field(default_factory=DtlsServerConfig)
     udp_telemetry_period_us: int = DEFAULT_TELEMETRY_PERIOD_US
+
+    @classmethod
+    def from_firmware(
+        cls, config: FirmwareConfig, allowlist: tuple[str, ...] | None = None
+    ) -> NetConfig:
+        """The channel options of the firmware's sdkconfig-driven config, plus the NVS
+        operator allow-list (``PersistedSettings.allowlist``; None = no list)."""
+        period_us = US_PER_S // config.telemetry_rate_hz
+        return cls(
+            allow_plaintext_ctrl=config.allow_plaintext_ctrl,
+            authority=AuthorityConfig(
+                idle_timeout_us=config.authority_idle_timeout_us,
+                resume_window_us=config.dtls_resume_window_us,
+                allowlist=None if allowlist is None else frozenset(allowlist),
+            ),
+            dtls=DtlsServerConfig(
+                max_sessions=config.dtls_max_sessions,
+                max_handshakes=min(2, config.dtls_max_sessions),
+                telemetry_period_us=period_us,
+            ),
+            udp_telemetry_period_us=period_us,
+        )
 
 
 @dataclass
@@ -62,6 +86,19 @@ class NetStack:
         self._dtls_seq = 0
         if psk_store:
             self.provision(psk_store)
+
+    @classmethod
+    def for_firmware(
+        cls,
+        clock: Clock,
+        target: ControlTarget,
+        settings: PersistedSettings,
+        config: FirmwareConfig,
+    ) -> NetStack:
+        """The stack a booted board runs: PSKs and allow-list from NVS, options from config;
+        an unprovisioned board (no robot PSK) serves no DTLS until :meth:`provision`."""
+        store = settings.psk_store() if settings.provisioned else None
+        return cls(clock, target, store, NetConfig.from_firmware(config, settings.allowlist))
 
     def provision(self, psk_store: Mapping[str, bytes]) -> None:
         """Start (or re-key) the DTLS server; an unprovisioned board serves no DTLS."""

@@ -20,7 +20,8 @@ Datagram = tuple[Address, bytes]
 
 COMMAND_PORT = 8888
 TELEMETRY_PORT = 9999
-DEFAULT_TELEMETRY_PERIOD_US = 100 * US_PER_MS  # 10 Hz, the same rate as DTLS telemetry
+# 20 Hz, CONFIG_ROBOT_TELEMETRY_RATE_HZ's default; the same rate as DTLS telemetry
+DEFAULT_TELEMETRY_PERIOD_US = 50 * US_PER_MS
 # Peers whose replay window is remembered; an ESP32 cannot keep one per address forever.
 MAX_PLAINTEXT_PEERS = 8
 
