@@ -211,10 +211,9 @@ def test_lossy_link_reliable_data_arrives_complete_and_in_order(seed: int) -> No
     down = [TWIST.encode({"linear": {"x": i / 100}}) for i in range(40)]
     up = [STRING.encode({"data": f"sample {i}"}) for i in range(40)]
     for i in range(40):
-        # A full history (4 slots client side, 16 agent side) refuses the sample; a reliable
-        # publisher waits for ACKNACKs to free a slot and tries again.
-        while b.agent.publish("rt/cmd_vel", down[i], b.now_us) == 0:
-            b.step(1_000)
+        # The agent queues behind a full history (keep-last 10); the client's 4-slot history
+        # refuses the sample, so the publisher waits for ACKNACKs and tries again.
+        assert b.agent.publish("rt/cmd_vel", down[i], b.now_us) == 1
         while not b.client.write_data(DW, up[i], b.now_us):
             b.step(1_000)
         b.step(2_000)
@@ -241,6 +240,21 @@ def test_fragmented_messages_reassemble_both_ways_under_loss() -> None:
     assert b.run_until(lambda: _received(b) and _written(b), 20_000_000)
     assert _received(b) == [big_down]
     assert _written(b) == [big_up]
+
+
+def test_agent_keeps_the_newest_samples_behind_a_full_history() -> None:
+    b = make_bench()
+    _establish(b)
+    _create_node(b)
+    b.client.read_data(DR, b.now_us)
+    b.run(10_000)
+    samples = [TWIST.encode({"linear": {"x": float(i)}}) for i in range(30)]
+    for sample in samples:  # a burst, faster than any acknowledgement
+        assert b.agent.publish("rt/cmd_vel", sample, b.now_us) == 1
+    b.run(200_000)
+    # 16 messages in flight (the agent's history), then keep-last 10 (the reader's depth).
+    assert _received(b) == samples[:16] + samples[20:]
+    assert b.agent.counters()["dropped_writes"] == 4
 
 
 def test_service_call_round_trip() -> None:

@@ -794,6 +794,7 @@ class AgentSession:
         self.entities: dict[ObjectId, AgentEntity] = {}
         self.read_requests: dict[ObjectId, _ReadRequest] = {}
         self.backlog: deque[tuple[int, Submessage]] = deque()
+        self.pending_samples: dict[ObjectId, deque[bytes]] = {}
         self.last_rx_us = 0
 
     def retransmissions(self) -> int:
@@ -810,6 +811,8 @@ class AgentSession:
             if not self.endpoint.send(stream_id, sub, now_us, count_drop=False):
                 break
             self.backlog.popleft()
+        if not self.backlog:
+            self._drain_samples(now_us)
         self.endpoint.flush(now_us)
 
     def handle(self, sub: Submessage, in_stream: int, now_us: int) -> None:
@@ -933,6 +936,7 @@ class AgentSession:
             current = doomed.pop()
             self.entities.pop(current, None)
             self.read_requests.pop(current, None)
+            self.pending_samples.pop(current, None)
             self.agent._events.append(EntityDeleted(self.key, current))
             doomed.extend(
                 e.object_id
@@ -946,16 +950,59 @@ class AgentSession:
         return STATUS_OK
 
     def deliver(self, reader: ObjectId, data: bytes, now_us: int) -> bool:
-        """DATA to ``reader`` if it has an active READ_DATA; False if none or no room."""
+        """DATA to ``reader`` if it has an active READ_DATA; False if it has none, or if a
+        best-effort sample does not fit the client's MTU.
+
+        On a reliable stream whose history is full the sample waits in the reader's keep-last
+        queue (its QoS depth, default 10; beyond it the oldest is dropped and counted), as a
+        reliable DDS writer's history would hold it, and goes out as acknowledgements free
+        slots."""
         req = self.read_requests.get(reader)
         if req is None:
             return False
-        ok = self.endpoint.send(req.stream_id, Data(req.request_id, reader, data), now_us)
-        if ok and req.remaining != 0xFFFF:
+        if not is_reliable_stream(req.stream_id):
+            return self._send_sample(reader, req, data, now_us)
+        queue = self.pending_samples.get(reader)
+        if not queue and self._send_sample(reader, req, data, now_us, count_drop=False):
+            return True
+        if queue is None:
+            queue = self.pending_samples[reader] = deque(maxlen=self._reader_depth(reader))
+        if len(queue) == queue.maxlen:
+            self.endpoint.stats.dropped_writes += 1
+        queue.append(data)
+        return True
+
+    def _reader_depth(self, reader: ObjectId) -> int:
+        entity = self.entities.get(reader)
+        binary = entity.binary if entity is not None else None
+        if isinstance(binary, DataReaderBinary) and binary.qos and binary.qos.history_depth:
+            return binary.qos.history_depth
+        return 10
+
+    def _send_sample(
+        self, reader: ObjectId, req: _ReadRequest, data: bytes, now_us: int, count_drop: bool = True
+    ) -> bool:
+        sub = Data(req.request_id, reader, data)
+        if not self.endpoint.send(req.stream_id, sub, now_us, count_drop=count_drop):
+            return False
+        if req.remaining != 0xFFFF:
             req.remaining -= 1
             if req.remaining <= 0:
                 del self.read_requests[reader]
-        return ok
+        return True
+
+    def _drain_samples(self, now_us: int) -> None:
+        for reader, queue in list(self.pending_samples.items()):
+            while queue:
+                req = self.read_requests.get(reader)
+                if req is None:
+                    queue.clear()
+                    break
+                if not self._send_sample(reader, req, queue[0], now_us, count_drop=False):
+                    break
+                queue.popleft()
+            if not queue:
+                del self.pending_samples[reader]
 
 
 class Agent:
@@ -1032,7 +1079,8 @@ class Agent:
         return graph
 
     def publish(self, topic_name: str, data: bytes, now_us: int) -> int:
-        """Deliver a sample to every reader of ``topic_name``; returns how many got it."""
+        """Deliver a sample to every reader of ``topic_name`` that asked for data (READ_DATA);
+        returns how many took it (sent or queued behind a full reliable history)."""
         count = 0
         for session in self.sessions.values():
             for ent in list(session.entities.values()):
@@ -1172,6 +1220,7 @@ class Agent:
                 old.endpoint.mtu = mtu
                 old.read_requests.clear()
                 old.backlog.clear()
+                old.pending_samples.clear()
                 old.last_rx_us = now_us
                 self._events.append(SessionEstablished(key))
                 return
