@@ -822,13 +822,11 @@ class AgentSession:
             status = self._create(sub)
             self._reply(in_stream, Status(sub.request_id, sub.object_id, status), now_us)
             if status == STATUS_OK:
-                self.agent._events.append(
-                    EntityCreated(self.key, sub.request_id, sub.object_id, status)
-                )
+                self.agent._emit(EntityCreated(self.key, sub.request_id, sub.object_id, status))
         elif isinstance(sub, Delete):
             if sub.object_id == OBJECTID_CLIENT:
                 self.endpoint.send_control([Status(sub.request_id, sub.object_id, STATUS_OK)])
-                self.agent._close(self, "client logged out")
+                self.agent._close(self)
                 return
             status = self._delete(sub.object_id)
             self._reply(in_stream, Status(sub.request_id, sub.object_id, status), now_us)
@@ -863,7 +861,7 @@ class AgentSession:
             self.read_requests[sub.object_id] = _ReadRequest(
                 sub.request_id, sub.preferred_stream_id, remaining
             )
-            self.agent._events.append(
+            self.agent._emit(
                 ReadRequested(self.key, sub.request_id, sub.object_id, entity.topic_name)
             )
         elif isinstance(sub, WriteData):
@@ -937,7 +935,7 @@ class AgentSession:
             self.entities.pop(current, None)
             self.read_requests.pop(current, None)
             self.pending_samples.pop(current, None)
-            self.agent._events.append(EntityDeleted(self.key, current))
+            self.agent._emit(EntityDeleted(self.key, current))
             doomed.extend(
                 e.object_id
                 for e in self.entities.values()
@@ -1104,7 +1102,10 @@ class Agent:
                     return None
         return None
 
-    def _close(self, session: AgentSession, reason: str) -> None:
+    def _emit(self, event: Event) -> None:
+        self._events.append(event)
+
+    def _close(self, session: AgentSession) -> None:
         self.sessions.pop((session.key.src_addr, session.key.session_id), None)
         self._events.append(SessionClosed(session.key))
 
