@@ -8,6 +8,8 @@ nothing of the firmware beyond NetStack.
 
 from __future__ import annotations
 
+import logging
+import math
 import selectors
 import socket
 import threading
@@ -18,6 +20,8 @@ from types import TracebackType
 from firmware_ref.hal import US_PER_S
 from firmware_ref.net.dtls_server import Address, Datagram
 from firmware_ref.net.stack import NetStack
+
+log = logging.getLogger(__name__)
 
 # The longest the loop sleeps: a stepped clock may jump at any moment, and stop() should be
 # prompt; 5 ms keeps the 20 Hz telemetry within 10 % of its period even on a stepped clock.
@@ -46,6 +50,7 @@ class NetHost:
         self.telemetry_dest = telemetry_dest
         self._lock: AbstractContextManager[object] = lock if lock is not None else nullcontext()
         self.error: BaseException | None = None
+        self.internal_errors = 0
         self.send_errors = 0
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -125,19 +130,28 @@ class NetHost:
                 self.send_errors += 1
 
     def _run(self) -> None:
-        try:
-            while not self._stop.is_set():
-                with self._lock:
-                    wait_s = self._wait_s()
-                for key, _ in self._selector.select(wait_s):
-                    self._drain(key.fileobj, key.data)  # type: ignore[arg-type]
-                with self._lock:
-                    polled = self.stack.poll()
-                self._send(self._dtls, polled.dtls)
-                if polled.telemetry is not None and self.telemetry_dest is not None:
-                    self._send(self._telemetry, [(self.telemetry_dest, polled.telemetry)])
-        except Exception as exc:  # the thread must not die silently; stop() reports it
-            self.error = exc
+        while not self._stop.is_set():
+            try:
+                self._iteration()
+            except Exception as exc:
+                # a bug in the stack must not take the robot off the network: keep serving,
+                # keep the first error for the caller (tests assert it stays None)
+                self.internal_errors += 1
+                if self.error is None:
+                    self.error = exc
+                if math.log10(self.internal_errors).is_integer():  # 1st, 10th, 100th, ...
+                    log.exception("network host: internal error #%d", self.internal_errors)
+
+    def _iteration(self) -> None:
+        with self._lock:
+            wait_s = self._wait_s()
+        for key, _ in self._selector.select(wait_s):
+            self._drain(key.fileobj, key.data)  # type: ignore[arg-type]
+        with self._lock:
+            polled = self.stack.poll()
+        self._send(self._dtls, polled.dtls)
+        if polled.telemetry is not None and self.telemetry_dest is not None:
+            self._send(self._telemetry, [(self.telemetry_dest, polled.telemetry)])
 
     def _wait_s(self) -> float:
         remaining_us = self.stack.next_deadline_us() - self.stack.clock.now_us()

@@ -388,3 +388,30 @@ def test_openssl_s_client_wrong_key_is_refused(bench: Bench) -> None:
     result = _s_client(bench.host.dtls_port, OPERATOR_ID, os.urandom(32), "PSK-AES128-GCM-SHA256")
     assert "CONNECTION ESTABLISHED" not in result.stdout + result.stderr
     assert bench.counters()["dtls.handshakes_completed"] == 0
+
+
+def test_a_failing_target_does_not_take_the_host_down() -> None:
+    class Exploding(FakeTarget):
+        def cmd_vel(
+            self, source: str, vx_mps: float, vy_mps: float, wz_radps: float
+        ) -> cp.ResultCode:
+            if vx_mps == 9.0:
+                raise RuntimeError("firmware bug")
+            return super().cmd_vel(source, vx_mps, vy_mps, wz_radps)
+
+    store = make_store()
+    stack = NetStack(MonotonicClock(), Exploding(), store)
+    host = NetHost(stack, lock=threading.RLock()).start()
+    client = DtlsControlClient(
+        "127.0.0.1", host.dtls_port, Credential(ROBOT_ID, store[ROBOT_ID]), timeout_s=0.5
+    )
+    try:
+        client.connect()
+        with pytest.raises(DtlsLinkError):
+            client.velocity(9.0)
+        assert client.velocity(0.1).result is cp.ResultCode.ACCEPTED
+        assert host.internal_errors == 1
+        assert isinstance(host.error, RuntimeError)
+    finally:
+        client.close()
+        host.stop()
