@@ -471,3 +471,19 @@ def test_an_oversized_record_is_one_malformed_request_not_two() -> None:
     replies = [m for m in map(cp.decode, c.inbox) if isinstance(m, cp.Reply)]
     assert [r.result for r in replies] == [cp.ResultCode.MALFORMED]
     assert rig.target.calls == []
+
+
+@pytest.mark.req("NET-DTLS")
+def test_close_notify_ends_the_session_and_reserves_authority_for_a_resume() -> None:
+    rig = Rig()
+    c = rig.client()
+    c.velocity(0.1)
+    c.buffer.shutdown()
+    c._send_pending()
+    assert rig.server.session_count == 0
+    assert rig.server.counters.sessions_closed_by_peer == 1
+    holder = rig.authority.holder
+    assert holder is not None and holder.session is None and holder.identity == ROBOT_ID
+    other = rig.client(OPERATOR_ID)
+    assert other.velocity(0.1).result is cp.ResultCode.NOT_AUTHORITY
+    assert rig.client().velocity(0.1).flags & cp.ReplyFlag.RESUMED
