@@ -65,7 +65,10 @@ def rig_handshake_s(
 @contextmanager
 def openssl_session(host: str, port: int, credential: Credential, cipher: str) -> Iterator[float]:
     """Run ``openssl s_client`` until it reports CONNECTION ESTABLISHED and yield the wall
-    time that took (process start-up included); the session stays open inside the block."""
+    time that took (process start-up included); the session stays open inside the block.
+
+    s_client only takes the key on its command line, where local ``ps`` can see it: use
+    this with bench keys, never with a fleet robot's."""
     openssl = shutil.which("openssl")
     if openssl is None:
         raise NetBenchError("openssl is not installed; install it to compare handshakes")
