@@ -187,7 +187,14 @@ class EsptoolBoard:
     def _connect(self) -> None:
         esp = self._open()
         stub = False
-        if self.want_stub:
+        if esp.sync_stub_detected and esp.STUB_CLASS is not None:
+            # An earlier session left esptool's stub running (no reset since): the board no
+            # longer speaks the bare ROM protocol, whatever --no-stub asked for.
+            if self.log:
+                self.log("flasher stub already running on the board (no reset since last use)")
+            esp = esp.STUB_CLASS(esp)
+            stub = True
+        elif self.want_stub:
             try:
                 esp = run_stub(esp)
                 stub = bool(esp.IS_STUB)

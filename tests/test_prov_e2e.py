@@ -174,3 +174,37 @@ def test_inspect_a_board_through_its_port_redacts(rom: RomServer, tmp_path: Path
     key = load_credentials(tmp_path / "c.json").psk_store()[IDENTITY]
     assert_no_secret(shown.stdout + shown.stderr, [key, PASSWORD])
     assert inspect_json(rom.url)["security"]["dtls_psk"]["value"] == key.hex()
+
+
+def test_stub_that_fails_to_start_falls_back_to_the_rom_loader(
+    rom: RomServer, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from esptool.util import FatalError
+
+    from provisioning import flasher
+    from provisioning.flow import ProvisionRequest, provision_board
+    from provisioning.image import read_layout
+
+    def broken_stub(esp: object) -> object:
+        raise FatalError("Failed to start stub flasher. Unexpected response: b''")
+
+    monkeypatch.setattr(flasher, "run_stub", broken_stub)
+    lines: list[str] = []
+    with flasher.EsptoolBoard(rom.url, log=lines.append) as board:
+        assert board.info.stub is False
+        result = provision_board(board, ProvisionRequest(speed_lim_mm_s=500))
+    assert any("using the ROM loader" in line for line in lines)
+    nvs = read_layout(esptool_read_nvs(rom, tmp_path / "nvs.bin", "--no-stub").read_bytes())
+    assert nvs["security"]["dtls_id"].value == IDENTITY
+    assert nvs["security"]["dtls_psk"].value == result.credentials.psk_store()[IDENTITY]
+
+
+def test_no_stub_after_a_stub_session_and_a_faster_baud(rom: RomServer, tmp_path: Path) -> None:
+    # The first run leaves esptool's stub running (no reset); a later --no-stub run must
+    # notice that rather than speak ROM commands the stub does not know.
+    assert run([*PROVISION, "--port", rom.url, "-q"]).returncode == 0
+    again = run([*PROVISION, "--port", rom.url, "--no-stub", "--baud", "921600", "-v",
+                 "--speed-limit", "0.3"])  # fmt: skip
+    assert again.returncode == 0, again.stderr
+    assert "stub already running" in again.stderr
+    assert inspect_json(rom.flash)["safety"]["speed_lim"]["value"] == 300
