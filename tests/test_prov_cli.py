@@ -251,3 +251,36 @@ def test_help_lists_every_option(capsys: pytest.CaptureFixture[str]) -> None:
                "--credentials-out", "--force", "--dry-run", "--mac", "--image-out")  # fmt: skip
     for option in options:
         assert option in out
+
+
+def test_an_unexpected_bug_is_one_line_without_its_message(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import provisioning.flow
+
+    def buggy(*args: object) -> bytes:
+        raise RuntimeError(f"bug while holding {PASSWORD}")
+
+    monkeypatch.setattr(provisioning.flow, "build_image", buggy)
+    code, out, err = run(capsys, *dry(tmp_path, "--wifi-ssid", "Lab", "--wifi-password", PASSWORD))
+    assert code == 1
+    assert "internal error RuntimeError at" in err and err.count("\n") == 1
+    assert PASSWORD not in out + err and "Traceback" not in err
+
+
+def test_the_prompt_hides_the_password_and_asks_twice(monkeypatch: pytest.MonkeyPatch) -> None:
+    import click
+
+    from provisioning.cli import resolve_password
+
+    monkeypatch.delenv("PROVISION_KEYS_WIFI_PASSWORD", raising=False)
+    seen: dict[str, object] = {}
+
+    def fake_prompt(text: str, **kw: object) -> str:
+        seen.update(kw)
+        return PASSWORD
+
+    monkeypatch.setattr(click, "prompt", fake_prompt)
+    assert resolve_password("Lab", None, None, interactive=True) == PASSWORD
+    assert seen["hide_input"] is True and seen["confirmation_prompt"] is True
+    assert resolve_password(None, None, None, interactive=True) is None  # no SSID: no prompt

@@ -328,3 +328,17 @@ def test_dry_run_image_equals_what_the_board_would_get_in_layout(tmp_path: Path)
 def test_dry_run_refuses_rotate(tmp_path: Path) -> None:
     with pytest.raises(ValidationError, match="--rotate needs the board's current NVS"):
         dry_run(ProvisionRequest(rotate=True), MAC, tmp_path / "nvs.bin")
+
+
+def test_ctrl_c_while_writing_says_partial(tmp_path: Path) -> None:
+    class Interrupted(FakeBoard):
+        def write_flash(self, offset: int, data: bytes, progress: ProgressFn | None = None) -> None:
+            self.writes += 1
+            raise KeyboardInterrupt
+
+    board = Interrupted()
+    with pytest.raises(BoardError) as info:
+        provision_board(board, full_request(tmp_path))
+    assert info.value.state is BoardState.PARTIAL
+    assert "interrupted while writing" in str(info.value)
+    assert list(tmp_path.iterdir()) == []
