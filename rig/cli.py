@@ -18,6 +18,9 @@ COMMANDS: dict[str, str] = {
     "bench": "rig.commands.bench:bench",
     "sim-demo": "rig.commands.sim_demo:sim_demo",
     "rom-server": "rig.commands.rom_server:rom_server",
+    "emulate": "rig.commands.emulate:emulate",
+    "fault": "rig.commands.fault:fault",
+    "bench-io": "rig.commands.bench_io:bench_io",
     "send": "rig.commands.send:send",
     "telemetry": "rig.commands.telemetry:telemetry",
 }

@@ -12,6 +12,7 @@ import queue
 import threading
 from collections.abc import Callable
 from concurrent.futures import Future
+from contextlib import AbstractContextManager, nullcontext
 from typing import TypeVar
 
 from firmware_ref.hal import Clock, SteppedClock
@@ -28,9 +29,17 @@ class ExecutorStopped(RuntimeError):
 
 
 class BoardExecutor:
-    def __init__(self, clock: Clock, scheduler: Scheduler) -> None:
+    def __init__(
+        self,
+        clock: Clock,
+        scheduler: Scheduler,
+        lock: AbstractContextManager[object] | None = None,
+    ) -> None:
         self.clock = clock
         self.scheduler = scheduler
+        # Held around every job and timer run, so threads that must touch the board directly
+        # (the network host, the ROM loader) serialise with it.
+        self._lock: AbstractContextManager[object] = lock if lock is not None else nullcontext()
         self.stepped = isinstance(clock, SteppedClock)
         self._inbox: queue.SimpleQueue[Callable[[], None] | None] = queue.SimpleQueue()
         self._thread: threading.Thread | None = None
@@ -108,13 +117,15 @@ class BoardExecutor:
                 except queue.Empty:
                     job = None
                 while job is not None:
-                    job()
+                    with self._lock:
+                        job()
                     try:
                         job = self._inbox.get_nowait()
                     except queue.Empty:
                         job = None
                 if not self.stepped:
-                    self.scheduler.run_due()
+                    with self._lock:
+                        self.scheduler.run_due()
         except BaseException as exc:
             self.error = exc
             self._running.clear()

@@ -1,0 +1,125 @@
+"""``rig emulate``: the loopback emulator, reachable exactly as a board (ready line on stdout).
+
+A thin shell over :func:`rig.emulator.process.run_emulator`; it only turns options into an
+:class:`~rig.emulator.board.EmulatorOptions`.
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+from pathlib import Path
+
+import click
+
+from firmware_ref.config import ConfigError, FirmwareConfig
+from provisioning.identity import MacAddress
+from rig.emulator.board import EmulatorError, EmulatorOptions, PortPlan
+from rig.errors import UsageError, UserError
+from rig.sdkconfig import load_options
+
+PORT = click.IntRange(0, 65535)
+
+
+@click.command("emulate")
+@click.option("--state-dir", required=True, type=click.Path(file_okay=False, path_type=Path),
+              help="Board state (flash.bin, board.json): the same directory is the same board.")
+@click.option("--mac", help="eFuse MAC AA:BB:CC:DD:EE:FF (default: chosen once, kept in the "
+              "state directory).")
+@click.option("--clock", type=click.Choice(["real", "stepped"]), default="real",
+              show_default=True, help="stepped: time moves only through the bench API's advance.")
+@click.option("--port-base", type=PORT, help="0: every port free; N: DTLS N, command N+1, "
+              "telemetry N+2, ROM N+3, bench API N+4.")
+@click.option("--dtls-port", type=PORT, help="DTLS port (default: CONFIG_ROBOT_DTLS_PORT).")
+@click.option("--command-port", type=PORT, help="Plaintext command port (default 8888).")
+@click.option("--telemetry-port", type=PORT,
+              help="UDP port on 127.0.0.1 the board sends telemetry to (default 9999).")
+@click.option("--rom-port", type=PORT, help="ROM loader TCP port (default: free).")
+@click.option("--control-port", type=PORT, help="Bench API TCP port (default: free).")
+@click.option("--sdkconfig", type=click.Path(dir_okay=False, path_type=Path),
+              help="Firmware options (CONFIG_ROBOT_*=...), checked against firmware_ref/Kconfig.")
+@click.option("--baud", type=click.IntRange(1200, 10_000_000),
+              help="micro-ROS UART baud rate for pacing (default: CONFIG_ROBOT_UART_BAUD).")
+@click.option("--no-pace", is_flag=True, help="Do not pace the UART at the baud rate.")
+@click.option("--seed", type=int, default=0, show_default=True, help="Simulation noise seed.")
+@click.option("-v", "--verbose", is_flag=True, help="Log every safety transition to stderr.")
+def emulate(
+    state_dir: Path,
+    mac: str | None,
+    clock: str,
+    port_base: int | None,
+    dtls_port: int | None,
+    command_port: int | None,
+    telemetry_port: int | None,
+    rom_port: int | None,
+    control_port: int | None,
+    sdkconfig: Path | None,
+    baud: int | None,
+    no_pace: bool,
+    seed: int,
+    verbose: bool,
+) -> None:
+    """Run the reference firmware on the simulated board until SIGINT/SIGTERM.
+
+    Prints one JSON ready line on stdout (mac, uart, rom, dtls_port, command_port,
+    telemetry_port, control, ...); everything else goes to stderr.
+    """
+    logging.basicConfig(
+        level=logging.INFO if verbose else logging.WARNING,
+        stream=sys.stderr,
+        format="%(asctime)s %(name)s: %(message)s",
+    )
+    options = build_options(
+        state_dir, mac, clock, port_base,
+        {"dtls": dtls_port, "command": command_port, "telemetry": telemetry_port,
+         "rom": rom_port, "control": control_port},
+        sdkconfig, baud, not no_pace, seed,
+    )
+    from rig.emulator.process import run_emulator
+
+    sys.exit(run_emulator(options))
+
+
+def build_options(
+    state_dir: Path,
+    mac: str | None,
+    clock: str,
+    port_base: int | None,
+    ports: dict[str, int | None],
+    sdkconfig: Path | None,
+    baud: int | None,
+    pace: bool,
+    seed: int,
+) -> EmulatorOptions:
+    """Options from the command line's values; bad values raise a one-line UserError."""
+    if mac is not None:
+        MacAddress.parse(mac)  # ValidationError (a UsageError) names what is wrong
+    try:
+        config = FirmwareConfig.from_sdkconfig(load_options(sdkconfig))
+    except ConfigError as exc:
+        raise UserError(f"{sdkconfig}: {exc}") from None
+    if port_base is not None:
+        plan = PortPlan.from_base(port_base)
+    else:
+        plan = PortPlan(
+            dtls=config.dtls_port,
+            command=config.udp_command_port,
+            telemetry=config.udp_telemetry_port,
+        )
+    chosen = {k: v for k, v in ports.items() if v is not None}
+    plan = PortPlan(**{**vars(plan), **chosen})
+    fixed = [p for p in vars(plan).values() if p]
+    if len(fixed) != len(set(fixed)):
+        raise UsageError(f"two services given the same port: {vars(plan)}; give distinct ports")
+    if clock not in ("real", "stepped"):
+        raise EmulatorError(f"--clock must be real or stepped, not {clock!r}")
+    return EmulatorOptions(
+        state_dir=state_dir,
+        mac=mac,
+        clock="real" if clock == "real" else "stepped",
+        ports=plan,
+        config=config,
+        baud=baud,
+        pace=pace,
+        seed=seed,
+    )
