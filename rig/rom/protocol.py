@@ -565,7 +565,9 @@ class RomLoader:
             erase_start, erase_end = _sector_floor(offset), _sector_ceil(offset + size)
             total = size
         else:
-            self._require_attached()
+            if size or num_blocks:
+                # FLASH_BEGIN(0, 0), esptool's prelude to "run user code", touches no flash.
+                self._require_attached()
             if offset % SECTOR_SIZE:
                 raise _CommandError(
                     Failure.INVALID_PARAMETER,
