@@ -96,6 +96,7 @@ class MemoryClient:
     ) -> None:
         self.server = server
         self.addr = addr
+        self.identity = identity
         conf = tls.DTLSConfiguration(
             ciphers=ciphers,
             pre_shared_key=(identity, key),
