@@ -60,9 +60,9 @@ class FirmwareConfig:
     thermal_critical_c: float = 85.0
     thermal_critical_clear_c: float = 75.0
 
-    # instantaneous power-stage limits (INA219 on the battery side of the relay); 4 A is above
-    # all four motors stalled (4 x 0.9 A), so only a short or a wiring fault trips it
-    overcurrent_limit_a: float = 4.0
+    # instantaneous power-stage limits (INA219 on the battery side of the relay); 5 A is above
+    # all four motors stalled at full duty (4 x 1.0 A), so only a short or a fault trips it
+    overcurrent_limit_a: float = 5.0
     brownout_v: float = 6.0
     brownout_clear_v: float = 6.4
 

@@ -296,7 +296,7 @@ def test_sustained_current_reaches_warning_then_critical_then_cools() -> None:
 def test_over_current_and_brown_out_stop_the_motors() -> None:
     runner = booted()
     fw = runner.firmware
-    runner.board.inject_current(4.5)
+    runner.board.inject_current(5.5)
     runner.run_for_ms(20)
     assert fw.core.state is S.SAFETY_DRIVER_FAULT and fw.core.reason is R.OVERCURRENT
     runner.board.clear_injected_current()

@@ -76,7 +76,7 @@ class FirmwareMachine(RuleBasedStateMachine):
     def nfault(self, driver: int, cycles: int) -> None:
         self.runner.board.nfault_inject_cycles(driver, cycles, 10_000)
 
-    @rule(amps=st.sampled_from([0.0, 2.0, 3.5, 4.5]))
+    @rule(amps=st.sampled_from([0.0, 2.0, 3.5, 5.5]))
     def current(self, amps: float) -> None:
         self.runner.board.inject_current(amps)
 
@@ -145,7 +145,7 @@ class FirmwareMachine(RuleBasedStateMachine):
             else:
                 board.nfault_inject_cycles(channel, 2, 10_000)  # a glitch: ignored
         elif fault == "overcurrent":
-            board.inject_current(4.5)
+            board.inject_current(5.5)
         elif fault == "brownout":
             board.brownout(5.5, wait_ms * 1000)
         elif fault == "deep_brownout":

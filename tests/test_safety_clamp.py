@@ -89,7 +89,9 @@ def test_limit_above_the_hard_cap_is_refused_with_a_message(value: float) -> Non
         validate_speed_limit(value)
 
 
-@pytest.mark.parametrize("value", [0.0, -0.5, 0.0004, math.nan, math.inf, -math.inf])
+@pytest.mark.parametrize(
+    "value", [0.0, -0.5, 0.0004, -1.8e305, -1e308, math.nan, math.inf, -math.inf]
+)
 def test_non_positive_tiny_or_non_finite_limit_is_refused(value: float) -> None:
     with pytest.raises(SpeedLimitError):
         validate_speed_limit(value)

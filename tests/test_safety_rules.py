@@ -495,7 +495,7 @@ def test_warning_halves_the_limit_and_clears_with_hysteresis() -> None:
 def test_critical_shuts_down_and_reset_waits_for_the_clear_threshold() -> None:
     rig = booted()
     cfg = rig.config
-    rig.plant.current_a = 3.6  # all four wheels stalled: steady state 97.6 C
+    rig.plant.current_a = 3.6  # steady state 97.6 C
     t_crit = _time_to_reach(cfg.thermal_critical_c, 3.6, cfg)
     rig.run_ms(t_crit * 1000 - 100)
     assert rig.core.state is S.SAFETY_NORMAL
@@ -517,10 +517,10 @@ def test_critical_shuts_down_and_reset_waits_for_the_clear_threshold() -> None:
 def test_instantaneous_over_current_is_a_driver_fault() -> None:
     rig = booted()
     rig.run_until(ms(205))
-    rig.plant.current_a = 4.0  # at the limit: fine
+    rig.plant.current_a = 5.0  # at the limit: fine
     rig.run_until(ms(210))
     assert rig.core.state is S.SAFETY_NORMAL
-    rig.plant.current_a = 4.5
+    rig.plant.current_a = 5.5
     rig.run_until(ms(220))
     assert rig.core.state is S.SAFETY_DRIVER_FAULT and rig.core.reason is R.OVERCURRENT
     rig.plant.current_a = 0.0

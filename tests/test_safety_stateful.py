@@ -125,7 +125,7 @@ class SafetyMachine(RuleBasedStateMachine):
         self.rig.plant.ina_fails = fails
 
     @rule(
-        current=st.sampled_from([0.0, 0.8, 2.5, 3.3, 3.99]) | st.floats(0.0, 6.0),
+        current=st.sampled_from([0.0, 0.8, 2.5, 3.3, 4.99]) | st.floats(0.0, 6.0),
         volts=st.sampled_from([7.4, 7.4, 6.3]) | st.floats(5.0, 8.4),
     )
     def power(self, current: float, volts: float) -> None:

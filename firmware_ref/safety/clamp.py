@@ -42,7 +42,12 @@ def validate_speed_limit(speed_limit_mps: float) -> float:
             f"speed limit {speed_limit_mps:g} m/s is above the {HARD_SPEED_CAP_MPS} m/s hard cap; "
             f"choose a value up to {HARD_SPEED_CAP_MPS} m/s"
         )
-    floored = math.floor(round(speed_limit_mps / SPEED_LIMIT_RESOLUTION_MPS, 6))
+    # only a positive value is converted: -1e308 / 0.001 would overflow to -inf
+    floored = (
+        math.floor(round(speed_limit_mps / SPEED_LIMIT_RESOLUTION_MPS, 6))
+        if speed_limit_mps > 0
+        else 0
+    )
     if floored <= 0:
         raise SpeedLimitError(
             f"speed limit {speed_limit_mps:g} m/s must be at least {SPEED_LIMIT_RESOLUTION_MPS} m/s"
