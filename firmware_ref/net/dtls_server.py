@@ -6,12 +6,13 @@ The caller owns the socket and the clock: it hands every datagram to
 return. It knows nothing of the safety core beyond the ControlTarget protocol, and never logs,
 stores in a repr or raises with key material.
 
-Limits, as on an ESP32-S3 with ~300 KiB of free heap (each Mbed TLS DTLS context costs ~40 KiB
-with its record buffers): at most ``max_sessions`` (4) sessions, established and in handshake
-together, and at most ``max_handshakes`` (2) handshakes in progress. A handshake that has not
-finished after ``handshake_timeout_us`` (5 s) is dropped; an established session that has sent
-nothing for ``session_idle_timeout_us`` (60 s) is dropped (clients ping to stay). Telemetry goes
-to every established session every ``telemetry_period_us`` (50 ms, 20 Hz).
+Limits, as on an ESP32-S3 with a few hundred KiB of heap (each Mbed TLS context holds input
+and output record buffers of up to 16 KiB each by default): at most ``max_sessions`` (4)
+sessions, established and in handshake together, and at most ``max_handshakes`` (2) handshakes
+in progress. A handshake not finished after ``handshake_timeout_us`` (5 s) is dropped; an
+established session that has sent nothing for ``session_idle_timeout_us`` (60 s) is dropped
+(clients ping to stay). Telemetry goes to every established session every
+``telemetry_period_us`` (50 ms, 20 Hz).
 
 Cookies first: a ClientHello from an address with no session gets a throw-away Mbed TLS
 context, cookie bound to the address; if that context answers with a HelloVerifyRequest the
