@@ -100,10 +100,12 @@ def resolve_password(
         return password
     if password_file is not None:
         return _read_password_file(password_file)
+    if ssid is None:
+        return None  # the environment variable and the prompt serve --wifi-ssid only
     env = os.environ.get(PASSWORD_ENV)
     if env is not None:
         return env
-    if ssid is not None and interactive:
+    if interactive:
         value: str = click.prompt(
             f"Wi-Fi password for {ssid!r}",
             hide_input=True,

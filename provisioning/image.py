@@ -66,8 +66,11 @@ class NvsValue:
                 raise ImageBuildError(f"an NVS {self.type} holds an integer")
             if not lo <= self.value <= hi:
                 raise ImageBuildError(f"{self.value} does not fit an NVS {self.type}")
-        elif self.type == "string" and not isinstance(self.value, str):
-            raise ImageBuildError("an NVS string holds text")
+        elif self.type == "string":
+            if not isinstance(self.value, str):
+                raise ImageBuildError("an NVS string holds text")
+            if "\x00" in self.value:
+                raise ImageBuildError("an NVS string cannot hold a NUL character")
         elif self.type == "blob" and not isinstance(self.value, bytes):
             raise ImageBuildError("an NVS blob holds bytes")
 
@@ -137,6 +140,13 @@ def _csv_rows(layout: Mapping[str, Mapping[str, NvsValue]]) -> Iterator[tuple[st
                 assert isinstance(item.value, bytes)
                 yield key, "data", "hex2bin", item.value.hex()
             else:
+                if isinstance(item.value, str) and "\n#" in item.value:
+                    # The generator's CSV reader drops every line starting with '#', even
+                    # inside a quoted value: such a string would be silently cut.
+                    raise ImageBuildError(
+                        f"{namespace}/{key} has a line starting with '#': the NVS generator "
+                        "cannot store it; change the value"
+                    )
                 yield key, "data", item.type, str(item.value)
 
 

@@ -284,3 +284,12 @@ def test_the_prompt_hides_the_password_and_asks_twice(monkeypatch: pytest.Monkey
     assert resolve_password("Lab", None, None, interactive=True) == PASSWORD
     assert seen["hide_input"] is True and seen["confirmation_prompt"] is True
     assert resolve_password(None, None, None, interactive=True) is None  # no SSID: no prompt
+
+
+def test_the_password_variable_alone_does_not_ask_for_wifi(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv("PROVISION_KEYS_WIFI_PASSWORD", PASSWORD)
+    assert run(capsys, *dry(tmp_path))[0] == 0
+    code, out, _ = run(capsys, "inspect", str(tmp_path / "nvs.bin"), "--json")
+    assert code == 0 and "wifi" not in json.loads(out)

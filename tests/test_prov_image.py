@@ -144,3 +144,11 @@ def test_compare_layouts_names_keys_not_values() -> None:
     problems = compare_layouts(want, got)
     assert problems == ["wifi/password: value differs", "x/y: not expected"]
     assert "hunter2" not in " ".join(problems)
+
+
+def test_strings_the_generator_would_cut_are_refused() -> None:
+    layout: Layout = {"ns": {"notes": NvsValue("string", "first line\n# second line")}}
+    with pytest.raises(ImageBuildError, match="ns/notes has a line starting with '#'"):
+        render_csv(layout)
+    with pytest.raises(ImageBuildError, match="NUL"):
+        NvsValue("string", "a\x00b")
