@@ -1,0 +1,83 @@
+"""Attaches the firmware's micro-ROS node to the emulated board's UART pty, boot after boot.
+
+A BoardService: it builds a fresh UrosNode (new random client key, as a rebooted ESP32) on
+every boot and feeds it the pty's bytes on the board thread; the protocol is the node's.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+from collections.abc import Callable, Mapping
+from typing import TYPE_CHECKING, Any
+
+from firmware_ref.firmware import Firmware
+from firmware_ref.uros.node import NODE_NAME, UrosConfig, UrosNode
+from firmware_ref.uros.transport import CallbackUart
+
+if TYPE_CHECKING:
+    from rig.emulator.board import EmulatedBoard
+
+
+def random_client_key() -> bytes:
+    """A non-zero 4-byte XRCE client key (micro-ROS picks a random one at every boot)."""
+    while True:
+        key = os.urandom(4)
+        if key != b"\x00\x00\x00\x00":
+            return key
+
+
+class UrosService:
+    """The micro-ROS node on the emulated board's ``uart`` pty."""
+
+    name = "uros"
+
+    def __init__(
+        self,
+        config: UrosConfig | None = None,
+        key_source: Callable[[], bytes] = random_client_key,
+    ) -> None:
+        self.config = config or UrosConfig()
+        self.key_source = key_source
+        self.node: UrosNode | None = None
+        self.boots = 0
+        self._board: EmulatedBoard | None = None
+        self._lock = threading.Lock()
+
+    def start(self, board: EmulatedBoard) -> Mapping[str, Any]:
+        self._board = board
+        board.uart_rx_handlers.append(self._received)
+        return {"uros_node": self.config.node_name or NODE_NAME}
+
+    def on_boot(self, firmware: Firmware) -> None:
+        board = self._board
+        if board is None:
+            # EmulatedBoard's first boot runs before the services start; start() is followed
+            # by another on_boot with the same firmware, which builds the node
+            return
+        with self._lock:
+            if self.node is not None:
+                self.node.stop()
+            self.boots += 1
+            node = UrosNode(
+                firmware,
+                board.scheduler,
+                CallbackUart(board.uart_write),
+                self.key_source(),
+                self.config,
+            )
+            node.start()
+            self.node = node
+
+    def _received(self, data: bytes) -> None:
+        # runs on the board thread (EmulatedBoard._uart_received posts it there)
+        node = self.node
+        if node is not None:
+            node.receive_data(data)
+
+    def stop(self) -> None:
+        with self._lock:
+            if self.node is not None:
+                self.node.stop()
+        if self._board is not None and self._received in self._board.uart_rx_handlers:
+            self._board.uart_rx_handlers.remove(self._received)
