@@ -19,7 +19,10 @@ from pathlib import Path
 from typing import IO, Any
 
 from rig.emulator.bench_api import BenchClient
+from rig.emulator.faults import BenchActions, FaultInjector
 from rig.errors import UserError
+from rig.links.dtls_client import Credentials, DtlsControlClient, load_credentials
+from rig.links.telemetry import TelemetryListener
 
 READY_KEYS = ("mac", "uart", "rom", "dtls_port", "command_port", "telemetry_port", "control")
 
@@ -93,6 +96,55 @@ class Target:
         if self._bench is None:
             self._bench = BenchClient(self.info.control)
         return self._bench
+
+    @property
+    def stepped(self) -> bool:
+        """True when time on this target moves only through :meth:`wait` (a stepped emulator)."""
+        return self.is_emulator and self.info.extra.get("clock") == "stepped"
+
+    @property
+    def actions(self) -> BenchActions:
+        """E-stop, power cycle, service action, ground truth (emulators only)."""
+        return BenchActions(self.bench())
+
+    @property
+    def faults(self) -> FaultInjector:
+        """Fault injection through the bench API (emulators only)."""
+        return FaultInjector(self.bench())
+
+    def ground_truth(self) -> dict[str, Any]:
+        """The emulator's ground truth (docs/bench-api.md, ``status``)."""
+        return self.actions.ground_truth()
+
+    def wait(self, ms: float) -> None:
+        """Let ``ms`` of board time pass: advance a stepped clock, or sleep on real time."""
+        if ms < 0:
+            raise ValueError(f"cannot wait a negative time ({ms} ms)")
+        if self.stepped:
+            self.actions.advance_ms(ms)
+        else:
+            time.sleep(ms / 1000)
+
+    def dtls_client(
+        self,
+        credentials: Credentials | str | Path,
+        identity: str | None = None,
+        role: str | None = None,
+        timeout_s: float = 5.0,
+    ) -> DtlsControlClient:
+        """A (not yet connected) DTLS control client to this target for a credentials file."""
+        creds = (
+            credentials if isinstance(credentials, Credentials) else load_credentials(credentials)
+        )
+        return DtlsControlClient.from_credentials(
+            creds, identity=identity, role=role, host=self.info.host,
+            port=self.info.dtls_port, timeout_s=timeout_s,
+        )
+
+    def telemetry_listener(self) -> TelemetryListener:
+        """Bound to the UDP port this target sends telemetry to."""
+        return TelemetryListener("127.0.0.1" if self.is_emulator else "0.0.0.0",
+                                 self.info.telemetry_port)
 
     def close(self) -> None:
         if self._bench is not None:
