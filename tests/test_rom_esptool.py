@@ -295,3 +295,21 @@ def test_rom_server_bad_arguments_are_one_line_errors(tmp_path: Path) -> None:
         )
     assert busy.returncode == 1 and "pick another --port" in busy.stderr, busy.stderr
     assert len(busy.stderr.strip().splitlines()) == 1
+
+
+def test_stub_left_running_is_found_again_and_erase_flash_works(rom: Rom) -> None:
+    rom.flash.write(0x200000, b"\x00" * 64)
+    esptool(rom.url, "read-mac", after="no-reset-stub")
+    assert rom.server.loader.stub_running
+    out = esptool(rom.url, "erase-flash").stdout
+    assert "Stub flasher is already running" in out
+    assert rom.flash.read(0x200000, 64) == b"\xff" * 64
+    assert not rom.server.loader.stub_running  # --after no-reset took it back to the ROM
+    refused = esptool(rom.url, "erase-flash", mode="no-stub", check=False)
+    assert refused.returncode != 0 and "does not support" in refused.stdout + refused.stderr
+
+
+def test_flash_status_and_sfdp_commands(rom: Rom) -> None:
+    assert "Flash memory status: 0x0200" in esptool(rom.url, "read-flash-status").stdout
+    out = esptool(rom.url, "read-flash-sfdp", "0", "4", mode="no-stub").stdout
+    assert "SFDP[0..3]: 0x53 0x46 0x44 0x50" in out
