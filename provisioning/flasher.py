@@ -112,7 +112,7 @@ class BoardInfo:
 
 def _describe(exc: BaseException) -> str:
     text = str(exc).strip().splitlines()
-    return text[0] if text else type(exc).__name__
+    return text[0].rstrip(".") if text else type(exc).__name__
 
 
 class EsptoolBoard:

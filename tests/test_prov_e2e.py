@@ -208,3 +208,58 @@ def test_no_stub_after_a_stub_session_and_a_faster_baud(rom: RomServer, tmp_path
     assert again.returncode == 0, again.stderr
     assert "stub already running" in again.stderr
     assert inspect_json(rom.flash)["safety"]["speed_lim"]["value"] == 300
+
+
+def test_board_lost_mid_write_says_partial_and_a_rerun_provisions_it(tmp_path: Path) -> None:
+    from provisioning.errors import BoardError, BoardState
+    from provisioning.flasher import EsptoolBoard
+    from provisioning.flow import ProvisionRequest, provision_board
+    from provisioning.image import read_layout
+
+    flash = tmp_path / "flash.bin"
+
+    def start() -> tuple[subprocess.Popen[str], str]:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "rig", "rom-server", "--flash", str(flash), "--mac", MAC],
+            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
+        )  # fmt: skip
+        assert proc.stdout is not None
+        return proc, json.loads(proc.stdout.readline())["rom"]
+
+    class PullThePlug:
+        def __init__(self, proc: subprocess.Popen[str]) -> None:
+            self.proc = proc
+
+        def step(self, message: str) -> None:
+            pass
+
+        def progress(self, phase: str, done: int, total: int) -> None:
+            if phase == "flashing" and done >= 4096 and self.proc.poll() is None:
+                self.proc.kill()
+                self.proc.wait(timeout=10)
+
+    proc, url = start()
+    try:
+        request = ProvisionRequest(operator_names=("alice",), credentials_out=tmp_path / "c.json")
+        with pytest.raises(BoardError) as info, EsptoolBoard(url, stub=False) as board:
+            provision_board(board, request, PullThePlug(proc))
+        assert info.value.state is BoardState.PARTIAL
+        assert "may hold a partial image: re-run the same command" in str(info.value)
+        assert not (tmp_path / "c.json").exists()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.wait(timeout=10)
+
+    proc, url = start()  # the board powered up again, same flash
+    try:
+        with EsptoolBoard(url) as board:
+            result = provision_board(board, request)
+        nvs = read_layout(flash.read_bytes()[0x9000 : 0x9000 + 0x6000])
+        assert nvs["security"]["dtls_psk"].value == result.credentials.psk_store()[IDENTITY]
+        assert load_credentials(tmp_path / "c.json").psk_store()["op-alice"] == (
+            nvs["operators"]["key0"].value
+        )
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=20)
