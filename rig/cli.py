@@ -23,6 +23,7 @@ COMMANDS: dict[str, str] = {
     "bench-io": "rig.commands.bench_io:bench_io",
     "send": "rig.commands.send:send",
     "telemetry": "rig.commands.telemetry:telemetry",
+    "uros": "rig.commands.uros:uros",
 }
 
 

@@ -16,6 +16,7 @@ from typing import IO, Any
 
 from rig.emulator.api_ops import make_handlers
 from rig.emulator.board import EmulatedBoard, EmulatorError, EmulatorOptions
+from rig.emulator.uros_service import default_services
 
 log = logging.getLogger("rig.emulator")
 
@@ -34,7 +35,7 @@ def run_emulator(options: EmulatorOptions, ready_out: IO[str] | None = None) -> 
 
     previous = {sig: signal.signal(sig, request_stop) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
-        board = EmulatedBoard(options)
+        board = EmulatedBoard(options, services=default_services())
         board.start(make_handlers(board))
         try:
             out.write(json.dumps(board.ready()) + "\n")
@@ -66,7 +67,7 @@ class InProcessEmulator:
     """An emulated board in this process (no subprocess, no signals): for fast tests."""
 
     def __init__(self, options: EmulatorOptions) -> None:
-        self.board = EmulatedBoard(options)
+        self.board = EmulatedBoard(options, services=default_services())
 
     def __enter__(self) -> InProcessEmulator:
         self.board.start(make_handlers(self.board))

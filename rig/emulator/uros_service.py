@@ -16,7 +16,7 @@ from firmware_ref.uros.node import NODE_NAME, UrosConfig, UrosNode
 from firmware_ref.uros.transport import CallbackUart
 
 if TYPE_CHECKING:
-    from rig.emulator.board import EmulatedBoard
+    from rig.emulator.board import BoardService, EmulatedBoard
 
 
 def random_client_key() -> bytes:
@@ -81,3 +81,8 @@ class UrosService:
                 self.node.stop()
         if self._board is not None and self._received in self._board.uart_rx_handlers:
             self._board.uart_rx_handlers.remove(self._received)
+
+
+def default_services() -> list[BoardService]:
+    """What ``rig emulate`` attaches to every emulated board: the micro-ROS node."""
+    return [UrosService()]
