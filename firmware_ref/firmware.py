@@ -7,7 +7,7 @@ nothing of the bench, the emulator or any transport (channels call it with a ``s
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
 from firmware_ref.board import BoardIO
@@ -107,6 +107,7 @@ class Firmware:
         self._ticks_since_range = 0
         self._ticks_since_imu = 0
         self._on_tick: list[Callable[[], None]] = []
+        self._imu_steps: Iterator[int] = iter(())
 
     # boot ---------------------------------------------------------------------------------
     def boot(self) -> None:
@@ -124,7 +125,16 @@ class Firmware:
             self.config.control_period_us, self.control_tick, "control_loop"
         )
         self._timers.append(self.control_timer)
-        self.imu.start(self.scheduler)
+        self._imu_steps = self.imu.init_steps()
+        self._imu_step()
+
+    def _imu_step(self) -> None:
+        # driven here rather than by Bno055.start so shutdown() can cancel it
+        try:
+            delay = next(self._imu_steps)
+        except (StopIteration, OSError):
+            return  # ready, or failed (the IMU is not a safety input: status shows it)
+        self._timers.append(self.scheduler.call_later(delay, self._imu_step, "bno055_init"))
 
     def _init_i2c_chips(self) -> None:
         # a chip that fails here is retried by the loop; until then its reads count as failed
@@ -146,7 +156,7 @@ class Firmware:
         """Power off: stop timers and the ISR (the emulator tears a board down this way)."""
         for timer in self._timers:
             timer.cancel()
-        self.core.watchdog.disarm()
+        self.core.power_off()
         self.io.estop_button.set_edge_callback(None)
         self.outputs.motor_stop_all()
         self.outputs.set_relay_coils(False, False)

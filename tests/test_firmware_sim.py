@@ -328,3 +328,21 @@ def test_ina219_that_stops_answering_is_a_driver_fault() -> None:
     runner.board.i2c_nack(INA219_ADDR)
     runner.run_for_ms(40)
     assert runner.firmware.core.reason is R.POWER_MONITOR_FAILED
+
+
+@pytest.mark.req("SAFE-RECOVERY")
+def test_a_power_cycle_leaves_no_timer_of_the_old_firmware_behind() -> None:
+    runner = booted()
+    runner.board.press_button()
+    runner.run_for_ms(100)
+    runner.board.release_button()
+    runner.run_for_ms(100)
+    assert runner.firmware.core.state is S.SAFETY_RECOVERY_PENDING
+    fw = runner.power_cycle()
+    runner.run_for_ms(150)
+    assert fw.core.state is S.SAFETY_NORMAL
+    for _ in range(120):  # past the old recovery deadline, driving all along
+        fw.cmd_vel_callback("uros", 0.2, 0.0, 0.0)
+        runner.run_for_ms(100)
+    assert fw.core.state is S.SAFETY_NORMAL and fw.core.relay_fault_count == 0
+    assert moving(runner)

@@ -189,5 +189,7 @@ FirmwareMachine.TestCase.settings = settings(
     suppress_health_check=[HealthCheck.too_slow],
 )
 TestFirmwareStateMachine = FirmwareMachine.TestCase
+# 4-10 s on a busy 2-core box
+TestFirmwareStateMachine = pytest.mark.slow(TestFirmwareStateMachine)
 for _req in ("SAFE-ESTOP", "SAFE-RELAY", "SAFE-NFAULT", "SAFE-WATCHDOG"):
     TestFirmwareStateMachine = pytest.mark.req(_req)(TestFirmwareStateMachine)

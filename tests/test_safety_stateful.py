@@ -214,5 +214,7 @@ SafetyMachine.TestCase.settings = settings(
     suppress_health_check=[HealthCheck.too_slow],
 )
 TestSafetyStateMachine = SafetyMachine.TestCase
+# 4-10 s on a busy 2-core box
+TestSafetyStateMachine = pytest.mark.slow(TestSafetyStateMachine)
 for _req in ("SAFE-CLAMP", "SAFE-ESTOP", "SAFE-RECOVERY", "SAFE-RELAY"):
     TestSafetyStateMachine = pytest.mark.req(_req)(TestSafetyStateMachine)

@@ -217,6 +217,13 @@ class SafetyCore:
         else:
             self._start_self_test(S.SAFETY_NORMAL, R.BOOT, "firmware")
 
+    def power_off(self) -> None:
+        """Cancel every one-shot (debounce, recovery window, watchdog): a dead core must not
+        act on the pins of the board the next power cycle boots on."""
+        self.debouncer.cancel()
+        self.watchdog.disarm()
+        self._cancel_recovery_timer()
+
     # inputs -------------------------------------------------------------------------------
     def button_edge(self, pressed: bool) -> None:
         """The E-stop GPIO ISR (every edge, bounces included)."""

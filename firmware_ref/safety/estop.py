@@ -48,6 +48,11 @@ class EstopDebouncer:
             self._timer.cancel()
         self._timer = self._scheduler.call_later(self._debounce_us, self._settled, "estop_debounce")
 
+    def cancel(self) -> None:
+        if self._timer is not None:
+            self._timer.cancel()
+        self._timer = None
+
     def _settled(self) -> None:
         self._timer = None
         if self.raw_pressed != self.pressed:
