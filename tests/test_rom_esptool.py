@@ -313,3 +313,22 @@ def test_flash_status_and_sfdp_commands(rom: Rom) -> None:
     assert "Flash memory status: 0x0200" in esptool(rom.url, "read-flash-status").stdout
     out = esptool(rom.url, "read-flash-sfdp", "0", "4", mode="no-stub").stdout
     assert "SFDP[0..3]: 0x53 0x46 0x44 0x50" in out
+
+
+def test_a_loader_exception_drops_the_session_not_the_server(rom: Rom) -> None:
+    real = rom.server.loader.receive_data
+    calls = {"n": 0}
+
+    def flaky(data: bytes) -> list[Event]:
+        calls["n"] += 1
+        if calls["n"] == 1:
+            raise RuntimeError("injected loader bug")
+        return real(data)
+
+    rom.server.loader.receive_data = flaky  # type: ignore[method-assign]
+    host, port = rom.url.removeprefix("socket://").split(":")
+    with socket.create_connection((host, int(port)), timeout=5) as s:
+        s.sendall(b"\xc0\x00\x08\x00\x00\x00\x00\x00\x00\xc0")
+        assert s.recv(100) == b""  # the server hung up on this session
+    assert rom.server.client_errors == ["RuntimeError: injected loader bug"]
+    assert "aa:bb:cc:dd:ee:fe" in esptool(rom.url, "read-mac", mode="no-stub").stdout

@@ -103,7 +103,8 @@ class RomServer:
         self._stopping = False
         self.url = ""
         self.connections = 0
-        self.failure: BaseException | None = None
+        self.failure: BaseException | None = None  # the serving thread died of this
+        self.client_errors: list[str] = []  # sessions dropped because the loader raised
 
     # -- lifecycle ----------------------------------------------------------------
 
@@ -248,9 +249,19 @@ class RomServer:
             return
         if not data:
             return
-        with self._lock:
-            events = self.loader.receive_data(data)
-            self._out += self.loader.data_to_send()
+        try:
+            with self._lock:
+                events = self.loader.receive_data(data)
+                self._out += self.loader.data_to_send()
+        except Exception as exc:
+            # A loader bug must cost one client its session, not the board its ROM port.
+            log.exception("ROM loader failed on received data; dropping the session")
+            self.client_errors.append(f"{type(exc).__name__}: {exc}")
+            with self._lock:
+                self.loader.connection_made()
+            if self._client is not None:
+                self._drop_client()
+            return
         self._writable()
         for event in events:
             self._dispatch(event)
