@@ -312,6 +312,7 @@ class EmulatedBoard:
                 self._service_keys.update(service.start(self))
                 with self.lock:
                     service.on_boot(self.firmware)
+            self._log_boot()
         except NetHostError as exc:
             self.stop()
             raise EmulatorError(str(exc)) from None
@@ -406,27 +407,32 @@ class EmulatedBoard:
             if self.net is not None:
                 self.net.stack = self._stack
                 self.net.telemetry_dest = (self.options.host, self.telemetry_port)
-            if self.settings.provisioned:
-                assert self.settings.robot_psk is not None
-                log.warning(
-                    "boot %d: provisioned as %s (%d operator identities, allow-list %s, "
-                    "speed limit %.2f m/s); DTLS on",
-                    boot,
-                    self.settings.robot_psk.identity,
-                    len(self.settings.operator_psks),
-                    "off" if self.settings.allowlist is None else len(self.settings.allowlist),
-                    self.settings.speed_limit_mps,
-                )
-            else:
-                log.warning(
-                    "boot %d: this board was never provisioned: no PSK in NVS, so it serves no "
-                    "DTLS; run provision-keys --port <rom>",
-                    boot,
-                )
-            if self._started:
+            if self.net is not None:
+                self._log_boot()
+            if self.net is not None:
                 for service in self.services:
                     service.on_boot(firmware)
             return firmware
+
+    def _log_boot(self) -> None:
+        boot = self.boots
+        if self.settings.provisioned:
+            assert self.settings.robot_psk is not None
+            log.warning(
+                "boot %d: provisioned as %s (%d operator identities, allow-list %s, "
+                "speed limit %.2f m/s); DTLS on",
+                boot,
+                self.settings.robot_psk.identity,
+                len(self.settings.operator_psks),
+                "off" if self.settings.allowlist is None else len(self.settings.allowlist),
+                self.settings.speed_limit_mps,
+            )
+        else:
+            log.warning(
+                "boot %d: this board was never provisioned: no PSK in NVS, so it serves no "
+                "DTLS; run provision-keys --port <rom>",
+                boot,
+            )
 
     def _power_off_locked(self) -> None:
         """Firmware off (motors stopped, relay coils off); the network answers nothing."""
