@@ -3,7 +3,9 @@ answers in well-formed frames, and says clearly when it refused something."""
 
 from __future__ import annotations
 
+import random
 import struct
+import time
 import zlib
 
 from hypothesis import HealthCheck, given, settings
@@ -123,3 +125,21 @@ def test_single_byte_flips_in_a_checksummed_block_are_all_reported() -> None:
         assert failures, f"flip at {i} went unnoticed"
         caught += 1
     assert caught > 10
+
+
+def test_a_megabyte_of_noise_is_digested_quickly() -> None:
+    noise = random.Random(1).randbytes(1 << 20)
+    h = Host(flash_size=1 << 20)
+    t0 = time.perf_counter()
+    for start in range(0, len(noise), 4096):
+        _check_output(h, h.feed(noise[start : start + 4096]))
+    assert time.perf_counter() - t0 < 10  # linear work, no retries, no stalls
+    assert h.events  # the noise was reported, not silently swallowed
+
+
+def test_a_hostile_read_window_is_capped() -> None:
+    h = Host(flash_size=4 << 20)
+    h.start_stub()
+    out = h.feed(request(p.READ_FLASH, struct.pack("<IIII", 0, 4 << 20, 0x1000, 0xFFFFFFFF)))
+    frames = SlipDecoder().feed(out)
+    assert len(frames) == 1 + p.READ_FLASH_MAX_IN_FLIGHT
