@@ -18,7 +18,14 @@ import click
 from firmware_ref.partitions import DEFAULT_NVS_SIZE
 from provisioning.errors import ProvisioningError, ValidationError
 from provisioning.flasher import AFTER_MODES, BEFORE_MODES, EsptoolBoard
-from provisioning.flow import DTLS_PORT, ProvisionRequest, ProvisionResult, dry_run, provision_board
+from provisioning.flow import (
+    DTLS_PORT,
+    ProvisionRequest,
+    ProvisionResult,
+    check_rotate_alone,
+    dry_run,
+    provision_board,
+)
 from provisioning.identity import MacAddress
 from provisioning.inspect import (
     Source,
@@ -234,6 +241,11 @@ def run_provision(**opts: Any) -> None:
     names = list(opts["operators"])
     if opts["operators_file"] is not None:
         names.extend(read_operators_file(opts["operators_file"]))
+    # Said before any password prompt, whose answer would be thrown away.
+    check_rotate_alone(
+        bool(opts["rotate"]),
+        bool(names) or opts["wifi_ssid"] is not None or opts["speed_limit"] is not None,
+    )
     password = resolve_password(
         opts["wifi_ssid"],
         opts["wifi_password"],

@@ -73,15 +73,18 @@ class ProvisionRequest:
         validate_operators(self.operator_names)
         if (self.wifi_ssid is None) != (self.wifi_password is None):
             raise ValidationError("give both --wifi-ssid and a Wi-Fi password, or neither")
-        if self.rotate and (
-            self.operator_names or self.speed_lim_mm_s is not None or self.wifi_ssid is not None
-        ):
-            raise ValidationError(
-                "--rotate changes only the robot key and keeps everything else: drop the "
-                "Wi-Fi, operator and speed-limit options (or provision without --rotate)"
-            )
+        others = (self.operator_names, self.speed_lim_mm_s, self.wifi_ssid)
+        check_rotate_alone(self.rotate, any(o not in ((), None) for o in others))
         if self.credentials_out is not None:
             check_target(self.credentials_out, self.force)
+
+
+def check_rotate_alone(rotate: bool, other_settings: bool) -> None:
+    if rotate and other_settings:
+        raise ValidationError(
+            "--rotate changes only the robot key and keeps everything else: drop the "
+            "Wi-Fi, operator and speed-limit options (or provision without --rotate)"
+        )
 
 
 class Reporter(Protocol):
