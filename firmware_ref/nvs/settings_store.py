@@ -298,5 +298,24 @@ class NvsSettingsStore:
             raise ValueError("Wi-Fi SSID must be 1..32 bytes")
         if not valid_wifi_password(password):
             raise ValueError("Wi-Fi password must be 8..63 printable characters or 64 hex digits")
+        previous = self._get(NS_WIFI, KEY_WIFI_SSID)
         self._set(NS_WIFI, KEY_WIFI_SSID, ItemType.SZ, ssid)
-        self._set(NS_WIFI, KEY_WIFI_PASSWORD, ItemType.SZ, password)
+        try:
+            self._set(NS_WIFI, KEY_WIFI_PASSWORD, ItemType.SZ, password)
+        except SettingsPersistError:
+            self._undo_wifi_ssid(previous)
+            raise
+
+    def _undo_wifi_ssid(self, previous: tuple[ItemType, NvsValue] | None) -> None:
+        """The pair is saved completely or not at all: put the old SSID back, and if even that
+        fails, drop the old password so no mixed pair is ever read (half = no credential)."""
+        try:
+            if previous is None:
+                self.nvs.erase_key(NS_WIFI, KEY_WIFI_SSID)
+            else:
+                self.nvs.set(NS_WIFI, KEY_WIFI_SSID, previous[0], previous[1])
+        except NvsError:
+            try:
+                self.nvs.erase_key(NS_WIFI, KEY_WIFI_PASSWORD)
+            except NvsError:
+                pass  # the flash refuses everything: the next boot re-validates what it finds
