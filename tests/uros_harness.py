@@ -6,13 +6,14 @@ from __future__ import annotations
 import random
 from dataclasses import dataclass, field
 
+from xrce_link import LossyLink
+
 from firmware_ref.config import DEFAULT_CONFIG, FirmwareConfig
 from firmware_ref.uros.node import UrosConfig, UrosNode
 from firmware_ref.uros.transport import BufferUart
-from firmware_ref.xrce.session import Agent, DataWritten, Event
-from firmware_ref.xrce.types import message_type_by_dds_name
+from firmware_ref.xrce.session import Agent, DataWritten, Event, split_sample_identity
+from firmware_ref.xrce.types import TWIST, ServiceType, message_type_by_dds_name
 from rig.sim.runner import SimRunner
-from xrce_link import LossyLink
 
 
 @dataclass
@@ -107,3 +108,32 @@ def make_uros_bench(
         LossyLink(rng, bit_error_rate, drop_rate),
         LossyLink(random.Random(seed + 1), bit_error_rate, drop_rate),
     )
+
+
+def cmd_vel(bench: UrosBench, vx: float = 0.0, vy: float = 0.0, wz: float = 0.0) -> int:
+    """One /cmd_vel from the agent side; returns how many readers took it."""
+    data = TWIST.encode({"linear": {"x": vx, "y": vy}, "angular": {"z": wz}})
+    return bench.agent.publish("rt/cmd_vel", data, bench.now_us)
+
+
+def call(
+    bench: UrosBench, service: str, st: ServiceType, request: dict[str, object], timeout_ms: float
+) -> dict[str, object] | None:
+    """Call a service through the agent core; the decoded response, or None on timeout."""
+    seq = bench.agent.call_service(service, st.request.encode(request), bench.now_us)
+    assert seq is not None, f"{service}: no replier with an active READ_DATA"
+    start = len(bench.events)
+
+    def reply() -> bytes | None:
+        for e in bench.events[start:]:
+            if isinstance(e, DataWritten) and e.topic_name == service:
+                got, payload = split_sample_identity(e.data)
+                if got == seq:
+                    return payload
+        return None
+
+    if not bench.run_until(lambda: reply() is not None, timeout_ms):
+        return None
+    payload = reply()
+    assert payload is not None
+    return st.response.decode(payload)
