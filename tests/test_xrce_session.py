@@ -586,3 +586,37 @@ def test_counters_for_rig_uros_stats() -> None:
     assert agent["crc_errors"] + client["crc_errors"] > 0
     assert client["frames_out"] >= agent["frames_in"]
     assert set(agent) == set(client)
+
+
+def test_driving_both_ends_by_their_deadlines_only() -> None:
+    """A scheduler that wakes only at next_deadline_us (and on data) still logs in, creates,
+    delivers and detects a dead agent, with few wake-ups."""
+    b = make_bench()
+    b.client.connect(0)
+    wakeups = 0
+
+    def run_until(pred: object, limit_us: int) -> None:
+        nonlocal wakeups
+        assert callable(pred)
+        end = b.now_us + limit_us
+        while not pred():
+            agent_due = b.agent.next_deadline_us() if b.agent_alive else None
+            ends = [b.client.next_deadline_us(), agent_due, end]
+            due = min(d for d in ends if d is not None)
+            # After a poll no end may ask to be woken in the past: that would spin.
+            assert due > b.now_us or wakeups == 0, f"deadline {due} not after {b.now_us}"
+            b.now_us = max(b.now_us, due)
+            assert b.now_us < end, "stalled"
+            wakeups += 1
+            b.step(0)  # poll both, move bytes, zero time
+
+    run_until(lambda: b.client.established, 1_000_000)
+    for object_id, rep in NODE_ENTITIES:
+        req = b.client.create_entity(object_id, rep, b.now_us)
+        b.step(0)
+        run_until(lambda req=req: req in _created(b), 1_000_000)
+    start = b.now_us
+    b.agent_alive = False
+    run_until(lambda: any(isinstance(e, SessionLost) for e in b.client_events), 3_000_000)
+    assert b.now_us - start == 2_000_000
+    assert wakeups < 40

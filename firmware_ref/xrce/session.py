@@ -559,7 +559,24 @@ class ClientSession:
     def receive_data(self, data: bytes, now_us: int) -> None:
         for frame in self.decoder.feed(data):
             self._handle_message(frame.payload, now_us)
+        if self.established:
+            self._drain_backlog(now_us)  # an ACKNACK may have freed history slots
         self._ep.flush(now_us)
+
+    def next_deadline_us(self) -> int | None:
+        """When :meth:`poll` next has timed work to do (a scheduler may sleep until then;
+        receiving data never needs to wait for it)."""
+        cfg = self.config
+        if not self.established:
+            return self._next_attempt_us
+        ping_due = max(self._last_rx_us, self._last_ping_us) + cfg.ping_after_silence_us
+        deadlines = [self._last_rx_us + cfg.agent_timeout_us, ping_due]
+        deadlines += [p.deadline_us for p in self._pending.values()]
+        for stream in self._ep.streams.out_rel.values():
+            hb = stream.next_deadline_us()
+            if hb is not None:
+                deadlines.append(hb)
+        return min(deadlines)
 
     def poll(self, now_us: int) -> None:
         """Run timers: connect retries, entity timeouts, liveness pings, heartbeats."""
@@ -1045,6 +1062,16 @@ class Agent:
     def poll(self, now_us: int) -> None:
         for session in list(self.sessions.values()):
             session.drain(now_us)
+
+    def next_deadline_us(self) -> int | None:
+        """When :meth:`poll` next has timed work (HEARTBEATs of unacknowledged streams)."""
+        deadlines = [
+            d
+            for session in self.sessions.values()
+            for stream in session.endpoint.streams.out_rel.values()
+            if (d := stream.next_deadline_us()) is not None
+        ]
+        return min(deadlines) if deadlines else None
 
     def data_to_send(self) -> bytes:
         out = bytes(self._out)
