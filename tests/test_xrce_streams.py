@@ -197,11 +197,15 @@ def test_fragment_chain_with_a_lost_piece_waits_then_completes() -> None:
 
 def test_broken_fragment_chain_is_dropped_not_stuck() -> None:
     inp = ReliableInputStream(0x80)
-    frag = bytes([13, 0x01, 2, 0]) + b"ab"  # not last
-    inp.receive(0, frag, 0)
-    got = inp.receive(1, _sub(1), 0)  # a plain message where the chain should continue
+    first = bytes([13, 0x01, 2, 0]) + b"ab"  # not last
+    inp.receive(0, first, 0)
+    inp.receive(1, first, 0)
+    got = inp.receive(2, _sub(1), 0)  # a plain message where the chain should continue
     assert inp.reassembly_errors == 1
-    assert len(got) == 1 and got[0].data == _sub(1)
+    assert [d.data for d in got] == [_sub(1)]
+    # Reassembly starts afresh after the break: a one-piece chain is whole.
+    got = inp.receive(3, bytes([13, 0x03, 2, 0]) + b"yz", 0)
+    assert [(d.data, d.reassembled) for d in got] == [(b"yz", True)]
 
 
 @given(

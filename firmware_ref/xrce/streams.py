@@ -305,11 +305,13 @@ class ReliableInputStream:
                     break
                 seq = seq_add(seq, 1)
             if not complete:
-                if frag_chain_broken(self, seq):
-                    # A non-fragment message inside a chain: the chain can never complete.
+                if seq in self._stored:
+                    # A plain message where the chain should go on: it can never complete.
+                    # Drop the whole partial chain, then deliver from that message on.
                     self.reassembly_errors += 1
-                    self._stored.pop(nxt)
-                    self.last_handled = nxt
+                    for s in range(seq_sub(seq, nxt)):
+                        self._stored.pop(seq_add(nxt, s), None)
+                    self.last_handled = seq_sub(seq, 1)
                     continue
                 return out
             for s in range(seq_sub(seq, nxt) + 1):
@@ -348,7 +350,3 @@ class ReliableInputStream:
     @property
     def up_to_date(self) -> bool:
         return self.last_announced == self.last_handled
-
-
-def frag_chain_broken(stream: ReliableInputStream, seq: int) -> bool:
-    return seq in stream._stored and stream._fragment_info(seq) is None
