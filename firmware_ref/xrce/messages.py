@@ -1111,9 +1111,10 @@ class RawSubmessage:
         cls = SUBMESSAGE_TYPES.get(self.submessage_id)
         if cls is None:
             raise MessageError(f"unknown submessage id {self.submessage_id}")
-        # The payload is read in place so alignment stays relative to the message origin.
-        pad = bytes(self.payload_offset)
-        r = CdrReader(pad + self.payload, self.little_endian, start=self.payload_offset)
+        # Only the offset modulo the largest alignment (8) matters; a full-size pad would make
+        # a message of many small submessages quadratic.
+        lead = self.payload_offset % 8
+        r = CdrReader(bytes(lead) + self.payload, self.little_endian, start=lead)
         flags = self.flags & ~FLAG_ENDIANNESS
         try:
             msg = cls.read_payload(r, flags)
