@@ -70,6 +70,11 @@ SERVICE_RESET = "/safety/reset"
 SERVICE_SET_SPEED_LIMIT = "/safety/set_speed_limit"
 SERVICE_GET_SPEED_LIMIT = "/safety/get_speed_limit"
 
+# Odometry (704 bytes, two fragments at MTU 512) gets a reliable output stream of its own:
+# on a noisy link its frames need many tries, and in the shared 4-slot history they would
+# hold back /emergency_stop_state, service replies and CREATEs behind them.
+STREAM_ID_RELIABLE_BULK = 0x81
+
 # HC-SR04-class module: about 15 degrees of beam
 ULTRASONIC_FOV_RAD = math.radians(15.0)
 _DEG_TO_RAD = math.pi / 180.0
@@ -86,7 +91,10 @@ class UrosConfig:
     odom_period_us: int = 100_000  # 10 Hz: two reliable fragments each at MTU 512
     state_period_us: int = 1_000_000  # /emergency_stop_state and /safety_state keep-alive
     entity_retry_us: int = 200_000  # wait after a failed CREATE before trying it again
-    session: ClientConfig = field(default_factory=ClientConfig)
+    # rmw_microxrcedds waits 1 s for a CREATE's STATUS; the reliable stream delivers the
+    # CREATE anyway, and on a noisy link (a 230-byte replier CREATE survives 1 % byte errors
+    # one try in ten, a heartbeat apart) a short timeout only piles duplicates into the history
+    session: ClientConfig = field(default_factory=lambda: ClientConfig(entity_timeout_us=5_000_000))
 
     def __post_init__(self) -> None:
         for name in (
@@ -123,13 +131,10 @@ class _Publisher:
     mt: MessageType
     qos: Qos
     period_us: int
+    stream_id: int
     writer: ObjectId | None = None
     next_due_us: int = 0
     pending: bytes | None = None  # latest reliable sample still waiting for history room
-
-    @property
-    def stream_id(self) -> int:
-        return STREAM_ID_RELIABLE if self.qos.reliable else STREAM_ID_BEST_EFFORT
 
 
 @dataclass(frozen=True)
@@ -176,12 +181,20 @@ class UrosNode:
         self._pose = [0.0, 0.0, 0.0]  # x, y, yaw integrated from the wheel encoders
         self._odom_last_us: int | None = None
         self.publishers: dict[str, _Publisher] = {
-            TOPIC_RANGE: _Publisher(TOPIC_RANGE, RANGE, BEST_EFFORT, cfg.range_period_us),
-            TOPIC_IMU: _Publisher(TOPIC_IMU, IMU, BEST_EFFORT, cfg.imu_period_us),
-            TOPIC_ODOM: _Publisher(TOPIC_ODOM, ODOMETRY, RELIABLE, cfg.odom_period_us),
-            TOPIC_ESTOP: _Publisher(TOPIC_ESTOP, BOOL, RELIABLE, cfg.state_period_us),
+            TOPIC_RANGE: _Publisher(
+                TOPIC_RANGE, RANGE, BEST_EFFORT, cfg.range_period_us, STREAM_ID_BEST_EFFORT
+            ),
+            TOPIC_IMU: _Publisher(
+                TOPIC_IMU, IMU, BEST_EFFORT, cfg.imu_period_us, STREAM_ID_BEST_EFFORT
+            ),
+            TOPIC_ODOM: _Publisher(
+                TOPIC_ODOM, ODOMETRY, RELIABLE, cfg.odom_period_us, STREAM_ID_RELIABLE_BULK
+            ),
+            TOPIC_ESTOP: _Publisher(
+                TOPIC_ESTOP, BOOL, RELIABLE, cfg.state_period_us, STREAM_ID_RELIABLE
+            ),
             TOPIC_SAFETY_STATE: _Publisher(
-                TOPIC_SAFETY_STATE, STRING, RELIABLE, cfg.state_period_us
+                TOPIC_SAFETY_STATE, STRING, RELIABLE, cfg.state_period_us, STREAM_ID_RELIABLE
             ),
         }
         self.services: dict[str, _Service] = {
