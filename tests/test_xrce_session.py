@@ -620,3 +620,16 @@ def test_driving_both_ends_by_their_deadlines_only() -> None:
     run_until(lambda: any(isinstance(e, SessionLost) for e in b.client_events), 3_000_000)
     assert b.now_us - start == 2_000_000
     assert wakeups < 40
+
+
+def test_a_client_that_never_acknowledges_cannot_grow_the_agent() -> None:
+    agent = Agent()
+    agent.receive_data(_raw_login(CreateClient(b"abcd", 0x81, 508)), 0)
+    rep = ObjectRepresentation.binary(ParticipantBinary("n"))
+    for i in range(1_000):
+        msg = encode_message(MessageHeader(0x81, 0x80, i), [Create(10 + i, P, rep)])
+        agent.receive_data(encode_frame(msg, 1, 0), i)
+        agent.data_to_send()
+    (session,) = agent.sessions.values()
+    assert len(session.backlog) == 256
+    assert agent.counters()["dropped_writes"] == 1_000 - 16 - 256

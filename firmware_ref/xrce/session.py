@@ -84,7 +84,8 @@ from firmware_ref.xrce.streams import (
 )
 
 US_PER_MS = 1_000
-SAMPLE_IDENTITY_SIZE = 24  # GUID 16 + sequence number (i32 high, u32 low)
+SAMPLE_IDENTITY_SIZE = 24
+AGENT_REPLY_BACKLOG = 256  # GUID 16 + sequence number (i32 high, u32 low)
 
 
 class XrceSessionError(RuntimeError):
@@ -810,7 +811,9 @@ class AgentSession:
         )
         self.entities: dict[ObjectId, AgentEntity] = {}
         self.read_requests: dict[ObjectId, _ReadRequest] = {}
-        self.backlog: deque[tuple[int, Submessage]] = deque()
+        # Replies waiting for history room; bounded so a client that never acknowledges
+        # cannot grow the agent without limit (the oldest replies go first).
+        self.backlog: deque[tuple[int, Submessage]] = deque(maxlen=AGENT_REPLY_BACKLOG)
         self.pending_samples: dict[ObjectId, deque[bytes]] = {}
         self.last_rx_us = 0
 
@@ -820,6 +823,8 @@ class AgentSession:
     def _reply(self, in_stream: int, sub: Submessage, now_us: int) -> None:
         """Answer on the output stream with the id the request came in on."""
         if self.backlog or not self.endpoint.send(in_stream, sub, now_us, count_drop=False):
+            if len(self.backlog) == self.backlog.maxlen:
+                self.endpoint.stats.dropped_writes += 1
             self.backlog.append((in_stream, sub))
 
     def drain(self, now_us: int) -> None:
