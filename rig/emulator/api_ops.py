@@ -98,6 +98,8 @@ class BenchOps:
             "power_cycle": self.power_cycle,
             "events": self.events,
             "counters": self.counters,
+            "motors": self.motors,
+            "dtls_sessions": self.dtls_sessions,
         }
         out: dict[str, Handler] = {name: self._on_board(fn) for name, fn in on_board.items()}
         # these step the board themselves (a stepped advance runs timers on the board thread)
@@ -201,6 +203,35 @@ class BenchOps:
                 "counters": dict(vars(s.counters)),
             }
         return body
+
+    def motors(self, args: dict[str, Any]) -> dict[str, Any]:
+        """Just the signed drive reaching each motor: a cheap probe for latency measurements."""
+        return {
+            "now_us": self.board.clock.now_us(),
+            "drive": [round(d, 6) for d in self.board.sim.motor_drive_duties()],
+        }
+
+    def dtls_sessions(self, args: dict[str, Any]) -> dict[str, Any]:
+        """The DTLS server's sessions (no key material): who, which suite, handshake time."""
+        net = self.board.net
+        dtls = None if net is None else net.stack.dtls
+        if dtls is None:
+            return {"serving": False, "sessions": []}
+        return {
+            "serving": True,
+            "sessions": [
+                {
+                    "address": f"{s.address[0]}:{s.address[1]}",
+                    "identity": s.identity,
+                    "cipher": s.cipher,
+                    "established": s.established,
+                    "handshake_us": s.handshake_us,
+                    "holds_authority": s.holds_authority,
+                    "resumed": s.resumed,
+                }
+                for s in dtls.sessions()
+            ],
+        }
 
     def counters(self, args: dict[str, Any]) -> dict[str, Any]:
         b = self.board
