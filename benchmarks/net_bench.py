@@ -18,8 +18,7 @@ from pathlib import Path
 
 from firmware_ref.net import control_proto as cp
 from rig.emulator.bench_api import BenchClient
-from rig.links.dtls_client import DtlsControlClient, load_credentials
-from rig.links.dtls_client import Credential
+from rig.links.dtls_client import Credential, DtlsControlClient, load_credentials
 from rig.net_bench import (
     OPENSSL_CIPHERS,
     Latency,
