@@ -195,7 +195,7 @@ class SpawnedEmulator(Target):
         mac: str | None = None,
         extra_args: list[str] | None = None,
         timeout_s: float = 30.0,
-        stderr: IO[str] | None = None,
+        stderr: IO[str] | int | None = None,
     ) -> SpawnedEmulator:
         temp = None
         if state_dir is None:
