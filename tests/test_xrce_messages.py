@@ -233,6 +233,16 @@ def test_big_endian_submessage() -> None:
     assert hb == H("0B000500 0102 0304 80")
 
 
+def test_big_endian_create_blob_follows_the_submessage_flag() -> None:
+    topic = TopicBinary("rt/x", "std_msgs::msg::dds_::Bool_")
+    rep = ObjectRepresentation.binary(topic, parent=PARTICIPANT, little_endian=False)
+    assert isinstance(rep.body, bytes) and rep.body[:4] == H("00000005")
+    msg = encode_message(RELIABLE, [Create(1, TOPIC, rep)], little_endian=False)
+    (got,) = decode_message(msg)[1]
+    assert isinstance(got, Create)
+    assert got.representation.decoded() == topic
+
+
 def test_agent_pads_nothing_client_pads_to_four() -> None:
     subs: list[Submessage] = [Heartbeat(0, 0, 0x80), AckNack(0, 0, 0x80)]
     unpadded = encode_message(MessageHeader(0x81, 0, 0), subs)

@@ -554,6 +554,9 @@ class ObjectRepresentation:
     body: bytes | str
     domain_id: int = 0
     parent: ObjectId | None = None
+    # The blob is serialized in the client's own byte order, which only the submessage's
+    # endianness flag tells; it is a property of the encoding, not of the object.
+    blob_little_endian: bool = field(default=True, compare=False)
 
     @classmethod
     def binary(
@@ -562,13 +565,15 @@ class ObjectRepresentation:
         *,
         parent: ObjectId | None = None,
         domain_id: int = 0,
+        little_endian: bool = True,
     ) -> ObjectRepresentation:
-        return cls(obj.KIND, REPRESENTATION_IN_BINARY, encode_binary_object(obj), domain_id, parent)
+        blob = encode_binary_object(obj, little_endian)
+        return cls(obj.KIND, REPRESENTATION_IN_BINARY, blob, domain_id, parent, little_endian)
 
-    def decoded(self, little_endian: bool = True) -> BinaryObject:
+    def decoded(self) -> BinaryObject:
         if self.format != REPRESENTATION_IN_BINARY or not isinstance(self.body, bytes):
             raise MessageError(f"representation format {self.format} is not binary")
-        return decode_binary_object(self.kind, self.body, little_endian)
+        return decode_binary_object(self.kind, self.body, self.blob_little_endian)
 
     def write(self, w: CdrWriter) -> None:
         w.write_u8(self.kind)
@@ -609,9 +614,10 @@ class ObjectRepresentation:
             body = r.read_string()
         else:
             raise MessageError(f"representation format {fmt} invalid for kind {kind:#x}")
+        le = r.little_endian
         if kind == OBJK_PARTICIPANT:
-            return cls(kind, fmt, body, domain_id=r.read_i16())
-        return cls(kind, fmt, body, parent=ObjectId.read(r))
+            return cls(kind, fmt, body, domain_id=r.read_i16(), blob_little_endian=le)
+        return cls(kind, fmt, body, parent=ObjectId.read(r), blob_little_endian=le)
 
 
 # --- submessages ---------------------------------------------------------------------------
