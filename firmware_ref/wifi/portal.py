@@ -12,7 +12,7 @@ import string
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import NoReturn
-from urllib.parse import parse_qsl, quote, urlsplit
+from urllib.parse import parse_qsl, quote
 
 from firmware_ref.nvs.settings_store import valid_wifi_password, valid_wifi_ssid
 from firmware_ref.wifi.radio import JOINABLE_AUTH, ScanResult
@@ -127,8 +127,8 @@ class HttpRequestParser:
         del self._buf[: self._body_len]
         self._head = None
         self._body_len = 0
-        split = urlsplit(target)
-        return HttpRequest(method, target, split.path or "/", split.query, version, headers, body)
+        path, _, query = target.partition("#")[0].partition("?")
+        return HttpRequest(method, target, path or "/", query, version, headers, body)
 
     def _parse_head(
         self, head: bytes
@@ -152,8 +152,10 @@ class HttpRequestParser:
             self._fail(400, "request target has control or non-ASCII bytes")
         target = raw_target.decode("ascii")
         if target.startswith(("http://", "https://")):
-            split = urlsplit(target)  # absolute form (proxies, some probes): keep the path
-            target = (split.path or "/") + (f"?{split.query}" if split.query else "")
+            # absolute form (proxies, some probes): keep what follows the authority
+            rest = target.split("://", 1)[1]
+            slash = rest.find("/")
+            target = rest[slash:] if slash >= 0 else "/"
         if not target.startswith("/"):
             self._fail(400, "request target must be a path")
         headers: list[tuple[str, str]] = []
