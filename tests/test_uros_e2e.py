@@ -1,0 +1,229 @@
+"""End to end over the emulator's UART pty: the emulated board with its micro-ROS node, the
+rig's SerialAgent on the pty through pyserial, real time, paced at 921600 baud; and the
+acceptance contract (`rig uros topics` / `rig uros echo ... --json`) against `rig emulate`."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from firmware_ref.safety.state import SafetyState
+from rig.emulator.api_ops import make_handlers
+from rig.emulator.board import EmulatedBoard, EmulatorOptions, PortPlan
+from rig.emulator.uros_service import UrosService
+from rig.uros.agent import NoClient, SerialAgent, UnknownName, UrosError
+
+S = SafetyState
+TOPICS = {
+    "/ultrasonic/front": "sensor_msgs/msg/Range",
+    "/imu/data": "sensor_msgs/msg/Imu",
+    "/odom": "nav_msgs/msg/Odometry",
+    "/emergency_stop_state": "std_msgs/msg/Bool",
+    "/safety_state": "std_msgs/msg/String",
+    "/cmd_vel": "geometry_msgs/msg/Twist",
+}
+
+
+@pytest.fixture(scope="module")
+def board(tmp_path_factory: pytest.TempPathFactory) -> Iterator[EmulatedBoard]:
+    options = EmulatorOptions(
+        tmp_path_factory.mktemp("uros-e2e"), clock="real", ports=PortPlan.from_base(0)
+    )
+    b = EmulatedBoard(options, services=[UrosService()])
+    b.start(make_handlers(b))
+    try:
+        yield b
+    finally:
+        b.stop()
+
+
+def duties(board: EmulatedBoard) -> float:
+    with board.lock:
+        return max(abs(d) for d in board.sim.motor_drive_duties())
+
+
+def state(board: EmulatedBoard) -> SafetyState:
+    with board.lock:
+        assert board.firmware is not None
+        return board.firmware.core.state
+
+
+def wait(predicate: object, timeout_s: float) -> bool:
+    assert callable(predicate)
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if predicate():
+            return True
+        time.sleep(0.005)
+    return False
+
+
+@pytest.mark.req("NET-UROS")
+def test_topics_and_services_over_the_pty(board: EmulatedBoard) -> None:
+    with SerialAgent(board.ready()["uart"]) as agent:
+        agent.wait_for_graph()
+        assert {t.name: t.type for t in agent.topics()} == TOPICS
+        assert [s.name for s in agent.services()] == [
+            "/safety/confirm_reset",
+            "/safety/get_speed_limit",
+            "/safety/reset",
+            "/safety/set_speed_limit",
+        ]
+        for topic in TOPICS:
+            if topic == "/cmd_vel":
+                continue
+            (sample,) = list(agent.echo(topic, 1, timeout_s=3.0))
+            assert sample, topic
+        assert agent.call("/safety/get_speed_limit", {}) == {
+            "limit_mps": pytest.approx(1.0),
+            "hard_cap_mps": pytest.approx(1.2),
+        }
+        with pytest.raises(UnknownName, match="known: /cmd_vel"):
+            list(agent.echo("/nope", 1, 1.0))
+        stats = agent.link_stats()
+        assert stats["crc_errors"] == 0 and stats["frames_in"] > 20
+        assert 0 < stats["utilisation_in"] < 1
+
+
+@pytest.mark.req("SAFE-CMDVEL-TIMEOUT")
+@pytest.mark.req("SAFE-RECOVERY")
+def test_drive_timeout_estop_and_confirm_over_the_pty(board: EmulatedBoard) -> None:
+    assert wait(lambda: state(board) is S.SAFETY_NORMAL, 3.0)
+    with SerialAgent(board.ready()["uart"]) as agent:
+        agent.wait_for_graph()
+        for _ in range(5):
+            agent.publish("/cmd_vel", {"linear": {"x": 0.4}})
+            agent.run_for(0.1)
+        assert duties(board) > 0.1
+        last = time.monotonic()
+        assert agent.run_until(lambda: duties(board) == 0.0, 2.0)
+        # 500 ms after the last command (plus wire time and this thread's polling)
+        assert 0.4 <= time.monotonic() - last <= 0.7
+        with board.lock:
+            board.sim.press_button()
+        assert agent.run_until(lambda: state(board) is S.SAFETY_ESTOPPED, 1.0)
+        estop = list(agent.echo("/emergency_stop_state", 1, 3.0))
+        assert estop == [{"data": True}]
+        agent.publish("/cmd_vel", {"linear": {"x": 0.4}})
+        agent.run_for(0.1)
+        assert duties(board) == 0.0
+        with board.lock:
+            board.sim.release_button()
+        assert agent.run_until(lambda: state(board) is S.SAFETY_RECOVERY_PENDING, 1.0)
+        assert agent.call("/safety/confirm_reset", {}) == {"success": True, "message": "accepted"}
+        assert state(board) is S.SAFETY_NORMAL
+        assert list(agent.echo("/safety_state", 1, 3.0)) == [{"data": "SAFETY_NORMAL"}]
+
+
+@pytest.mark.req("NET-UROS")
+def test_agent_restart_and_board_reboot_are_recovered(board: EmulatedBoard) -> None:
+    uart = board.ready()["uart"]
+    with SerialAgent(uart) as agent:
+        agent.wait_for_graph()
+    time.sleep(0.5)  # the node keeps publishing to nobody
+    started = time.monotonic()
+    with SerialAgent(uart) as agent:
+        agent.wait_for_graph(settle_s=0.05)
+        assert time.monotonic() - started < 2.0
+        assert len(agent.topics()) == 6
+        first = next(iter(agent.agent.sessions.values())).key
+        board.executor.call(board.power_cycle)
+        assert agent.run_until(
+            lambda: (
+                any(s.key != first for s in agent.agent.sessions.values())
+                and agent.stats.entities_created >= 46
+            ),
+            5.0,
+        )
+        assert [s.key != first for s in agent.agent.sessions.values()] == [True]
+        assert list(agent.echo("/emergency_stop_state", 1, 3.0))
+
+
+@pytest.mark.req("NET-UROS")
+@pytest.mark.req("SAFE-CMDVEL-TIMEOUT")
+def test_bit_errors_on_the_pty_are_repaired(board: EmulatedBoard) -> None:
+    assert board.uart is not None
+    assert wait(lambda: state(board) is S.SAFETY_NORMAL, 3.0)
+    with SerialAgent(board.ready()["uart"]) as agent:
+        agent.wait_for_graph()
+        board.uart.set_faults(bit_error_rate=0.00125)  # one bit in 1 % of the bytes
+        try:
+            moved = 0
+            for _ in range(20):
+                # a full history under noise refuses a sample: the next period tries again
+                with contextlib.suppress(UrosError):
+                    agent.publish("/cmd_vel", {"linear": {"x": 0.3}}, timeout_s=0.5)
+                agent.run_for(0.1)
+                moved += duties(board) > 0
+            assert moved >= 10
+            assert list(agent.echo("/safety_state", 1, 5.0)) == [{"data": "SAFETY_NORMAL"}]
+            stats = agent.link_stats()
+            assert stats["crc_errors"] > 0
+        finally:
+            board.uart.set_faults()
+        assert agent.run_until(lambda: duties(board) == 0.0, 2.0)
+
+
+def test_no_client_is_a_clear_error() -> None:
+    master, slave = os.openpty()
+    try:
+        with SerialAgent(os.ttyname(slave)) as agent, pytest.raises(NoClient, match="rig emulate"):
+            agent.wait_for_graph(0.3)
+    finally:
+        os.close(master)
+        os.close(slave)
+
+
+@pytest.mark.slow
+@pytest.mark.req("NET-UROS")
+def test_cli_contract_against_rig_emulate(tmp_path: Path) -> None:
+    rig = [sys.executable, "-m", "rig"]
+    emu = subprocess.Popen(
+        [*rig, "emulate", "--state-dir", str(tmp_path), "--port-base", "0"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        text=True,
+    )
+    try:
+        assert emu.stdout is not None
+        ready = json.loads(emu.stdout.readline())
+        uart = ready["uart"]
+        topics = subprocess.run(
+            [*rig, "uros", "topics", "--port", uart], capture_output=True, text=True, timeout=30
+        )
+        assert topics.returncode == 0, topics.stderr
+        assert "/ultrasonic/front [sensor_msgs/msg/Range]" in topics.stdout
+        assert "/cmd_vel [geometry_msgs/msg/Twist] publishers: 0 subscribers: 1" in topics.stdout
+        echo = subprocess.run(
+            [*rig, "uros", "echo", "/ultrasonic/front", "--port", uart, "--count", "5", "--json"],
+            capture_output=True,
+            text=True,
+            timeout=30,
+        )
+        assert echo.returncode == 0, echo.stderr
+        lines = echo.stdout.strip().splitlines()
+        assert len(lines) == 5
+        samples = [json.loads(line) for line in lines]
+        assert all(s["header"]["frame_id"] == "ultrasonic_front" for s in samples)
+        assert all("range" in s and s["max_range"] == 4.0 for s in samples)
+        bad = subprocess.run(
+            [*rig, "uros", "call", "/safety/nope", "--port", uart],
+            capture_output=True,
+            text=True,
+            timeout=30,
+        )
+        assert bad.returncode == 1
+        assert bad.stderr.startswith("error: service /safety/nope is not offered")
+        assert "Traceback" not in bad.stderr
+    finally:
+        emu.send_signal(signal.SIGINT)
+        assert emu.wait(10) == 0
