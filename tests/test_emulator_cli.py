@@ -1,0 +1,146 @@
+"""`rig fault` and `rig bench-io` against an in-process emulator, the UART byte hooks, and an
+attached board service's ready-line keys and boot hook."""
+
+from __future__ import annotations
+
+import json
+import os
+import select
+import time
+from collections.abc import Iterator, Mapping
+from pathlib import Path
+from typing import Any
+
+import pytest
+from click.testing import CliRunner
+
+from firmware_ref.firmware import Firmware
+from rig.cli import cli
+from rig.emulator.board import EmulatedBoard, EmulatorOptions, PortPlan
+from rig.emulator.process import InProcessEmulator
+
+
+class PortalLike:
+    """A stand-in for a later service (captive portal): a key and a boot counter."""
+
+    name = "portal"
+
+    def __init__(self) -> None:
+        self.boots: list[Firmware] = []
+        self.stopped = False
+
+    def start(self, board: EmulatedBoard) -> Mapping[str, Any]:
+        return {"portal": "127.0.0.1:1"}
+
+    def on_boot(self, firmware: Firmware) -> None:
+        self.boots.append(firmware)
+
+    def stop(self) -> None:
+        self.stopped = True
+
+
+@pytest.fixture
+def emu(tmp_path: Path) -> Iterator[InProcessEmulator]:
+    e = InProcessEmulator(
+        EmulatorOptions(state_dir=tmp_path / "s", clock="stepped", ports=PortPlan.from_base(0),
+                        pace=False)
+    )
+    with e:
+        yield e
+
+
+def _rig(*args: str) -> Any:
+    result = CliRunner().invoke(cli, list(args))
+    return result
+
+
+def test_bench_io_and_fault_commands(emu: InProcessEmulator, tmp_path: Path) -> None:
+    control = emu.ready["control"]
+    assert json.loads(_rig("bench-io", "--control", control, "advance", "255").output) == {
+        "now_us": 255_000
+    }
+    ready = tmp_path / "ready.json"
+    ready.write_text(json.dumps(emu.ready) + "\n")
+    target = f"emu-attach:{ready}"
+    out = _rig("fault", "--target", target, "nfault", "driver=0", "cycles=3")
+    assert out.exit_code == 0 and json.loads(out.output)["duration_us"] == 30_000
+    _rig("bench-io", "--target", target, "advance", "40")
+    status = json.loads(_rig("bench-io", "--control", control, "status", "--json").output)
+    assert status["safety"]["state"] == "SAFETY_DRIVER_FAULT"
+    human = _rig("bench-io", "--control", control, "status").output
+    assert "SAFETY_DRIVER_FAULT" in human and "relay: K1" in human
+    assert _rig("bench-io", "--control", control, "estop", "press").exit_code == 0
+    _rig("bench-io", "--control", control, "advance", "100")
+    events = [json.loads(line) for line in
+              _rig("bench-io", "--control", control, "events").output.splitlines()]
+    assert events[-1]["to"] == "SAFETY_ESTOPPED"
+    assert _rig("fault", "--control", control, "clear", "nfault").exit_code == 0
+    out = _rig("bench-io", "--control", control, "power-cycle")
+    assert json.loads(out.output)["boots"] == 2
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["fault", "--control", "X", "relay"], "HOST:PORT"),
+        (["fault", "relay"], "exactly one of"),
+        (["fault", "--target", "board:x", "relay"], "emu-attach"),
+        (["fault", "--control", "127.0.0.1:1", "relay"], "cannot reach"),
+    ],
+)
+def test_fault_command_errors_are_one_line(args: list[str], message: str) -> None:
+    from rig.errors import UserError
+
+    result = CliRunner().invoke(cli, args)
+    assert result.exit_code != 0
+    assert isinstance(result.exception, UserError) and message in str(result.exception)
+    assert "\n" not in str(result.exception)
+
+
+def test_fault_arguments_are_typed_and_checked(emu: InProcessEmulator) -> None:
+    control = emu.ready["control"]
+    result = CliRunner().invoke(cli, ["fault", "--control", control, "relay", "K1"])
+    assert result.exit_code != 0 and "KEY=VALUE" in str(result.exception)
+    result = CliRunner().invoke(cli, ["fault", "--control", control, "relay", "channel=K9",
+                                      "mode=welded"])
+    assert result.exit_code != 0 and "channel" in str(result.exception)
+
+
+def test_uart_bytes_reach_the_firmware_hook_and_back(emu: InProcessEmulator) -> None:
+    board = emu.board
+    got: list[bytes] = []
+    board.uart_rx_handlers.append(got.append)
+    fd = os.open(emu.ready["uart"], os.O_RDWR | os.O_NOCTTY)
+    try:
+        os.write(fd, b"\x7e\x00hello")
+        deadline = time.monotonic() + 3
+        while b"".join(got) != b"\x7e\x00hello" and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert b"".join(got) == b"\x7e\x00hello"
+        board.uart_write(b"from-firmware")
+        data = b""
+        while len(data) < 13 and select.select([fd], [], [], 3)[0]:
+            data += os.read(fd, 64)
+        assert data == b"from-firmware"
+    finally:
+        os.close(fd)
+
+
+def test_services_add_ready_keys_and_see_every_boot(tmp_path: Path) -> None:
+    service = PortalLike()
+    board = EmulatedBoard(
+        EmulatorOptions(state_dir=tmp_path, clock="stepped", ports=PortPlan.from_base(0),
+                        pace=False),
+        services=[service],
+    )
+    from rig.emulator.api_ops import make_handlers
+
+    board.start(make_handlers(board))
+    try:
+        assert board.ready()["portal"] == "127.0.0.1:1"
+        assert service.boots == [board.firmware]
+        board.executor.call(board.power_cycle)
+        assert len(service.boots) == 2 and service.boots[-1] is board.firmware
+    finally:
+        board.stop()
+    assert service.stopped
