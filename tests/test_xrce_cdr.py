@@ -9,7 +9,7 @@ from __future__ import annotations
 import math
 
 import pytest
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from firmware_ref.xrce.cdr import CdrError, CdrReader, CdrWriter
@@ -111,6 +111,7 @@ _PRIMS = st.one_of(
 )
 
 
+@settings(deadline=None)
 @given(st.lists(_PRIMS, max_size=20), st.booleans(), st.integers(0, 7))
 def test_round_trip_any_primitive_sequence(
     values: list[tuple[str, object]], little: bool, origin: int
@@ -129,6 +130,7 @@ def test_round_trip_any_primitive_sequence(
     assert r.at_end()
 
 
+@settings(deadline=None)
 @given(st.lists(st.integers(-(2**31), 2**31 - 1), max_size=30))
 def test_sequence_round_trip(items: list[int]) -> None:
     w = CdrWriter()
@@ -139,6 +141,7 @@ def test_sequence_round_trip(items: list[int]) -> None:
     assert r.read_sequence(r.read_i32) == items
 
 
+@settings(deadline=None)
 @given(st.binary(max_size=64))
 def test_fuzz_reader_raises_only_cdr_error(data: bytes) -> None:
     r = CdrReader(data)

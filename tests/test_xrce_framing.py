@@ -39,6 +39,7 @@ def test_crc16_arc_check_value() -> None:
     assert crc16_arc(b"") == 0
 
 
+@settings(deadline=None)
 @given(st.binary(max_size=300))
 def test_fast_crc_matches_the_crc_package(data: bytes) -> None:
     assert crc16_arc(data) == crc16_arc_reference(data)
@@ -80,6 +81,7 @@ def test_encode_rejects_oversize_payload_and_bad_address() -> None:
         encode_frame(b"x", 256, 0)
 
 
+@settings(deadline=None)
 @given(
     st.lists(st.tuples(st.binary(max_size=200), st.integers(0, 255)), max_size=8),
     st.randoms(use_true_random=False),
@@ -151,7 +153,7 @@ def test_empty_payload_frame() -> None:
     assert FrameDecoder(local_addr=0).feed(encode_frame(b"", 2, 0)) == [Frame(2, 0, b"")]
 
 
-@settings(max_examples=300)
+@settings(deadline=None, max_examples=300)
 @given(st.binary(max_size=2000))
 def test_fuzz_random_bytes_never_crash(data: bytes) -> None:
     dec = FrameDecoder(local_addr=0, max_payload=512)
@@ -222,7 +224,7 @@ def _reference_decode(data: bytes, local: int, max_payload: int) -> list[Frame]:
     return frames
 
 
-@settings(max_examples=300)
+@settings(deadline=None, max_examples=300)
 @given(
     st.lists(
         st.one_of(

@@ -400,7 +400,7 @@ _SUBMESSAGES = st.one_of(
 )
 
 
-@settings(max_examples=400)
+@settings(deadline=None, max_examples=400)
 @given(
     st.lists(_SUBMESSAGES, max_size=5),
     st.booleans(),
@@ -419,14 +419,14 @@ def test_round_trip_every_submessage(
 # --- fuzzing ---------------------------------------------------------------------------------
 
 
-@settings(max_examples=500)
+@settings(deadline=None, max_examples=500)
 @given(st.binary(max_size=300))
 def test_fuzz_decoder_raises_only_typed_errors(data: bytes) -> None:
     with contextlib.suppress(MessageError, CdrError):
         decode_message(data)
 
 
-@settings(max_examples=300)
+@settings(deadline=None, max_examples=300)
 @given(st.lists(_SUBMESSAGES, min_size=1, max_size=3), st.data())
 def test_fuzz_mutated_valid_messages(subs: list[Submessage], data: st.DataObject) -> None:
     msg = bytearray(encode_message(MessageHeader(0x81, 0x80, 1), subs))

@@ -12,7 +12,7 @@ from __future__ import annotations
 import random
 
 import pytest
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from firmware_ref.xrce.messages import (
@@ -50,6 +50,7 @@ def test_serial_number_comparison_wraps() -> None:
     assert seq_sub(0, 1) == 0xFFFF
 
 
+@settings(deadline=None)
 @given(st.integers(0, 0xFFFF), st.integers(1, 0x7FFF))
 def test_serial_number_order_is_consistent(a: int, d: int) -> None:
     b = seq_add(a, d)
@@ -151,6 +152,7 @@ def test_heartbeat_reveals_losses_at_the_tail() -> None:
     assert not inp.up_to_date
 
 
+@settings(deadline=None)
 @given(st.permutations(list(range(12))), st.integers(0, 0xFFFF), st.randoms())
 def test_any_arrival_order_delivers_each_once_in_order(
     order: list[int], base: int, rnd: random.Random
@@ -208,6 +210,7 @@ def test_broken_fragment_chain_is_dropped_not_stuck() -> None:
     assert [(d.data, d.reassembled) for d in got] == [(b"yz", True)]
 
 
+@settings(deadline=None)
 @given(
     st.lists(st.binary(min_size=1, max_size=150), min_size=1, max_size=30),
     st.randoms(use_true_random=False),

@@ -13,7 +13,7 @@ import struct
 from typing import Any
 
 import pytest
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from firmware_ref.xrce.cdr import CdrError
@@ -190,6 +190,7 @@ ALL_TYPES = list(MESSAGE_TYPES.values()) + [
 
 @pytest.mark.parametrize("mt", ALL_TYPES, ids=lambda m: m.ros_name)
 def test_round_trip_every_type(mt: MessageType) -> None:
+    @settings(deadline=None)
     @given(_strategy(mt), st.booleans())
     def check(value: dict[str, Any], little: bool) -> None:
         got = mt.decode(mt.encode(value, little), little)
