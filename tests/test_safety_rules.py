@@ -7,7 +7,6 @@ import math
 import pytest
 from safety_fakes import Rig
 
-from firmware_ref.config import FirmwareConfig
 from firmware_ref.hal import ms
 from firmware_ref.safety import RequestResult, SafetyReason, SafetyState
 from firmware_ref.safety.thermal import ThermalModel
@@ -204,6 +203,18 @@ def test_confirm_at_the_deadline_before_the_timer_ran_is_too_late() -> None:
     rig.clock.set_us(pending_at + ms(10_000))  # the clock moved, the one-shot has not run
     assert rig.core.safety_confirm_reset() is RequestResult.REFUSED_TOO_LATE
     assert rig.core.state is S.SAFETY_ESTOPPED
+
+
+@pytest.mark.req("SAFE-RECOVERY")
+def test_reset_outside_a_stopped_state_is_refused_and_changes_nothing() -> None:
+    rig = booted()
+    assert rig.core.safety_reset() is RequestResult.REFUSED_WRONG_STATE
+    assert rig.core.state is S.SAFETY_NORMAL
+    rig, pending_at = _estopped_then_released()
+    rig.run_ms(5000)
+    assert rig.core.safety_reset() is RequestResult.REFUSED_WRONG_STATE
+    assert rig.core.recovery_deadline_us == pending_at + ms(10_000)  # window not extended
+    assert "safety_reset from operator: refused" in rig.core.last_request
 
 
 @pytest.mark.req("SAFE-RECOVERY")
@@ -462,54 +473,65 @@ def test_thermal_model_matches_the_first_order_solution() -> None:
     assert model.temperature_c == pytest.approx(expected, rel=1e-9)
 
 
-def _time_to_reach(target_c: float, current_a: float, cfg: FirmwareConfig) -> float:
-    steady = cfg.thermal_ambient_c + cfg.thermal_gain_c_per_a2 * current_a**2
-    return -cfg.thermal_tau_s * math.log((steady - target_c) / (steady - cfg.thermal_ambient_c))
+def _time_to_reach(target_c: float, current_a: float) -> float:
+    """Seconds from 25 C to ``target_c`` under the documented model (G 5.6 C/A^2, tau 8 s)."""
+    ambient, gain, tau = 25.0, 5.6, 8.0
+    steady = ambient + gain * current_a**2
+    return -tau * math.log((steady - target_c) / (steady - ambient))
+
+
+def _tick_until(rig: Rig, condition: object, limit_s: float = 120.0) -> float:
+    """Step one control period at a time until ``condition()``; the temperature then."""
+    assert callable(condition)
+    for _ in range(int(limit_s * 100)):
+        rig.run_ms(10)
+        if condition():
+            return rig.core.power.temperature_c
+    raise AssertionError("condition never became true")
+
+
+STEP_C = 0.15  # the estimate moves less than this per 10 ms cycle at these currents
 
 
 @pytest.mark.req("SAFE-THERMAL")
-def test_warning_halves_the_limit_and_clears_with_hysteresis() -> None:
+def test_warning_at_70_c_halves_the_limit_and_clears_below_60_c() -> None:
     rig = booted()
     cfg = rig.config
+    t0_us = rig.now_us
     rig.plant.current_a = 3.2  # steady state 82.3 C: above warning, below critical
-    t_warn = _time_to_reach(cfg.thermal_warning_c, 3.2, cfg)
+    t_warn = _time_to_reach(70.0, 3.2)
     rig.run_ms(t_warn * 1000 - 200)
     assert not rig.core.power.warning
-    rig.run_ms(400)
-    assert rig.core.power.warning
+    temp = _tick_until(rig, lambda: rig.core.power.warning)
+    assert 70.0 <= temp < 70.0 + STEP_C
+    # the discrete model follows the analytic solution (stepped in 10 ms off the tick grid)
+    assert rig.now_us - t0_us == pytest.approx(t_warn * 1e6, abs=2 * cfg.control_period_us)
     assert rig.core.effective_speed_limit_mps == pytest.approx(0.5)
     rig.core.cmd_vel_callback("t", 1.0, 0.0, 0.0)
     assert rig.core.applied_twist.vx_mps == pytest.approx(0.5)
     rig.run_ms(60_000)
     assert rig.core.state is S.SAFETY_NORMAL  # never reaches critical
     rig.plant.current_a = 0.0
-    while rig.core.power.temperature_c >= 60.5:
-        rig.run_ms(10)
-        assert rig.core.power.warning  # still set between 70 and 60 C
-    rig.run_ms(2000)
-    assert not rig.core.power.warning
+    temp = _tick_until(rig, lambda: not rig.core.power.warning)
+    assert 60.0 - STEP_C < temp < 60.0  # hysteresis: held from 70 C down to 60 C
     assert rig.core.effective_speed_limit_mps == 1.0
 
 
 @pytest.mark.req("SAFE-THERMAL")
-def test_critical_shuts_down_and_reset_waits_for_the_clear_threshold() -> None:
+def test_critical_at_85_c_shuts_down_and_reset_waits_for_75_c() -> None:
     rig = booted()
-    cfg = rig.config
     rig.plant.current_a = 3.6  # steady state 97.6 C
-    t_crit = _time_to_reach(cfg.thermal_critical_c, 3.6, cfg)
-    rig.run_ms(t_crit * 1000 - 100)
-    assert rig.core.state is S.SAFETY_NORMAL
-    rig.run_ms(200)
-    assert rig.core.state is S.SAFETY_THERMAL_SHUTDOWN
+    temp = _tick_until(rig, lambda: rig.core.state is S.SAFETY_THERMAL_SHUTDOWN)
+    assert 85.0 <= temp < 85.0 + STEP_C
     assert rig.core.reason is R.THERMAL_CRITICAL
     assert rig.core.counters.thermal_shutdowns == 1
     rig.plant.current_a = 0.0  # relay off: motors draw nothing
     rig.run_ms(1000)
-    assert rig.core.power.temperature_c > cfg.thermal_critical_clear_c
     assert rig.core.safety_reset() is RequestResult.REFUSED_CAUSE_ACTIVE
-    while rig.core.power.temperature_c >= cfg.thermal_critical_clear_c:
-        rig.run_ms(10)
-    recover(rig)
+    temp = _tick_until(rig, lambda: rig.core.safety_reset() is RequestResult.ACCEPTED)
+    assert 75.0 - STEP_C < temp < 75.0
+    rig.run_ms(200)
+    assert rig.core.safety_confirm_reset() is RequestResult.ACCEPTED
     assert rig.core.state is S.SAFETY_NORMAL
 
 
