@@ -50,3 +50,17 @@ def test_sim_demo_rejects_an_unknown_clock() -> None:
     result = CliRunner().invoke(cli, ["sim-demo", "--clock", "sundial"])
     assert result.exit_code == 2
     assert "sundial" in result.output
+
+
+@pytest.mark.slow
+@pytest.mark.req("SAFE-ESTOP")
+def test_sim_demo_in_real_time_takes_seconds_and_latches_near_50_ms() -> None:
+    import time
+
+    started = time.monotonic()
+    result = run_sim_demo("real", relay_fault=False, echo=lambda _line: None)
+    elapsed = time.monotonic() - started
+    assert result.ok, result.failures
+    assert 4.0 <= elapsed < 15.0
+    (lag_ms,) = result.estop_lag_ms
+    assert 50.0 <= lag_ms < 75.0  # never early; late only by the runner's wake-up jitter
