@@ -27,6 +27,7 @@ from firmware_ref.safety.state import CmdVelResult, RequestResult, Transition
 from firmware_ref.safety.thermal import PowerReading
 from firmware_ref.scheduler import Scheduler, Timer
 from firmware_ref.settings import SettingsStore
+from firmware_ref.wifi.manager import WifiManager, WifiStatus
 
 FIRMWARE_VERSION = "0.1.0"
 IMU_PERIOD_US = 100_000  # 10 Hz heading for telemetry; the IMU is not a safety input
@@ -65,6 +66,7 @@ class FirmwareStatus:
     i2c_errors: int
     control_period_us: int
     version: str = FIRMWARE_VERSION
+    wifi: WifiStatus | None = None  # None: no Wi-Fi task attached (bench-only builds, tests)
 
 
 class Firmware:
@@ -107,6 +109,7 @@ class Firmware:
         self._ticks_since_range = 0
         self._ticks_since_imu = 0
         self._on_tick: list[Callable[[], None]] = []
+        self.wifi: WifiManager | None = None
         self._imu_steps: Iterator[int] = iter(())
 
     # boot ---------------------------------------------------------------------------------
@@ -152,8 +155,16 @@ class Firmware:
             return False
         return True
 
+    def attach_wifi(self, wifi: WifiManager) -> None:
+        """Run ``wifi`` as this power cycle's Wi-Fi task (stopped by :meth:`shutdown`)."""
+        if self.wifi is not None:
+            raise RuntimeError("a Wi-Fi task is already attached to this power cycle")
+        self.wifi = wifi
+
     def shutdown(self) -> None:
         """Power off: stop timers and the ISR (the emulator tears a board down this way)."""
+        if self.wifi is not None:
+            self.wifi.shutdown()
         for timer in self._timers:
             timer.cancel()
         self.core.power_off()
@@ -279,4 +290,5 @@ class Firmware:
             imu_ready=self.imu.ready,
             i2c_errors=self.i2c_errors,
             control_period_us=self.config.control_period_us,
+            wifi=None if self.wifi is None else self.wifi.status(),
         )

@@ -135,7 +135,7 @@ def test_sizes_documented_in_the_protocol_doc() -> None:
         "SET_SPEED_LIMIT": 12,
         "PING": 16,
         "REPLY": 24,
-        "TELEMETRY": 196,
+        "TELEMETRY": 248,
     }
 
 
@@ -171,7 +171,7 @@ def test_undefined_enum_values_and_bad_strings_are_malformed() -> None:
         (0.0,) * 4, (0.0,) * 4, 0.0, 0.0, 0.0, 0.0, 0.0, 0, 0, 0, 0, 0, 0,
     )  # fmt: skip
     raw = bytearray(cp.encode(tele))
-    reason_at = len(raw) - 2 * 48
+    reason_at = cp.HEADER_SIZE + cp.TELEMETRY_BASE_BODY_SIZE - 2 * 48
     raw[reason_at] = 60  # length beyond the field
     with pytest.raises(cp.MalformedMessage, match="reason"):
         cp.decode(bytes(raw))

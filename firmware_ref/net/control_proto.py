@@ -107,6 +107,25 @@ class WireSafetyState(enum.IntEnum):
         return cls.__members__.get(key, cls.SAFETY_OTHER)
 
 
+class WireWifiState(enum.IntEnum):
+    """The Wi-Fi station's state (firmware_ref.wifi.WifiState) as carried in telemetry."""
+
+    WIFI_UNKNOWN = 0  # a sender without the Wi-Fi block, or no Wi-Fi task
+    WIFI_IDLE = 1
+    WIFI_CONNECTING = 2
+    WIFI_RETRY_WAIT = 3
+    WIFI_CONNECTED = 4
+    WIFI_FAILED = 5
+    WIFI_AP_MODE = 6
+
+    @classmethod
+    def from_name(cls, name: str) -> WireWifiState:
+        return cls.__members__.get("WIFI_" + name.upper(), cls.WIFI_UNKNOWN)
+
+
+NO_RSSI = -128  # the wire's "no signal" (not connected)
+
+
 class ReplyFlag(enum.IntFlag):
     NONE = 0
     HOLDS_AUTHORITY = 0x01  # after this request, the sender holds authority
@@ -208,6 +227,10 @@ class Telemetry:
     cmds_refused: int
     datagrams_dropped: int
     authority_holder: str = ""  # PSK identity of the holder, "" = nobody
+    # the Wi-Fi block (appended to the version-1 body; a body without it decodes to these)
+    wifi_state: WireWifiState = WireWifiState.WIFI_UNKNOWN
+    wifi_ssid: str = ""  # the joined/target network, or the AP's own name in AP mode
+    wifi_rssi_dbm: int | None = None  # None = not connected
     TYPE: ClassVar[MessageType] = MessageType.TELEMETRY
 
 
@@ -242,6 +265,13 @@ _TELEMETRY = struct.Struct(
     f"{_STR.size}s"  # reason
     f"{_STR.size}s"  # authority holder
 )
+# Appended after the authority holder; a telemetry body of the first layout (without it) still
+# decodes, so listeners and robots of either build interoperate.
+_TELEMETRY_WIFI = struct.Struct(
+    "<Bb2x"  # wifi state, rssi dBm (-128 = none), reserved
+    f"{_STR.size}s"  # ssid
+)
+TELEMETRY_BASE_BODY_SIZE = _TELEMETRY.size
 
 BODY_SIZE: dict[MessageType, int] = {
     MessageType.VELOCITY: _VELOCITY.size,
@@ -251,7 +281,7 @@ BODY_SIZE: dict[MessageType, int] = {
     MessageType.SET_SPEED_LIMIT: _SPEED.size,
     MessageType.PING: _PING.size,
     MessageType.REPLY: _REPLY.size,
-    MessageType.TELEMETRY: _TELEMETRY.size,
+    MessageType.TELEMETRY: _TELEMETRY.size + _TELEMETRY_WIFI.size,
 }
 
 
@@ -351,8 +381,17 @@ def encode(message: Message) -> bytes:
                 _u32(message.datagrams_dropped, "drop counter"),
                 _pack_str(message.reason),
                 _pack_str(message.authority_holder),
-            )
+            ) + _pack_wifi(message)
     return header + body
+
+
+def _pack_wifi(message: Telemetry) -> bytes:
+    rssi = NO_RSSI if message.wifi_rssi_dbm is None else message.wifi_rssi_dbm
+    if not NO_RSSI < rssi <= 127 and message.wifi_rssi_dbm is not None:
+        raise ValueError(f"Wi-Fi RSSI must be -127..127 dBm, got {rssi}")
+    return _TELEMETRY_WIFI.pack(
+        WireWifiState(message.wifi_state), rssi, _pack_str(message.wifi_ssid)
+    )
 
 
 def peek_header(data: bytes) -> tuple[int, int] | None:
@@ -396,7 +435,8 @@ def decode(data: bytes) -> Message:
     except ValueError:
         raise UnknownMessageType(f"unknown message type 0x{raw_type:02x}", seq, raw_type) from None
     body = data[HEADER_SIZE:]
-    if len(body) != BODY_SIZE[msg_type]:
+    legacy_telemetry = msg_type is MessageType.TELEMETRY and len(body) == TELEMETRY_BASE_BODY_SIZE
+    if len(body) != BODY_SIZE[msg_type] and not legacy_telemetry:
         raise MalformedMessage(
             f"{msg_type.name} body is {len(body)} bytes, expected {BODY_SIZE[msg_type]}",
             seq,
@@ -437,7 +477,7 @@ def decode(data: bytes) -> Message:
 
 
 def _decode_telemetry(seq: int, raw_type: int, body: bytes) -> Telemetry:
-    fields = _TELEMETRY.unpack(body)
+    fields = _TELEMETRY.unpack_from(body)
     uptime_us, state, flags, sessions, reserved, limit = fields[:6]
     duty = tuple(fields[6:10])
     wheels = tuple(fields[10:14])
@@ -446,6 +486,7 @@ def _decode_telemetry(seq: int, raw_type: int, body: bytes) -> Telemetry:
     reason_blob, holder_blob = fields[25:27]
     if reserved != 0:
         raise MalformedMessage("telemetry reserved byte is not zero", seq, raw_type)
+    wifi_state, wifi_ssid, wifi_rssi = _decode_wifi(seq, raw_type, body[TELEMETRY_BASE_BODY_SIZE:])
     known = TelemetryFlag.ESTOP_ACTIVE | TelemetryFlag.AUTHORITY_HELD | TelemetryFlag.PLAINTEXT_CTRL
     if flags & ~int(known):
         raise MalformedMessage(f"undefined telemetry flags 0x{flags:02x}", seq, raw_type)
@@ -471,6 +512,22 @@ def _decode_telemetry(seq: int, raw_type: int, body: bytes) -> Telemetry:
         cmds_refused=refused,
         datagrams_dropped=dropped,
         authority_holder=_unpack_str(holder_blob, "authority holder", seq, raw_type),
+        wifi_state=wifi_state,
+        wifi_ssid=wifi_ssid,
+        wifi_rssi_dbm=wifi_rssi,
+    )
+
+
+def _decode_wifi(seq: int, raw_type: int, block: bytes) -> tuple[WireWifiState, str, int | None]:
+    if not block:
+        return WireWifiState.WIFI_UNKNOWN, "", None
+    state, rssi, ssid_blob = _TELEMETRY_WIFI.unpack(block)
+    if block[2:4] != b"\x00\x00":
+        raise MalformedMessage("telemetry Wi-Fi reserved bytes are not zero", seq, raw_type)
+    return (
+        WireWifiState(_enum(WireWifiState, state, "Wi-Fi state", seq, raw_type)),
+        _unpack_str(ssid_blob, "Wi-Fi SSID", seq, raw_type),
+        None if rssi == NO_RSSI else rssi,
     )
 
 

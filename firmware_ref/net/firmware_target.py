@@ -7,12 +7,14 @@ channels themselves stay ignorant of the firmware. It knows nothing of transport
 from __future__ import annotations
 
 import math
+from typing import Any
 
 from firmware_ref.firmware import Firmware
-from firmware_ref.net.control_proto import ResultCode, WireSafetyState
+from firmware_ref.net.control_proto import ResultCode, WireSafetyState, WireWifiState
 from firmware_ref.net.target import TargetStatus
 from firmware_ref.safety.clamp import SpeedLimitAboveCapError, SpeedLimitError
 from firmware_ref.safety.state import CmdVelResult, RequestResult, SafetyState
+from firmware_ref.wifi.manager import WifiStatus
 
 # States in which an E-stop is what keeps the motors stopped (the button, the watchdog, or
 # the permanent relay fault that cuts motor power); the others are NOT_NORMAL.
@@ -30,6 +32,16 @@ _REQUEST_RESULTS: dict[RequestResult, ResultCode] = {
 
 def _finite_or_nan(value: float | None) -> float:
     return float("nan") if value is None or not math.isfinite(value) else value
+
+
+def _wifi_fields(wifi: WifiStatus | None) -> dict[str, Any]:
+    if wifi is None:
+        return {}
+    return {
+        "wifi_state": WireWifiState.from_name(wifi.state.value),
+        "wifi_ssid": wifi.ssid,
+        "wifi_rssi_dbm": wifi.rssi_dbm,
+    }
 
 
 class FirmwareControlTarget:
@@ -105,4 +117,5 @@ class FirmwareControlTarget:
             cmds_accepted=counters.cmd_accepted,
             cmds_clamped=counters.cmd_clamped,
             cmds_refused=counters.cmd_refused + counters.cmd_invalid,
+            **_wifi_fields(status.wifi),
         )

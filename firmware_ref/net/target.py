@@ -28,6 +28,7 @@ from firmware_ref.net.control_proto import (
     Telemetry,
     TelemetryFlag,
     WireSafetyState,
+    WireWifiState,
 )
 
 
@@ -52,6 +53,9 @@ class TargetStatus:
     cmds_accepted: int = 0
     cmds_clamped: int = 0
     cmds_refused: int = 0
+    wifi_state: WireWifiState = WireWifiState.WIFI_UNKNOWN
+    wifi_ssid: str = ""  # never a password: the status has no field for one
+    wifi_rssi_dbm: int | None = None
 
 
 @runtime_checkable
@@ -114,4 +118,7 @@ def build_telemetry(
         cmds_refused=status.cmds_refused & 0xFFFF_FFFF,
         datagrams_dropped=datagrams_dropped & 0xFFFF_FFFF,
         authority_holder=authority_holder,
+        wifi_state=status.wifi_state,
+        wifi_ssid=status.wifi_ssid,
+        wifi_rssi_dbm=status.wifi_rssi_dbm,
     )

@@ -7,6 +7,7 @@ knows nothing of the provisioning tool that writes the same keys, nor of the ben
 
 from __future__ import annotations
 
+import contextlib
 import math
 import re
 import string
@@ -315,7 +316,6 @@ class NvsSettingsStore:
             else:
                 self.nvs.set(NS_WIFI, KEY_WIFI_SSID, previous[0], previous[1])
         except NvsError:
-            try:
+            # if the flash refuses even this, the next boot re-validates what it finds
+            with contextlib.suppress(NvsError):
                 self.nvs.erase_key(NS_WIFI, KEY_WIFI_PASSWORD)
-            except NvsError:
-                pass  # the flash refuses everything: the next boot re-validates what it finds
