@@ -287,3 +287,20 @@ def test_node_stops_with_the_firmware_power() -> None:
 def test_config_rejects_non_positive_periods() -> None:
     with pytest.raises(ValueError, match="imu_period_us"):
         UrosConfig(imu_period_us=0)
+
+
+@pytest.mark.req("NET-UROS")
+def test_telemetry_asked_beyond_the_wire_is_skipped_not_queued_ahead_of_safety_state() -> None:
+    bench = ready_bench(uros_config=UrosConfig(poll_period_us=1_000, imu_period_us=1_000))
+    bench.run_ms(1_000)  # IMU init
+    written = bench.node.session.stats.bytes_out
+    start = len(bench.events)
+    bench.run_ms(2_000)
+    bench.events = bench.events[start:]
+    wire_bytes_per_s = bench.node.firmware.config.uart_baud / 10
+    sent_per_s = (bench.node.session.stats.bytes_out - written) / 2
+    assert sent_per_s <= wire_bytes_per_s * 1.02  # never more than the UART can carry
+    assert bench.node.stats.tx_full_skips > 500  # 1 kHz of 331-byte samples does not fit
+    assert 200 <= len(bench.samples("/imu/data")) <= 2 * 280  # what fits: about 278 a second
+    assert len(bench.samples("/emergency_stop_state")) >= 2  # the 1 Hz keep-alive holds
+    assert len(bench.samples("/odom")) >= 18

@@ -91,6 +91,10 @@ class UrosConfig:
     odom_period_us: int = 100_000  # 10 Hz: two reliable fragments each at MTU 512
     state_period_us: int = 1_000_000  # /emergency_stop_state and /safety_state keep-alive
     entity_retry_us: int = 200_000  # wait after a failed CREATE before trying it again
+    # UART1's TX ring buffer (uart_driver_install tx_buffer_size). Best-effort samples that
+    # would not fit are skipped rather than queued, so a sensor asked for more than the wire
+    # carries cannot delay /emergency_stop_state, service replies or acknowledgements.
+    tx_buffer_bytes: int = 2_048
     # rmw_microxrcedds waits 1 s for a CREATE's STATUS; the reliable stream delivers the
     # CREATE anyway, and on a noisy link (a 230-byte replier CREATE survives 1 % byte errors
     # one try in ten, a heartbeat apart) a short timeout only piles duplicates into the history
@@ -104,6 +108,7 @@ class UrosConfig:
             "odom_period_us",
             "state_period_us",
             "entity_retry_us",
+            "tx_buffer_bytes",
         ):
             value = getattr(self, name)
             if not isinstance(value, int) or value <= 0:
@@ -123,6 +128,7 @@ class UrosNodeStats:
     bad_samples: int = 0
     service_calls: int = 0
     sensor_errors: int = 0
+    tx_full_skips: int = 0  # best-effort samples skipped: the UART TX buffer was full
 
 
 @dataclass
@@ -180,6 +186,9 @@ class UrosNode:
         self._last_state: str | None = None
         self._pose = [0.0, 0.0, 0.0]  # x, y, yaw integrated from the wheel encoders
         self._odom_last_us: int | None = None
+        self._tx_backlog_bytes = 0.0  # modelled occupancy of the UART TX buffer
+        self._tx_backlog_us = 0
+        self._byte_time_us = 10 * 1_000_000 / firmware.config.uart_baud  # 8N1
         self.publishers: dict[str, _Publisher] = {
             TOPIC_RANGE: _Publisher(
                 TOPIC_RANGE, RANGE, BEST_EFFORT, cfg.range_period_us, STREAM_ID_BEST_EFFORT
@@ -268,7 +277,18 @@ class UrosNode:
     def _flush(self) -> None:
         out = self.session.data_to_send()
         if out:
+            self._tx_drain(self.clock.now_us())
+            self._tx_backlog_bytes += len(out)
             self.uart.write(out)
+
+    def _tx_drain(self, now: int) -> float:
+        elapsed = now - self._tx_backlog_us
+        self._tx_backlog_us = now
+        self._tx_backlog_bytes = max(0.0, self._tx_backlog_bytes - elapsed / self._byte_time_us)
+        return self._tx_backlog_bytes
+
+    def _tx_room(self, nbytes: int, now: int) -> bool:
+        return self._tx_drain(now) + nbytes <= self.config.tx_buffer_bytes
 
     # -- entities ----------------------------------------------------------------------------
     def _build_plan(self) -> None:
@@ -435,6 +455,10 @@ class UrosNode:
 
     def _write(self, pub: _Publisher, sample: bytes, now: int) -> None:
         assert pub.writer is not None
+        # frame overhead: flag, addresses, length, CRC, headers, some escapes
+        if not pub.qos.reliable and not self._tx_room(len(sample) + 24, now):
+            self.stats.tx_full_skips += 1
+            return
         ok = self.session.write_data(pub.writer, sample, now, stream_id=pub.stream_id)
         if ok:
             pub.pending = None
