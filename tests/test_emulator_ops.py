@@ -313,3 +313,58 @@ def test_hostile_datagrams_with_plaintext_enabled_are_decoded_and_counted(tmp_pa
         assert counters["dropped_total"] >= len(hostile)
         assert not b.moving() and b.state() == "SAFETY_NORMAL"
         b.client.close()
+
+
+ROBOT_ID = "robot-7CDFA1000042"
+ROBOT_KEY = bytes(range(16, 48))
+
+
+def _provisioned_state(tmp_path: Path) -> Path:
+    """A state dir whose flash already holds an NVS image from provisioning's own builder."""
+    from firmware_ref.partitions import DEFAULT_NVS_OFFSET, DEFAULT_NVS_SIZE
+    from firmware_ref.settings import PskIdentity
+    from provisioning.image import ProvisioningPlan, build_image
+    from rig.rom.flashfile import open_flash_file
+
+    state = tmp_path / "state"
+    state.mkdir()
+    flash = open_flash_file(state / "flash.bin")
+    image = build_image(ProvisioningPlan(PskIdentity(ROBOT_ID, ROBOT_KEY)).layout(),
+                        DEFAULT_NVS_SIZE)
+    flash.write(DEFAULT_NVS_OFFSET, image)
+    flash.close()
+    return state
+
+
+@pytest.mark.req("NET-DTLS")
+def test_provisioned_board_survives_hostile_dtls_datagrams(tmp_path: Path) -> None:
+    from rig.links.dtls_client import Credential, DtlsControlClient
+
+    state = _provisioned_state(tmp_path)
+    emu = InProcessEmulator(EmulatorOptions(
+        state_dir=state, mac=MAC, clock="stepped", ports=PortPlan.from_base(0), pace=False))
+    with emu:
+        b = Bench(emu)
+        assert emu.ready["provisioned"] is True and emu.ready["identity"] == ROBOT_ID
+        b.act.advance_ms(205)
+        port = emu.ready["dtls_port"]
+        hostile = _hostile_datagrams()
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+            for data in hostile:
+                sock.sendto(data, ("127.0.0.1", port))
+        client = DtlsControlClient("127.0.0.1", port, Credential(ROBOT_ID, ROBOT_KEY, "robot"))
+        try:
+            client.connect()  # a legitimate client still gets in after the garbage
+            assert client.velocity(0.2).result is cp.ResultCode.ACCEPTED
+            assert b.moving()
+        finally:
+            client.close()
+        counters = b.act.counters()["net"]
+        assert counters["dtls.sessions"] <= 1
+        # every hostile datagram dropped before Mbed TLS, and counted
+        assert counters["dtls.oversized"] + counters["dtls.not_client_hello"] == len(hostile)
+        assert counters["dropped_total"] == len(hostile)
+        assert counters["dtls.handshakes_completed"] == 1
+        assert counters["dispatch.target_calls"] == 1  # only the legitimate command
+        assert b.gt()["safety"]["counters"]["cmd_accepted"] == 1
+        b.client.close()

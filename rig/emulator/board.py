@@ -169,6 +169,33 @@ class _GuardedTarget:
         return self._inner.status()
 
 
+class _DownloadModeFlash:
+    """The flash as the ROM loader sees it: any erase or write first makes sure the firmware
+    is not running (it would otherwise keep a stale NVS cache and write over esptool's data).
+    The loader calls it under the board lock."""
+
+    SECTOR_SIZE = FileFlash.SECTOR_SIZE
+
+    def __init__(self, flash: FileFlash, enter_download_mode: Callable[[], None]) -> None:
+        self._flash = flash
+        self._enter = enter_download_mode
+
+    @property
+    def size(self) -> int:
+        return self._flash.size
+
+    def read(self, offset: int, length: int) -> bytes:
+        return self._flash.read(offset, length)
+
+    def write(self, offset: int, data: bytes) -> None:
+        self._enter()
+        self._flash.write(offset, data)
+
+    def erase(self, offset: int, length: int) -> None:
+        self._enter()
+        self._flash.erase(offset, length)
+
+
 class _BoardRomLoader(RomLoader):
     """The ROM loader, telling the board when esptool opens the port (the chip is then held
     in download mode, its firmware not running)."""
@@ -273,7 +300,7 @@ class EmulatedBoard:
             )
             stubs = esptool_stub_entries() or None
             loader = _BoardRomLoader(
-                self.flash,
+                _DownloadModeFlash(self.flash, self._ensure_download_mode),
                 EfuseBlock(self.mac.octets),
                 stub_entries=stubs,
                 on_connect=self._rom_connected,
@@ -469,8 +496,11 @@ class EmulatedBoard:
     def _rom_connected(self) -> None:
         # called by the loader under the board lock, before any command is read
         self.rom_sessions += 1
+        self._ensure_download_mode()
+
+    def _ensure_download_mode(self) -> None:
         if not self.download_mode:
-            log.warning("ROM port opened: board held in download mode (firmware stopped)")
+            log.warning("ROM loader active: board held in download mode (firmware stopped)")
             self._power_off_locked()
 
     def _rom_event(self, event: Event) -> None:
