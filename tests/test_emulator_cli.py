@@ -144,3 +144,27 @@ def test_services_add_ready_keys_and_see_every_boot(tmp_path: Path) -> None:
     finally:
         board.stop()
     assert service.stopped
+
+
+@pytest.mark.req("NET-UDP")
+def test_rig_telemetry_and_plaintext_send_on_a_real_clock_emulator(tmp_path: Path) -> None:
+    from firmware_ref.config import DEFAULT_CONFIG
+
+    e = InProcessEmulator(
+        EmulatorOptions(state_dir=tmp_path, clock="real", ports=PortPlan.from_base(0),
+                        config=DEFAULT_CONFIG.replace(allow_plaintext_ctrl=True), pace=False)
+    )
+    with e:
+        ready = e.ready
+        time.sleep(0.3)  # boot self-test on real time
+        tele = _rig("telemetry", "--port", str(ready["telemetry_port"]), "--count", "3", "--json")
+        assert tele.exit_code == 0, tele.output
+        frames = [json.loads(line) for line in tele.output.splitlines()]
+        assert len(frames) == 3 and frames[-1]["state"] == "SAFETY_NORMAL"
+        assert frames[-1]["plaintext_ctrl"] is True
+        assert [f["seq"] for f in frames] == sorted(f["seq"] for f in frames)
+        sent = _rig("send", "--plaintext", "--port", str(ready["command_port"]), "velocity",
+                    "0.2", "0", "0")
+        assert sent.exit_code == 0 and "ACCEPTED" in sent.output, sent.output
+        drive = e.board.executor.call(e.board.sim.motor_drive_duties)
+        assert all(d > 0 for d in drive)
