@@ -53,7 +53,9 @@ def parse_args(text: str) -> dict[str, Any]:
 def _format_sample(sample: Mapping[str, Any], as_json: bool) -> str:
     if as_json:
         return json.dumps(json_safe(sample), allow_nan=False)
-    return yaml.safe_dump(dict(sample), sort_keys=False, default_flow_style=None).rstrip() + "\n---"
+    return (
+        yaml.safe_dump(dict(sample), sort_keys=False, default_flow_style=False).rstrip() + "\n---"
+    )
 
 
 @click.group()
