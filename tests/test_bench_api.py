@@ -52,3 +52,18 @@ def test_dispatcher_never_raises_on_garbage(data: bytes) -> None:
     d = Dispatcher({"ping": lambda args: "pong"})
     for line in data.split(b"\n"):
         d.handle_line(line)
+
+
+def test_an_operation_that_crashes_is_an_error_reply_and_the_server_lives_on() -> None:
+    def boom(args: dict[str, object]) -> None:
+        raise RuntimeError("board thread gone")
+
+    server = BenchApiServer(Dispatcher({"boom": boom, "ok": lambda args: 1}))
+    server.start()
+    try:
+        with BenchClient(server.address) as client:
+            with pytest.raises(BenchApiError, match="boom failed: RuntimeError: board thread gone"):
+                client.call("boom")
+            assert client.call("ok") == 1
+    finally:
+        server.stop()

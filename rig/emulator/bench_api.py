@@ -10,6 +10,7 @@ dispatches (see docs/bench-api.md for them).
 from __future__ import annotations
 
 import json
+import logging
 import selectors
 import socket
 import threading
@@ -17,7 +18,11 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
+log = logging.getLogger(__name__)
+
 PROTOCOL_VERSION = 1
+# A client that stops reading its replies is dropped after this long, not waited for.
+SEND_TIMEOUT_S = 5.0
 MAX_LINE_BYTES = 64 * 1024
 
 
@@ -103,6 +108,9 @@ class Dispatcher:
             return encode_reply(req.id, True, handler(req.args))
         except (BenchApiError, ValueError, KeyError, TypeError) as exc:
             return encode_reply(req.id, False, f"{req.op}: {exc}")
+        except Exception as exc:  # the server thread must outlive any one operation
+            log.exception("bench API op %s failed", req.op)
+            return encode_reply(req.id, False, f"{req.op} failed: {type(exc).__name__}: {exc}")
 
 
 class BenchApiServer:
@@ -156,7 +164,7 @@ class BenchApiServer:
         except BenchApiError as exc:
             replies = [encode_reply(None, False, str(exc))]
         try:
-            conn.setblocking(True)
+            conn.settimeout(SEND_TIMEOUT_S)
             conn.sendall(b"".join(replies))
             conn.setblocking(False)
         except OSError:
