@@ -1,0 +1,58 @@
+"""``rig console``: the Textual bench console on an emulator (started or attached) or a board.
+
+Turns options into a target factory and a backend, then runs the app; it knows nothing of
+panels or widgets.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from collections.abc import Callable
+from pathlib import Path
+
+import click
+
+from rig.errors import UsageError
+from rig.target import AttachedEmulator, BoardTarget, SpawnedEmulator, Target, parse_board_spec
+
+
+def target_factory(spec: str | None) -> tuple[Callable[[], Target], str]:
+    """A callable that opens the target (run on the backend thread) and a name for the screen."""
+    if spec is None or spec == "emu":
+        # the emulator's stderr would draw over the screen
+        return (lambda: SpawnedEmulator.start(clock="real", stderr=subprocess.DEVNULL)), "emu"
+    kind, sep, rest = spec.partition(":")
+    if kind == "emu-attach" and sep and rest:
+        AttachedEmulator.from_file(rest)  # refuse a bad file before the screen opens
+        return (lambda: AttachedEmulator.from_file(rest)), f"emu-attach:{rest}"
+    if kind == "board" and sep and rest:
+        info = parse_board_spec(rest)
+        return (lambda: BoardTarget(info)), f"board:{info.uart}"
+    raise UsageError(
+        f"--target {spec!r}: use emu, emu-attach:READY_FILE or board:uart=...,host=..."
+    )
+
+
+@click.command("console")
+@click.option("--target", "target_spec", metavar="emu|emu-attach:FILE|board:uart=..,host=..",
+              help="What to drive (default: start a loopback emulator in real time).")
+@click.option("--credentials", type=click.Path(dir_okay=False, path_type=Path),
+              help="provision-keys credentials file (DTLS control); else provision from the "
+                   "console (k).")
+@click.option("--log-dir", type=click.Path(file_okay=False, path_type=Path), default=".",
+              show_default=True, help="Where ctrl+s saves the event log.")
+def console(target_spec: str | None, credentials: Path | None, log_dir: Path) -> None:
+    """Live bench console: safety state, links, motors, sensors; drive and inject faults."""
+    from rig.console.app import ConsoleApp
+    from rig.console.backend import LiveBackend
+    from rig.links.dtls_client import load_credentials
+
+    creds = load_credentials(credentials) if credentials is not None else None
+    factory, name = target_factory(target_spec)
+    backend = LiveBackend(factory, name, creds, credentials)
+    app = ConsoleApp(backend, log_dir=log_dir)
+    app.run()
+    if backend.error:
+        print(f"error: {backend.error}", file=sys.stderr)
+        sys.exit(1)
