@@ -109,6 +109,8 @@ class WifiManager:
         self._timers: list[Timer] = []
         self._down = False
 
+    ap_ssid_of = staticmethod(ap_ssid_for)
+
     # -- lifecycle ---------------------------------------------------------------------------
     def boot(self, settings: PersistedSettings) -> None:
         credentials = select_credentials(settings, self.build, self.problems)

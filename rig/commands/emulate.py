@@ -42,6 +42,9 @@ PORT = click.IntRange(0, 65535)
               help="micro-ROS UART baud rate for pacing (default: CONFIG_ROBOT_UART_BAUD).")
 @click.option("--no-pace", is_flag=True, help="Do not pace the UART at the baud rate.")
 @click.option("--seed", type=int, default=0, show_default=True, help="Simulation noise seed.")
+@click.option("--wifi-aps", type=click.Path(dir_okay=False, path_type=Path),
+              help='Simulated access points, JSON {"access_points": [{"ssid", "passphrase", '
+              '"rssi_dbm", "auth", "channel"}]} (docs/wifi.md); default none.')
 @click.option("-v", "--verbose", is_flag=True, help="Log every safety transition to stderr.")
 def emulate(
     state_dir: Path,
@@ -57,6 +60,7 @@ def emulate(
     baud: int | None,
     no_pace: bool,
     seed: int,
+    wifi_aps: Path | None,
     verbose: bool,
 ) -> None:
     """Run the reference firmware on the simulated board until SIGINT/SIGTERM.
@@ -76,8 +80,11 @@ def emulate(
         sdkconfig, baud, not no_pace, seed,
     )
     from rig.emulator.process import run_emulator
+    from rig.emulator.uros_service import default_services
+    from rig.emulator.wifi_service import WifiService
 
-    sys.exit(run_emulator(options))
+    wifi = WifiService.from_files(wifi_aps, load_options(sdkconfig), seed)
+    sys.exit(run_emulator(options, services=[*default_services(), wifi]))
 
 
 def build_options(

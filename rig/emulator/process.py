@@ -15,13 +15,23 @@ from types import FrameType
 from typing import IO, Any
 
 from rig.emulator.api_ops import make_handlers
-from rig.emulator.board import EmulatedBoard, EmulatorError, EmulatorOptions
+from rig.emulator.board import BoardService, EmulatedBoard, EmulatorError, EmulatorOptions
 from rig.emulator.uros_service import default_services
+from rig.emulator.wifi_service import WifiService
 
 log = logging.getLogger("rig.emulator")
 
 
-def run_emulator(options: EmulatorOptions, ready_out: IO[str] | None = None) -> int:
+def all_services() -> list[BoardService]:
+    """Every service an emulated board runs by default (micro-ROS node, Wi-Fi + portal)."""
+    return [*default_services(), WifiService()]
+
+
+def run_emulator(
+    options: EmulatorOptions,
+    ready_out: IO[str] | None = None,
+    services: list[BoardService] | None = None,
+) -> int:
     """Boot, print the ready line, serve until SIGINT/SIGTERM; returns the exit status (0).
 
     Raises :class:`EmulatorError` (a UserError) when the board cannot start.
@@ -35,7 +45,7 @@ def run_emulator(options: EmulatorOptions, ready_out: IO[str] | None = None) -> 
 
     previous = {sig: signal.signal(sig, request_stop) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
-        board = EmulatedBoard(options, services=default_services())
+        board = EmulatedBoard(options, services=all_services() if services is None else services)
         board.start(make_handlers(board))
         try:
             out.write(json.dumps(board.ready()) + "\n")
@@ -66,8 +76,12 @@ def _failure(board: EmulatedBoard) -> str | None:
 class InProcessEmulator:
     """An emulated board in this process (no subprocess, no signals): for fast tests."""
 
-    def __init__(self, options: EmulatorOptions) -> None:
-        self.board = EmulatedBoard(options, services=default_services())
+    def __init__(
+        self, options: EmulatorOptions, services: list[BoardService] | None = None
+    ) -> None:
+        self.board = EmulatedBoard(
+            options, services=all_services() if services is None else services
+        )
 
     def __enter__(self) -> InProcessEmulator:
         self.board.start(make_handlers(self.board))
