@@ -7,6 +7,7 @@ knows nothing of the command line, signals or stdout (see rig.emulator.process).
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import socket
 import threading
@@ -34,7 +35,7 @@ from firmware_ref.scheduler import Scheduler
 from firmware_ref.settings import MemorySettingsStore, PersistedSettings, SettingsStore
 from rig.emulator.bench_api import BenchApiServer, Dispatcher
 from rig.emulator.clocks import MonotonicClock
-from rig.emulator.executor import BoardExecutor
+from rig.emulator.executor import BoardExecutor, ExecutorStopped
 from rig.emulator.state_dir import StateDir
 from rig.emulator.uart import PtyUart
 from rig.errors import UserError
@@ -277,6 +278,7 @@ class EmulatedBoard:
         self.telemetry_port = 0
         self._stack: NetStack | None = None
         self._started = False
+        self._stopping = False
         self._flash_closed = False
 
     # -- lifecycle ---------------------------------------------------------------------------
@@ -349,6 +351,7 @@ class EmulatedBoard:
 
     def stop(self) -> None:
         """Power off: stop every thread and port, leave the flash flushed and consistent."""
+        self._stopping = True
         for service in reversed(self.services):
             try:
                 service.stop()
@@ -509,18 +512,25 @@ class EmulatedBoard:
 
     def _rom_reset(self, event: Event) -> None:
         log.warning("ROM loader reset (%s): booting the firmware", event)
-        self.executor.submit(self._reboot_from_download)
+        self._request_reboot()
 
     def _rom_disconnected(self) -> None:
-        self.flash.flush()
+        with self.lock:
+            if not self._flash_closed:
+                self.flash.flush()
         # esptool's default --after is hard-reset (handled by _rom_reset); provision-keys
         # uses no-reset, after which the bench's operator would press EN: the emulator does
         # that when the client goes away.
-        if self.executor.running:
+        self._request_reboot()
+
+    def _request_reboot(self) -> None:
+        if self._stopping:
+            return
+        with contextlib.suppress(ExecutorStopped):
             self.executor.submit(self._reboot_from_download)
 
     def _reboot_from_download(self) -> None:
-        if self.download_mode and self._started:
+        if self.download_mode and self._started and not self._stopping:
             log.warning("leaving download mode: booting the firmware from flash")
             self.flash.flush()
             self._boot_locked()
