@@ -227,3 +227,35 @@ def test_cli_contract_against_rig_emulate(tmp_path: Path) -> None:
     finally:
         emu.send_signal(signal.SIGINT)
         assert emu.wait(10) == 0
+
+
+@pytest.mark.req("SAFE-CMDVEL-TIMEOUT")
+def test_a_link_pause_stops_the_motors_by_the_timeout_and_driving_resumes(
+    board: EmulatedBoard,
+) -> None:
+    assert board.uart is not None
+    assert wait(lambda: state(board) is S.SAFETY_NORMAL, 3.0)
+    with SerialAgent(board.ready()["uart"]) as agent:
+        agent.wait_for_graph()
+        for _ in range(3):
+            agent.publish("/cmd_vel", {"linear": {"x": 0.3}})
+            agent.run_for(0.1)
+        assert duties(board) > 0
+        board.uart.set_faults(pause_ms=900)  # the cable stops carrying anything
+        paused = time.monotonic()
+        stopped_at = None
+        while time.monotonic() - paused < 0.8:
+            # the agent keeps sending; nothing arrives while the link is paused
+            with contextlib.suppress(UrosError):
+                agent.publish("/cmd_vel", {"linear": {"x": 0.3}}, timeout_s=0.05)
+            agent.run_for(0.05)
+            if stopped_at is None and duties(board) == 0.0:
+                stopped_at = time.monotonic()
+        assert stopped_at is not None
+        assert stopped_at - paused <= 0.65
+        assert agent.run_until(lambda: time.monotonic() - paused > 1.0, 2.0)
+        for _ in range(5):
+            with contextlib.suppress(UrosError):
+                agent.publish("/cmd_vel", {"linear": {"x": 0.3}}, timeout_s=0.5)
+            agent.run_for(0.1)
+        assert duties(board) > 0

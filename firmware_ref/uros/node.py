@@ -69,6 +69,12 @@ SERVICE_CONFIRM_RESET = "/safety/confirm_reset"
 SERVICE_RESET = "/safety/reset"
 SERVICE_SET_SPEED_LIMIT = "/safety/set_speed_limit"
 SERVICE_GET_SPEED_LIMIT = "/safety/get_speed_limit"
+SERVICE_NAMES = (
+    SERVICE_CONFIRM_RESET,
+    SERVICE_RESET,
+    SERVICE_SET_SPEED_LIMIT,
+    SERVICE_GET_SPEED_LIMIT,
+)
 
 # Odometry (704 bytes, two fragments at MTU 512) gets a reliable output stream of its own:
 # on a noisy link its frames need many tries, and in the shared 4-slot history they would
