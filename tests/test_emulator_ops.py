@@ -5,7 +5,9 @@ from __future__ import annotations
 
 import json
 import os
+import random
 import socket
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -257,7 +259,7 @@ def test_garbage_on_the_bench_api_is_answered_and_the_server_survives(bench: Ben
 
 
 def _hostile_datagrams() -> list[bytes]:
-    rng = __import__("random").Random(7)
+    rng = random.Random(7)
     good = cp.encode(cp.Velocity(1, 1.0, 0.0, 0.0))
     return (
         [bytes(rng.randrange(256) for _ in range(rng.randrange(1, 300))) for _ in range(40)]
@@ -368,3 +370,33 @@ def test_provisioned_board_survives_hostile_dtls_datagrams(tmp_path: Path) -> No
         assert counters["dispatch.target_calls"] == 1  # only the legitimate command
         assert b.gt()["safety"]["counters"]["cmd_accepted"] == 1
         b.client.close()
+
+
+def test_rom_port_client_holds_the_board_in_download_mode_until_it_leaves(bench: Bench) -> None:
+    bench.drive()
+    bench.act.advance_ms(20)
+    assert bench.moving()
+    host, _, port = bench.emu.ready["rom"].removeprefix("socket://").rpartition(":")
+    with socket.create_connection((host, int(port)), timeout=5):
+        gt: dict[str, Any] = {}
+        for _ in range(100):
+            gt = bench.gt()
+            if gt["download_mode"]:
+                break
+            time.sleep(0.01)
+        assert gt["download_mode"] and gt["safety"] is None
+        assert not bench.moving() and not any(r["coil_commanded"] for r in gt["relay"])
+        with pytest.raises(BenchApiError, match="download mode"):
+            bench.act.faults.stall(100)
+        # the radio is down too: a plaintext command is dropped and counted
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+            sock.sendto(b"x", ("127.0.0.1", bench.emu.ready["command_port"]))
+    for _ in range(200):
+        if not bench.gt()["download_mode"]:
+            break
+        time.sleep(0.01)
+    gt = bench.gt()
+    assert not gt["download_mode"] and gt["boots"] == 2
+    assert bench.act.counters()["rom_sessions"] == 1
+    bench.act.advance_ms(300)
+    assert bench.state() == "SAFETY_NORMAL" and not bench.moving()
