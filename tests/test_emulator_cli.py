@@ -168,3 +168,14 @@ def test_rig_telemetry_and_plaintext_send_on_a_real_clock_emulator(tmp_path: Pat
         assert sent.exit_code == 0 and "ACCEPTED" in sent.output, sent.output
         drive = e.board.executor.call(e.board.sim.motor_drive_duties)
         assert all(d > 0 for d in drive)
+
+
+def test_in_process_emulator_offers_the_target_api(emu: InProcessEmulator) -> None:
+    with emu.target() as target:
+        assert target.stepped and target.is_emulator
+        target.wait(250)
+        assert target.ground_truth()["now_us"] == 250_000
+        target.faults.obstacle(0.5)
+        assert target.ground_truth()["obstacle_m"] == pytest.approx(0.5)
+        with target.telemetry_listener() as listener:
+            assert listener.port == emu.ready["telemetry_port"]

@@ -18,6 +18,7 @@ from rig.emulator.api_ops import make_handlers
 from rig.emulator.board import BoardService, EmulatedBoard, EmulatorError, EmulatorOptions
 from rig.emulator.uros_service import default_services
 from rig.emulator.wifi_service import WifiService
+from rig.target import AttachedEmulator, ReadyInfo
 
 log = logging.getLogger("rig.emulator")
 
@@ -93,3 +94,7 @@ class InProcessEmulator:
     @property
     def ready(self) -> dict[str, Any]:
         return self.board.ready()
+
+    def target(self) -> AttachedEmulator:
+        """The same Target API suites use for a spawned emulator (close it before exiting)."""
+        return AttachedEmulator(ReadyInfo.parse(json.dumps(self.ready)))
