@@ -205,7 +205,7 @@ def test_unprovisioned_then_provision_keys_then_rig_send_drives_the_motors(
         emu.wait(300)  # boot self-test
         sent = subprocess.run(
             [*RIG, "send", "--credentials", str(creds), "--port", str(emu.info.dtls_port),
-             "velocity", "0.2", "0", "0"],
+             "vel", "0.2", "0", "0"],
             capture_output=True, text=True, timeout=60,
         )
         assert sent.returncode == 0, sent.stdout + sent.stderr

@@ -21,6 +21,8 @@ from rig.links.dtls_client import DtlsControlClient, DtlsTimeout, load_credentia
 
 CIPHER_CHOICES = {"aes128": DTLS_CIPHERS[0], "aes256": DTLS_CIPHERS[1], "any": None}
 REQUESTS = ("velocity", "release", "soft-stop", "confirm", "speed-limit", "ping")
+# short spellings from the bench notes (`rig send vel 0.2 0 0`, `rig send stop`)
+ALIASES = {"vel": "velocity", "stop": "soft-stop"}
 
 
 def build_request(kind: str, values: tuple[float, ...], seq: int) -> cp.Request:
@@ -112,7 +114,7 @@ class PlaintextLink:
 
 
 @click.command("send", context_settings={"ignore_unknown_options": True})
-@click.argument("request", type=click.Choice(REQUESTS))
+@click.argument("request", type=click.Choice([*REQUESTS, *ALIASES]))
 @click.argument("values", nargs=-1, type=float)
 @click.option(
     "--credentials",
@@ -175,7 +177,9 @@ def send(
     as_json: bool,
 ) -> None:
     """Send REQUEST (velocity VX [VY [WZ]], release, soft-stop, confirm, speed-limit MPS,
-    ping [TOKEN]) and print the robot's reply."""
+    ping [TOKEN]; vel and stop are short for velocity and soft-stop) and print the robot's
+    reply."""
+    request = ALIASES.get(request, request)
     build_request(request, values, 1)  # argument errors before any network traffic
     show: Callable[[cp.Reply, float], str] = reply_json if as_json else describe_reply
     if plaintext:
