@@ -26,3 +26,16 @@ def test_damaged_board_file_is_a_clear_error(tmp_path: Path) -> None:
 def test_bad_mac_is_refused(tmp_path: Path) -> None:
     with pytest.raises(UserError, match="not 6 hex bytes"):
         StateDir(tmp_path).mac("AA:BB")
+
+
+def test_unwritable_board_file_is_a_clear_error(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    state = StateDir(tmp_path)
+
+    def refuse(self: Path, *args: object, **kwargs: object) -> int:
+        raise PermissionError(13, "Permission denied")
+
+    monkeypatch.setattr(Path, "write_text", refuse)  # tests run as root: chmod would not stop it
+    with pytest.raises(StateDirError, match=r"cannot write .*Permission denied"):
+        state.mac()

@@ -68,5 +68,10 @@ class StateDir:
             mac = MacAddress(_ESPRESSIF_OUI + secrets.token_bytes(3))
         if board.get("mac") != str(mac):
             board["mac"] = str(mac)
-            self.board_path.write_text(json.dumps(board, indent=2) + "\n")
+            try:
+                self.board_path.write_text(json.dumps(board, indent=2) + "\n")
+            except OSError as exc:
+                raise StateDirError(
+                    f"cannot write {self.board_path}: {exc.strerror}; give a writable --state-dir"
+                ) from None
         return mac
