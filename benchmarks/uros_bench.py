@@ -144,8 +144,8 @@ def main() -> None:
             figures["agent_restart_recovery"] = agent_restart_recovery(board, args.rounds)
         finally:
             board.stop()
-        # the link's ceiling: IMU asked for 1 kHz (331 kB/s of samples into a 92 kB/s wire)
-        board = start_board(Path(tmp) / "b", UrosConfig(poll_period_us=1_000, imu_period_us=1_000))
+        # the link's ceiling: IMU asked for 500 Hz (165 kB/s of samples into a 92 kB/s wire)
+        board = start_board(Path(tmp) / "b", UrosConfig(poll_period_us=2_000, imu_period_us=2_000))
         try:
             figures["telemetry_saturated"] = telemetry_throughput(board, args.duration)
         finally:

@@ -294,7 +294,12 @@ class UrosNode:
         return self._tx_backlog_bytes
 
     def _tx_room(self, nbytes: int, now: int) -> bool:
-        return self._tx_drain(now) + nbytes <= self.config.tx_buffer_bytes
+        backlog = self._tx_drain(now)
+        measured = self.uart.tx_pending()
+        if measured is not None:
+            # the driver knows better than the model when the wire runs slower than the baud
+            backlog = max(backlog, float(measured))
+        return backlog + nbytes <= self.config.tx_buffer_bytes
 
     # -- entities ----------------------------------------------------------------------------
     def _build_plan(self) -> None:

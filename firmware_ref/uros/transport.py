@@ -16,12 +16,18 @@ class UartTx(Protocol):
 
     def write(self, data: bytes) -> None: ...
 
+    def tx_pending(self) -> int | None:
+        """Bytes written but not yet on the wire (uart_get_tx_buffer_free_size's complement),
+        or None when the transport cannot tell."""
+        ...
+
 
 @dataclass
 class CallbackUart:
     """A :class:`UartTx` over a plain callable (the emulator's ``uart_write``), with counters."""
 
     sink: Callable[[bytes], None]
+    pending: Callable[[], int | None] | None = None
     bytes_written: int = 0
     writes: int = 0
 
@@ -30,6 +36,9 @@ class CallbackUart:
             self.writes += 1
             self.bytes_written += len(data)
             self.sink(data)
+
+    def tx_pending(self) -> int | None:
+        return None if self.pending is None else self.pending()
 
 
 @dataclass
@@ -40,6 +49,9 @@ class BufferUart:
 
     def write(self, data: bytes) -> None:
         self._buffer.extend(data)
+
+    def tx_pending(self) -> int | None:
+        return None  # an in-process link has no wire: the node's own model applies
 
     def take(self) -> bytes:
         out = bytes(self._buffer)

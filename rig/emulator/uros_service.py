@@ -41,6 +41,7 @@ class UrosService:
         self.key_source = key_source
         self.node: UrosNode | None = None
         self.boots = 0
+        self.tx_bytes = 0  # every byte any node of this board wrote to the pty
         self._board: EmulatedBoard | None = None
         self._lock = threading.Lock()
 
@@ -62,7 +63,7 @@ class UrosService:
             node = UrosNode(
                 firmware,
                 board.scheduler,
-                CallbackUart(board.uart_write),
+                CallbackUart(self._write, self._tx_pending),
                 self.key_source(),
                 self.config,
             )
@@ -74,6 +75,25 @@ class UrosService:
         node = self.node
         if node is not None:
             node.receive_data(data)
+
+    def _write(self, data: bytes) -> None:
+        board = self._board
+        if board is not None and board.uart is not None:
+            self.tx_bytes += len(data)
+            board.uart_write(data)
+
+    def _tx_pending(self) -> int | None:
+        """Bytes the nodes wrote that the pty has not put on the wire yet: what the ESP32's
+        UART driver reports as the used part of its TX ring buffer."""
+        board = self._board
+        uart = board.uart if board is not None else None
+        if uart is None:
+            return None
+        c = uart.counters
+        # bytes_dropped counts both directions, so under drop faults this reads low and
+        # the node falls back on its own model of the wire; it never reads high
+        left = self.tx_bytes - (c.bytes_to_host + c.bytes_discarded_no_reader)
+        return max(0, left - c.bytes_dropped)
 
     def stop(self) -> None:
         with self._lock:

@@ -159,18 +159,16 @@ class SerialAgent:
         self.clock = clock
         self.agent = agent or Agent(epoch_offset_ns=time.time_ns() - clock() * 1000)
         self._owns_port = isinstance(port, str)
-        self.port: PortLike = self._open(port) if isinstance(port, str) else port
+        self.port: PortLike = self._open(port, baud) if isinstance(port, str) else port
         self.stats = AgentLinkStats(started_us=clock())
         self._listeners: list[Callable[[Event], None]] = []
         self._last_entity_us: int | None = None
         self.closed = False
 
     @staticmethod
-    def _open(path: str) -> PortLike:
+    def _open(path: str, baud: int) -> PortLike:
         try:
-            port = serial.serial_for_url(
-                path, baudrate=DEFAULT_BAUD, timeout=_READ_SLICE_S, exclusive=False
-            )
+            port = serial.serial_for_url(path, baudrate=baud, timeout=_READ_SLICE_S)
         except (serial.SerialException, OSError, ValueError) as exc:
             raise UrosError(
                 f"cannot open the micro-ROS UART {path}: {exc}; check --port (the emulator's "
@@ -200,7 +198,10 @@ class SerialAgent:
     # -- pumping -----------------------------------------------------------------------------
     def pump(self, timeout_s: float = _READ_SLICE_S) -> None:
         """Read what arrives within ``timeout_s``, run the agent, write its answers."""
-        self.port.timeout = max(0.0, timeout_s)
+        timeout_s = max(0.0, timeout_s)
+        if self.port.timeout != timeout_s:
+            # pyserial reprograms the tty (tcsetattr) on every timeout change
+            self.port.timeout = timeout_s
         try:
             data = self.port.read(max(1, self.port.in_waiting))
             if data and self.port.in_waiting:
