@@ -16,6 +16,7 @@ from firmware_ref.uros.node import (
     SERVICE_SET_SPEED_LIMIT,
     UrosConfig,
 )
+from firmware_ref.uros.transport import BufferUart
 from firmware_ref.xrce.messages import (
     OBJK_DATAWRITER,
     OBJK_PARTICIPANT,
@@ -304,3 +305,30 @@ def test_telemetry_asked_beyond_the_wire_is_skipped_not_queued_ahead_of_safety_s
     assert 200 <= len(bench.samples("/imu/data")) <= 2 * 280  # what fits: about 278 a second
     assert len(bench.samples("/emergency_stop_state")) >= 2  # the 1 Hz keep-alive holds
     assert len(bench.samples("/odom")) >= 18
+
+
+class _BackedUpUart(BufferUart):
+    """A UART whose driver reports its TX buffer full (the wire slower than the baud)."""
+
+    backlog = 0
+
+    def tx_pending(self) -> int | None:
+        return self.backlog
+
+
+def test_a_full_tx_buffer_reported_by_the_driver_skips_sensors_but_not_safety_state() -> None:
+    bench = ready_bench()
+    uart = _BackedUpUart()
+    bench.node.uart = uart
+    bench.uart = uart
+    bench.run_ms(1_000)
+    start = len(bench.events)
+    uart.backlog = 4_096
+    bench.run_ms(2_000)
+    bench.events = bench.events[start:]
+    assert bench.samples("/ultrasonic/front") == [] and bench.samples("/imu/data") == []
+    assert len(bench.samples("/emergency_stop_state")) >= 2
+    assert len(bench.samples("/odom")) >= 18
+    uart.backlog = 0
+    bench.run_ms(500)
+    assert bench.samples("/ultrasonic/front")
