@@ -3,6 +3,7 @@ stored password in any response."""
 
 from __future__ import annotations
 
+import html
 from urllib.parse import quote
 
 import pytest
@@ -213,11 +214,11 @@ def test_any_form_body_gets_an_answer_and_saves_only_valid_credentials(
 def test_any_scanned_ssid_is_escaped(ssid: str) -> None:
     page = text(portal(Sink(), [ScanResult(ssid, -50, AuthMode.WPA2_PSK)]).handle(get("/")))
     body = page.split("<body>", 1)[1]
-    assert "<script" not in body.lower() or "<script" not in ssid.lower()
-    if ssid and any(c in ssid for c in '<>&"'):
-        import html
-
-        assert html.escape(ssid) in body
+    assert "<script" not in body.lower()
+    if ssid:
+        shown = body.split("<span>", 1)[1].split("</span>", 1)[0]
+        assert shown == html.escape(ssid)  # the name as text, never as markup
+        assert html.unescape(shown) == ssid
 
 
 def test_no_response_ever_contains_the_stored_password() -> None:
