@@ -20,7 +20,7 @@ from firmware_ref.safety.state import SafetyState
 from rig.emulator.api_ops import make_handlers
 from rig.emulator.board import EmulatedBoard, EmulatorOptions, PortPlan
 from rig.emulator.uros_service import UrosService
-from rig.uros.agent import NoClient, SerialAgent, UnknownName, UrosError
+from rig.uros.agent import BackgroundAgent, NoClient, SerialAgent, UnknownName, UrosError
 
 S = SafetyState
 TOPICS = {
@@ -259,3 +259,19 @@ def test_a_link_pause_stops_the_motors_by_the_timeout_and_driving_resumes(
                 agent.publish("/cmd_vel", {"linear": {"x": 0.3}}, timeout_s=0.5)
             agent.run_for(0.1)
         assert duties(board) > 0
+
+
+@pytest.mark.req("NET-UROS")
+def test_background_agent_keeps_latest_samples_and_serves_calls(board: EmulatedBoard) -> None:
+    assert wait(lambda: state(board) is S.SAFETY_NORMAL, 3.0)
+    with BackgroundAgent(SerialAgent(board.ready()["uart"])) as bg:
+        bg.wait_for_graph()
+        now = time.monotonic()
+        assert bg.wait_for("/safety_state", now, 3.0) == {"data": "SAFETY_NORMAL"}
+        assert bg.wait_for("/imu/data", now, 3.0)["header"]["frame_id"] == "imu_link"
+        assert bg.publish("/cmd_vel", {"linear": {"x": 0.3}}) == 1
+        assert wait(lambda: duties(board) > 0, 1.0)
+        assert bg.call("/safety/get_speed_limit", {})["hard_cap_mps"] == pytest.approx(1.2)
+        assert wait(lambda: duties(board) == 0.0, 2.0)  # the timeout, with the thread pumping
+        assert bg.link_stats()["frames_in"] > 0
+        assert bg.error is None

@@ -8,6 +8,7 @@ nothing of click, the emulator's internals or the firmware.
 from __future__ import annotations
 
 import math
+import threading
 import time
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
@@ -451,3 +452,90 @@ def _dds_topic(ros_topic: str) -> str:
         return topic_name(ros_topic)
     except MessageValueError as exc:
         raise UnknownName(str(exc)) from None
+
+
+class BackgroundAgent:
+    """A SerialAgent pumped by its own thread, for the console and the suites: the latest
+    sample of every topic is kept, and publish/call are safe from any thread."""
+
+    def __init__(self, agent: SerialAgent) -> None:
+        self.agent = agent
+        self._lock = threading.RLock()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="uros-agent", daemon=True)
+        self._latest: dict[str, tuple[float, dict[str, Any]]] = {}
+        self.error: BaseException | None = None
+        agent.add_listener(self._on_event)
+
+    def start(self) -> BackgroundAgent:
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(2)
+        self.agent.close()
+
+    def __enter__(self) -> BackgroundAgent:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    def _run(self) -> None:
+        try:
+            while not self._stop.is_set():
+                with self._lock:
+                    self.agent.pump()
+                time.sleep(0)  # let a caller waiting for the lock in
+        except BaseException as exc:  # kept for the caller; the thread ends
+            self.error = exc
+
+    def _on_event(self, event: Event) -> None:
+        if not isinstance(event, DataWritten) or not event.topic_name.startswith("rt/"):
+            return
+        mt = message_type_by_dds_name(event.type_name)
+        if mt is None:
+            return
+        try:
+            sample = mt.decode(event.data)
+        except (MessageValueError, ValueError):
+            return
+        self._latest[ros_name_from_topic(event.topic_name)] = (time.monotonic(), sample)
+
+    def latest(self, ros_topic: str) -> tuple[float, dict[str, Any]] | None:
+        """(monotonic time it arrived, decoded sample) of the newest sample, or None."""
+        return self._latest.get(ros_topic)
+
+    def wait_for(self, ros_topic: str, newer_than: float, timeout_s: float) -> dict[str, Any]:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            got = self._latest.get(ros_topic)
+            if got is not None and got[0] > newer_than:
+                return got[1]
+            if self.error is not None:
+                raise UrosError(f"the micro-ROS agent stopped: {self.error}")
+            time.sleep(0.002)
+        raise UrosError(f"no new sample on {ros_topic} within {timeout_s:g} s")
+
+    def wait_for_graph(self, timeout_s: float = DEFAULT_WAIT_S) -> None:
+        with self._lock:
+            self.agent.wait_for_graph(timeout_s)
+
+    def topics(self) -> list[TopicEntry]:
+        with self._lock:
+            return self.agent.topics()
+
+    def publish(self, ros_topic: str, value: Mapping[str, Any], timeout_s: float = 1.0) -> int:
+        with self._lock:
+            return self.agent.publish(ros_topic, value, timeout_s)
+
+    def call(
+        self, service: str, request: Mapping[str, Any], timeout_s: float = 3.0
+    ) -> dict[str, Any]:
+        with self._lock:
+            return self.agent.call(service, request, timeout_s)
+
+    def link_stats(self) -> dict[str, Any]:
+        with self._lock:
+            return self.agent.link_stats()
