@@ -207,3 +207,20 @@ def test_telemetry_datagrams_report_wifi_and_never_the_password(
         "HomeNet",
         -48,
     )
+
+
+def test_a_board_side_failure_closes_one_connection_and_the_server_keeps_serving(
+    emulator: tuple[InProcessEmulator, WifiService, BenchClient], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    emu, wifi, _ = emulator
+    manager = wifi.manager
+    assert manager is not None
+
+    def broken(request: object) -> None:
+        raise RuntimeError("injected portal failure")
+
+    monkeypatch.setattr(manager, "http_request", broken)
+    assert get(emu.ready["portal"]) == b""
+    assert wifi.errors == 1 and isinstance(wifi.first_error, RuntimeError)
+    monkeypatch.undo()
+    assert get(emu.ready["portal"]).startswith(b"HTTP/1.1 200")

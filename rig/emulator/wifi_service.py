@@ -28,7 +28,7 @@ from firmware_ref.wifi.portal import (
     error_response,
 )
 from rig.emulator.bench_api import BenchApiError
-from rig.sim.radio import SimAccessPoint, SimRadio
+from rig.sim.radio import RadioConfigError, SimAccessPoint, SimRadio
 
 if TYPE_CHECKING:
     from rig.emulator.board import EmulatedBoard
@@ -70,6 +70,8 @@ class WifiService:
         self.boots = 0
         self.http_served = 0
         self.http_refused = 0
+        self.errors = 0
+        self.first_error: Exception | None = None
         self._board: EmulatedBoard | None = None
         self._stop = threading.Event()
         self._listener: socket.socket | None = None
@@ -156,10 +158,19 @@ class WifiService:
         return None if manager is None else manager.dns_datagram(data)
 
     def _call(self, fn: Any) -> Any:
+        """``fn`` on the board thread; None when the board is gone or ``fn`` failed, so no
+        socket thread ever dies of a board-side problem (the first failure is kept)."""
         board = self._board
         if board is None or not board.executor.running:
             return None
-        return board.executor.call(fn, timeout_s=10.0)
+        try:
+            return board.executor.call(fn, timeout_s=10.0)
+        except Exception as exc:
+            self.errors += 1
+            if self.first_error is None:
+                self.first_error = exc
+                log.exception("wifi service: a board-side call failed")
+            return None
 
     # -- the HTTP server thread ----------------------------------------------------------------
     def _serve_http(self) -> None:
@@ -301,7 +312,10 @@ class WifiService:
             return [ap.to_json() for ap in self.radio.access_points()]
 
         def ap_set(args: dict[str, Any]) -> dict[str, Any]:
-            ap = SimAccessPoint.from_json(args)
+            try:
+                ap = SimAccessPoint.from_json(args)
+            except RadioConfigError as exc:
+                raise BenchApiError(str(exc)) from None
             self.radio.add(ap)
             return ap.to_json()
 
