@@ -24,6 +24,7 @@ COMMANDS: dict[str, str] = {
     "send": "rig.commands.send:send",
     "telemetry": "rig.commands.telemetry:telemetry",
     "uros": "rig.commands.uros:uros",
+    "wifi": "rig.commands.wifi:wifi",
     "console": "rig.commands.console:console",
 }
 
