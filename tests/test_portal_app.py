@@ -228,3 +228,18 @@ def test_no_response_ever_contains_the_stored_password() -> None:
     requests += [post(form("HomeNet", "short")), post(b"garbage")]
     for req in requests:
         assert STORED_PASSWORD not in text(p.handle(req))
+
+
+def test_a_post_from_another_sites_page_is_refused() -> None:
+    sink = Sink()
+    p = portal(sink)
+    body = form("HomeNet", "correct horse battery")
+    foreign = post(body)
+    foreign = HttpRequest(foreign.method, foreign.target, foreign.path, "", (1, 1),
+                          (*foreign.headers, ("origin", "http://evil.example")), body)  # fmt: skip
+    resp = p.handle(foreign)
+    assert resp.status == 403 and "robot's own page" in text(resp)
+    assert sink.saved == [] and sink.restarts == 0
+    own = HttpRequest("POST", "/connect", "/connect", "", (1, 1),
+                      (*foreign.headers[:-1], ("origin", "http://192.168.4.1")), body)  # fmt: skip
+    assert p.handle(own).status == 200 and sink.saved == [("HomeNet", "correct horse battery")]

@@ -105,6 +105,17 @@ def test_a_phone_browser_without_javascript_configures_wifi_and_the_board_connec
         except Exception as exc:  # a browser that cannot start here is an environment gap
             pytest.skip(f"Chromium at {CHROMIUM} would not start: {str(exc).splitlines()[0]}")
         try:
+            # another site's page posting into the robot (CSRF) is refused, nothing saved
+            evil = context.new_page()
+            evil.set_content(
+                f'<form method="post" action="{portal}connect"><input name="ssid" value="Evil">'
+                '<input name="password" value="evil-passphrase"><button>go</button></form>'
+            )
+            evil.get_by_role("button", name="go").click()
+            evil.wait_for_load_state()
+            assert "robot's own page" in evil.content()
+            evil.close()
+            assert bench.call("wifi_status")["state"] == "AP_MODE"
             page = context.new_page()
             dialogs: list[str] = []
             page.on("dialog", lambda d: dialogs.append(d.message))

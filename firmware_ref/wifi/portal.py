@@ -192,6 +192,7 @@ _REASONS = {
     200: "OK",
     204: "No Content",
     302: "Found",
+    403: "Forbidden",
     400: "Bad Request",
     404: "Not Found",
     405: "Method Not Allowed",
@@ -211,7 +212,8 @@ _SECURITY_HEADERS = (
     ("Cache-Control", "no-store"),
     ("X-Content-Type-Options", "nosniff"),
     ("X-Frame-Options", "DENY"),
-    ("Referrer-Policy", "no-referrer"),
+    # same-origin: the form's own POST carries its Origin, which _submit checks
+    ("Referrer-Policy", "same-origin"),
     (
         "Content-Security-Policy",
         "default-src 'none'; style-src 'unsafe-inline'; form-action 'self'; frame-ancestors 'none'",
@@ -389,6 +391,12 @@ class CaptivePortal:
     def _submit(self, request: HttpRequest) -> HttpResponse:
         if self.restarting:
             return error_response(503, "the robot is restarting with the saved network")
+        origin = request.header("origin")
+        if origin is not None and origin != f"http://{self.portal_host}":
+            # another site's page (or a DNS-rebinding one) posting into the robot: refused
+            return error_response(
+                403, f"submit the form from the robot's own page, http://{self.portal_host}/"
+            )
         try:
             ssid, passphrase = parse_form(request)
         except FormError as exc:
