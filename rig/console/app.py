@@ -22,7 +22,7 @@ from textual.widgets import Footer, RichLog
 from rig.console.backend import ACTIONS, Backend
 from rig.console.model import LogEntry, View
 from rig.console.screens import FaultScreen, HelpScreen, ProvisionScreen, SpeedLimitScreen
-from rig.console.widgets import LinksPanel, MotionPanel, SafetyPanel, SensorsPanel
+from rig.console.widgets import LinksPanel, MotionPanel, Panel, SafetyPanel, SensorsPanel
 
 REFRESH_HZ = 20
 
@@ -103,12 +103,13 @@ class ConsoleApp(App[None]):
         view = self.backend.view()
         self.last_view = view
         self.frames += 1
-        for panel in (self.query_one(SafetyPanel), self.query_one(LinksPanel),
-                      self.query_one(MotionPanel), self.query_one(SensorsPanel)):
+        # the main screen's widgets, even while a dialog is on top (query_one looks there)
+        main = self.screen_stack[0]
+        for panel in main.query(Panel):
             panel.show(view)
         entries = self.backend.new_log_entries()
         if entries:
-            log = self.query_one("#log", RichLog)
+            log = main.query_one("#log", RichLog)
             for entry in entries:
                 log.write(_log_text(entry))
 

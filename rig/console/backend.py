@@ -283,7 +283,7 @@ class LiveBackend:
             return
         self._dtls = client
         with self._lock:
-            self._builder.dtls = f"up {client.cipher}"
+            self._builder.dtls = f"up {short_cipher(client.cipher)}"
             self._builder.identity = client.identity
         self.note("link", f"DTLS session up as {client.identity}")
 
@@ -516,6 +516,12 @@ class LiveBackend:
         if self._temp is not None:
             with contextlib.suppress(OSError):
                 self._temp.cleanup()
+
+
+def short_cipher(name: str) -> str:
+    """TLS-PSK-WITH-AES-128-GCM-SHA256 -> AES-128-GCM (the panel is 36 columns at 80x24)."""
+    core = name.removeprefix("TLS-PSK-WITH-")
+    return core.rsplit("-SHA", 1)[0] if "-SHA" in core else core
 
 
 def _banner(target: Target) -> str:

@@ -377,7 +377,7 @@ def _relay_text(r: dict[str, Any]) -> str:
     coil = "ON" if r.get("coil_commanded") else "off"
     contact = "closed" if r.get("main_closed") else "open"
     failure = r.get("failure") or "none"
-    return f"{coil} {contact}" + ("" if failure == "none" else f" FAIL:{failure}")
+    return f"{coil} {contact}" + ("" if failure == "none" else f" !{failure}")
 
 
 def _nfault_text(safety: dict[str, Any]) -> tuple[str, ...]:

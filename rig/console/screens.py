@@ -10,7 +10,7 @@ from typing import TYPE_CHECKING, Any, ClassVar
 
 from textual.app import ComposeResult
 from textual.binding import Binding, BindingType
-from textual.containers import Vertical
+from textual.containers import Vertical, VerticalScroll
 from textual.screen import ModalScreen
 from textual.widgets import Input, Label, OptionList, ProgressBar, Static
 from textual.widgets.option_list import Option
@@ -53,7 +53,7 @@ class HelpScreen(ModalScreen[None]):
         lines += ["", "Driving: each key press steps the twist (hold = the terminal's key "
                   "repeat keeps stepping); the twist is re-sent at 10 Hz until [b]space[/b]. "
                   "Terminals report no key release.", "", "escape closes this screen"]
-        with Vertical(id="help-box", classes="dialog"):
+        with VerticalScroll(id="help-box", classes="dialog"):
             yield Static("\n".join(lines), id="help-text", markup=True)
 
 

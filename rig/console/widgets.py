@@ -84,7 +84,7 @@ class Panel(Static):
 class SafetyPanel(Panel):
     def key(self, view: View) -> Hashable:
         left = None if view.recovery_left_s is None else round(view.recovery_left_s, 1)
-        return (view.state, view.reason, left, view.banner, view.busy)
+        return (view.state, view.reason, left, view.banner, view.busy, view.button_pressed)
 
     def render_view(self, view: View) -> Text:
         style = STATE_STYLE.get(view.state, "bold white on grey30")
@@ -95,6 +95,9 @@ class SafetyPanel(Panel):
         t.append("\n")
         t.append("reason: ", style="dim")
         t.append(view.reason or "-")
+        button = {None: "?", True: "PRESSED", False: "released"}[view.button_pressed]
+        t.append("   E-stop button ", style="dim")
+        t.append(button, style="bold red" if view.button_pressed else "")
         if view.busy:
             t.append(f"   [{view.busy}]", style="bold cyan")
         t.append("\n")
@@ -118,17 +121,17 @@ class LinksPanel(Panel):
         t.append("UART  ", style="dim")
         t.append(f"{lk.uart}\n")
         t.append("DTLS  ", style="dim")
-        t.append(f"{lk.dtls}" + (f" as {lk.identity}" if lk.identity else "") + "\n")
+        t.append(f"{lk.dtls}" + (f", {lk.identity}" if lk.identity else "") + "\n")
         t.append("auth  ", style="dim")
         if lk.holds_authority:
             idle = lk.authority_idle_left_s
-            t.append("held by this console", style="bold green")
+            t.append("this console", style="bold green")
             if idle is not None:
-                t.append(f" (idle release {idle:.0f} s)")
+                t.append(f", idle release {idle:.0f} s")
         elif lk.authority_holder:
-            t.append(f"held by {lk.authority_holder}", style="yellow")
+            t.append(f"{lk.authority_holder}", style="yellow")
         else:
-            t.append("free (nobody holds it)")
+            t.append("free")
         t.append("\n")
         t.append("telem ", style="dim")
         t.append(f"{lk.telemetry_hz:4.0f} Hz {lk.telemetry_source}, sessions {lk.sessions}\n")
@@ -203,7 +206,7 @@ class SensorsPanel(Panel):
         t.append("relay ", style="dim")
         for name, text in view.relays:
             t.append(f"{name} ")
-            t.append(text + " ", style="red" if "FAIL" in text else "")
+            t.append(text + " ", style="red" if "!" in text else "")
         t.append("\n")
         t.append("      ", style="dim")
         if view.relay_faults:
@@ -215,8 +218,4 @@ class SensorsPanel(Panel):
                      style="red" if any(n != "ok" for n in view.nfault) else "")
         else:
             t.append("?")
-        t.append("\n")
-        button = {None: "?", True: "PRESSED", False: "released"}[view.button_pressed]
-        t.append("E-stop ", style="dim")
-        t.append(button, style="bold red" if view.button_pressed else "")
         return t

@@ -199,6 +199,16 @@ class BenchOps:
                 "thermal_warning": s.thermal_warning,
                 "watchdog_armed": s.watchdog_armed,
                 "recovery_deadline_us": s.recovery_deadline_us,
+                # the console's nFAULT lines and "last command" (additive keys)
+                "nfault": None if s.nfault is None else list(s.nfault),
+                "last_command": None if s.last_command is None else {
+                    "source": s.last_command.source,
+                    "vx": s.last_command.twist.vx_mps,
+                    "vy": s.last_command.twist.vy_mps,
+                    "wz": s.last_command.twist.wz_radps,
+                },
+                "last_command_age_us": s.last_command_age_us,
+                "cmd_vel_timed_out": s.cmd_vel_timed_out,
                 "control_ticks": s.counters.ticks,
                 "counters": dict(vars(s.counters)),
             }
