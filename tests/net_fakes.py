@@ -43,6 +43,13 @@ class FakeTarget:
             return cp.ResultCode.CLAMPED
         return cp.ResultCode.ACCEPTED
 
+    def request_reset(self, source: str) -> cp.ResultCode:
+        self.calls.append(("request_reset", source))
+        if self.state is not cp.WireSafetyState.SAFETY_ESTOPPED:
+            return cp.ResultCode.NOT_PENDING
+        self.state = cp.WireSafetyState.SAFETY_RECOVERY_PENDING
+        return cp.ResultCode.ACCEPTED
+
     def confirm_reset(self, source: str) -> cp.ResultCode:
         self.calls.append(("confirm_reset", source))
         if self.state is not cp.WireSafetyState.SAFETY_RECOVERY_PENDING:

@@ -24,6 +24,7 @@ requests = st.one_of(
     st.builds(cp.Release, u32),
     st.builds(cp.SoftStop, u32),
     st.builds(cp.RecoveryConfirm, u32),
+    st.builds(cp.RecoveryRequest, u32),
     st.builds(cp.SetSpeedLimit, u32, f32),
     st.builds(cp.Ping, u32, u64),
 )
@@ -132,6 +133,7 @@ def test_sizes_documented_in_the_protocol_doc() -> None:
         "RELEASE": 8,
         "SOFT_STOP": 8,
         "RECOVERY_CONFIRM": 8,
+        "RECOVERY_REQUEST": 8,
         "SET_SPEED_LIMIT": 12,
         "PING": 16,
         "REPLY": 24,

@@ -105,6 +105,45 @@ def test_recovery_confirm_over_dtls_from_the_holder() -> None:
     assert r.state is cp.WireSafetyState.SAFETY_NORMAL
 
 
+@pytest.mark.req("SAFE-RECOVERY")
+def test_after_a_soft_stop_the_holder_recovers_with_reset_then_confirm() -> None:
+    robot = Robot()
+    holder, other = robot.client(), robot.client(OPERATOR_ID)
+    robot.drive(holder, 0.3, 0.0, 0.0, 300)
+    assert holder.request(cp.SoftStop(holder.next_seq())).result is cp.ResultCode.ACCEPTED
+    robot.runner.run_for_ms(20)
+    fw = robot.runner.firmware
+    assert fw.core.state is SafetyState.SAFETY_ESTOPPED
+    assert not robot.moving()
+    # no button release will start recovery here: the request is the operator's safety_reset()
+    assert other.request(cp.RecoveryRequest(other.next_seq())).result is (
+        cp.ResultCode.NOT_AUTHORITY
+    )
+    assert fw.core.state is SafetyState.SAFETY_ESTOPPED
+    r = holder.request(cp.RecoveryRequest(holder.next_seq()))
+    assert r.result is cp.ResultCode.ACCEPTED
+    assert r.state is cp.WireSafetyState.SAFETY_RECOVERY_PENDING
+    robot.runner.run_for_ms(100)
+    assert not robot.moving()
+    r = holder.request(cp.RecoveryConfirm(holder.next_seq()))
+    assert r.result is cp.ResultCode.ACCEPTED
+    assert r.state is cp.WireSafetyState.SAFETY_NORMAL
+    robot.drive(holder, 0.3, 0.0, 0.0, 300)
+    assert robot.moving()
+
+
+@pytest.mark.req("SAFE-RECOVERY")
+def test_reset_request_is_refused_while_the_button_is_held() -> None:
+    robot = Robot()
+    c = robot.client()
+    c.velocity(0.0)
+    robot.runner.board.press_button()
+    robot.runner.run_for_ms(200)
+    r = c.request(cp.RecoveryRequest(c.next_seq()))
+    assert r.result is cp.ResultCode.ESTOPPED
+    assert robot.runner.firmware.core.state is SafetyState.SAFETY_ESTOPPED
+
+
 @pytest.mark.req("SAFE-CLAMP")
 def test_speed_limit_over_dtls_is_applied_and_the_cap_refused() -> None:
     robot = Robot()

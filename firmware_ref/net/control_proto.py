@@ -63,6 +63,7 @@ class MessageType(enum.IntEnum):
     RECOVERY_CONFIRM = 0x04
     SET_SPEED_LIMIT = 0x05
     PING = 0x06
+    RECOVERY_REQUEST = 0x07
     REPLY = 0x81
     TELEMETRY = 0x82
 
@@ -175,6 +176,17 @@ class RecoveryConfirm:
 
 
 @dataclass(frozen=True)
+class RecoveryRequest:
+    """The operator's ``safety_reset()``: first step of the two-step recovery (SAFE-RECOVERY).
+
+    Needed after a software stop (soft stop, watchdog, relay mismatch, driver or thermal fault,
+    recovery timeout), where no button release starts recovery by itself."""
+
+    seq: int
+    TYPE: ClassVar[MessageType] = MessageType.RECOVERY_REQUEST
+
+
+@dataclass(frozen=True)
 class SetSpeedLimit:
     seq: int
     speed_limit_mps: float
@@ -234,7 +246,9 @@ class Telemetry:
     TYPE: ClassVar[MessageType] = MessageType.TELEMETRY
 
 
-Request = Velocity | Release | SoftStop | RecoveryConfirm | SetSpeedLimit | Ping
+Request = (
+    Velocity | Release | SoftStop | RecoveryConfirm | RecoveryRequest | SetSpeedLimit | Ping
+)
 Message = Request | Reply | Telemetry
 REQUEST_TYPES = frozenset(
     {
@@ -278,6 +292,7 @@ BODY_SIZE: dict[MessageType, int] = {
     MessageType.RELEASE: 0,
     MessageType.SOFT_STOP: 0,
     MessageType.RECOVERY_CONFIRM: 0,
+    MessageType.RECOVERY_REQUEST: 0,
     MessageType.SET_SPEED_LIMIT: _SPEED.size,
     MessageType.PING: _PING.size,
     MessageType.REPLY: _REPLY.size,
@@ -333,7 +348,7 @@ def encode(message: Message) -> bytes:
             body = _VELOCITY.pack(
                 _f32(message.vx_mps), _f32(message.vy_mps), _f32(message.wz_radps)
             )
-        case Release() | SoftStop() | RecoveryConfirm():
+        case Release() | SoftStop() | RecoveryConfirm() | RecoveryRequest():
             body = b""
         case SetSpeedLimit():
             body = _SPEED.pack(_f32(message.speed_limit_mps))
@@ -452,6 +467,8 @@ def decode(data: bytes) -> Message:
             return SoftStop(seq)
         case MessageType.RECOVERY_CONFIRM:
             return RecoveryConfirm(seq)
+        case MessageType.RECOVERY_REQUEST:
+            return RecoveryRequest(seq)
         case MessageType.SET_SPEED_LIMIT:
             (limit,) = _SPEED.unpack(body)
             return SetSpeedLimit(seq, limit)

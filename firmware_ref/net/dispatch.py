@@ -114,6 +114,8 @@ class ControlDispatcher:
         match request:
             case cp.Velocity():
                 return target.cmd_vel(source, request.vx_mps, request.vy_mps, request.wz_radps), 0
+            case cp.RecoveryRequest():
+                return target.request_reset(source), 0
             case cp.RecoveryConfirm():
                 return target.confirm_reset(source), 0
             case cp.SetSpeedLimit():

@@ -64,6 +64,9 @@ class FirmwareControlTarget:
                     return ResultCode.ESTOPPED
                 return ResultCode.NOT_NORMAL
 
+    def request_reset(self, source: str) -> ResultCode:
+        return self._request(self.firmware.safety_reset(source))
+
     def confirm_reset(self, source: str) -> ResultCode:
         return self._request(self.firmware.safety_confirm_reset(source))
 

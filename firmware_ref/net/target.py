@@ -6,6 +6,7 @@ safety core; the emulator adapts ``firmware_ref.firmware.Firmware`` to it (mappi
 Mapping to the firmware application (one adapter, written where both are known)::
 
     ControlTarget.cmd_vel(source, vx, vy, wz) -> Firmware.cmd_vel_callback(source, vx, vy, wz)
+    ControlTarget.request_reset(source)       -> Firmware.safety_reset()
     ControlTarget.confirm_reset(source)       -> Firmware.safety_confirm_reset()
     ControlTarget.set_speed_limit(source, v)  -> Firmware.safety_set_speed_limit(v) (persists)
     ControlTarget.soft_stop(source)           -> Firmware.soft_stop()
@@ -64,6 +65,8 @@ class ControlTarget(Protocol):
     and peer for the firmware's log (for example ``"dtls:robot-AABBCCDDEEFF"``)."""
 
     def cmd_vel(self, source: str, vx_mps: float, vy_mps: float, wz_radps: float) -> ResultCode: ...
+
+    def request_reset(self, source: str) -> ResultCode: ...
 
     def confirm_reset(self, source: str) -> ResultCode: ...
 

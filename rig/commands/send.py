@@ -20,7 +20,7 @@ from rig.errors import UsageError
 from rig.links.dtls_client import DtlsControlClient, DtlsTimeout, load_credentials
 
 CIPHER_CHOICES = {"aes128": DTLS_CIPHERS[0], "aes256": DTLS_CIPHERS[1], "any": None}
-REQUESTS = ("velocity", "release", "soft-stop", "confirm", "speed-limit", "ping")
+REQUESTS = ("velocity", "release", "soft-stop", "reset", "confirm", "speed-limit", "ping")
 # short spellings from the bench notes (`rig send vel 0.2 0 0`, `rig send stop`)
 ALIASES = {"vel": "velocity", "stop": "soft-stop"}
 
@@ -50,6 +50,9 @@ def build_request(kind: str, values: tuple[float, ...], seq: int) -> cp.Request:
         case "soft-stop":
             need(0, 0)
             return cp.SoftStop(seq)
+        case "reset":
+            need(0, 0)
+            return cp.RecoveryRequest(seq)
         case "confirm":
             need(0, 0)
             return cp.RecoveryConfirm(seq)
@@ -176,7 +179,7 @@ def send(
     timeout_s: float,
     as_json: bool,
 ) -> None:
-    """Send REQUEST (velocity VX [VY [WZ]], release, soft-stop, confirm, speed-limit MPS,
+    """Send REQUEST (velocity VX [VY [WZ]], release, soft-stop, reset, confirm, speed-limit MPS,
     ping [TOKEN]; vel and stop are short for velocity and soft-stop) and print the robot's
     reply."""
     request = ALIASES.get(request, request)

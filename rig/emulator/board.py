@@ -151,6 +151,11 @@ class _GuardedTarget:
             return ResultCode.NOT_NORMAL
         return self._inner.cmd_vel(source, vx_mps, vy_mps, wz_radps)
 
+    def request_reset(self, source: str) -> ResultCode:
+        if not self._alive(self._firmware):
+            return ResultCode.NOT_NORMAL
+        return self._inner.request_reset(source)
+
     def confirm_reset(self, source: str) -> ResultCode:
         if not self._alive(self._firmware):
             return ResultCode.NOT_NORMAL

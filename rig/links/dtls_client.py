@@ -376,6 +376,10 @@ class DtlsControlClient:
     def soft_stop(self) -> cp.Reply:
         return self.request(cp.SoftStop(self.next_seq()))
 
+    def request_recovery(self) -> cp.Reply:
+        """``safety_reset()``: the first recovery step after a software stop."""
+        return self.request(cp.RecoveryRequest(self.next_seq()))
+
     def confirm_recovery(self) -> cp.Reply:
         return self.request(cp.RecoveryConfirm(self.next_seq()))
 
