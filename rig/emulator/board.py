@@ -587,6 +587,9 @@ class _DeadTarget:
     def cmd_vel(self, source: str, vx_mps: float, vy_mps: float, wz_radps: float) -> ResultCode:
         return ResultCode.NOT_NORMAL
 
+    def request_reset(self, source: str) -> ResultCode:
+        return ResultCode.NOT_NORMAL
+
     def confirm_reset(self, source: str) -> ResultCode:
         return ResultCode.NOT_NORMAL
 
