@@ -6,6 +6,8 @@ from __future__ import annotations
 import itertools
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from firmware_ref.hal import SteppedClock, ms
 from firmware_ref.scheduler import Scheduler, advance_to
@@ -163,11 +165,7 @@ def test_a_lost_link_is_retried_forever_once_it_worked() -> None:
     assert rig.at(10 * 60 * S) is not WifiState.FAILED  # never gives up on a link that worked
     assert rig.station.state in (WifiState.CONNECTING, WifiState.RETRY_WAIT)
     events = rig.transitions()
-    gaps = [
-        b[0] - a[0]
-        for a, b in itertools.pairwise(events)
-        if a[1] is WifiState.RETRY_WAIT
-    ]
+    gaps = [b[0] - a[0] for a, b in itertools.pairwise(events) if a[1] is WifiState.RETRY_WAIT]
     assert gaps and max(gaps) == 8 * S  # capped back-off
     radio.add(HOME)
     assert rig.at(10 * 60 * S + 12 * S) is WifiState.CONNECTED
@@ -219,3 +217,57 @@ def test_unusable_build_time_options_are_reported_not_used() -> None:
     assert chosen is None
     assert problems and "CONFIG_WIFI_SSID" in problems[0] and "short" not in problems[0]
     assert select_credentials(PersistedSettings(), BuildTimeWifi()) is None
+
+
+class ScriptedRadio:
+    """Joins end as the script says (outcome, delay); the link lasts while ``link_up``."""
+
+    def __init__(self, script: list[tuple[JoinOutcome, int]]) -> None:
+        self.script = list(script)
+        self.joins = 0
+        self.link_up = True
+
+    def scan(self) -> list[object]:
+        return []
+
+    def join(self, ssid: str, passphrase: str) -> JoinResult:
+        self.joins += 1
+        outcome, delay = self.script.pop(0) if self.script else (JoinOutcome.NO_AP_FOUND, S)
+        return JoinResult(outcome, delay, -50 if outcome is JoinOutcome.CONNECTED else None)
+
+    def link_rssi(self, ssid: str) -> int | None:
+        return -50 if self.link_up else None
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    st.lists(
+        st.tuples(st.sampled_from(list(JoinOutcome)), st.integers(0, 12 * S)),
+        min_size=1,
+        max_size=8,
+    )
+)
+def test_any_sequence_of_outcomes_keeps_the_policy(script: list[tuple[JoinOutcome, int]]) -> None:
+    radio = ScriptedRadio(script)
+    rig = Rig(radio)
+    policy = rig.station.policy
+    rig.station.start(creds())
+    rig.at(5 * 60 * S)
+    events = rig.transitions()
+    connected = [t for t, state, _ in events if state is WifiState.CONNECTED]
+    failed = [t for t, state, _ in events if state is WifiState.FAILED]
+    assert len(failed) <= 1
+    if connected:
+        assert not failed or failed[0] < connected[0]
+    if failed:
+        assert failed[0] <= policy.detection_bound_us(FailureReason.CONNECT_TIMEOUT)
+        assert radio.joins <= policy.max_attempts
+        assert rig.station.state is WifiState.FAILED
+    else:
+        assert connected, "neither connected nor failed within 5 minutes"
+    for (t0, s0, _), (t1, s1, _) in itertools.pairwise(events):
+        if s0 is WifiState.CONNECTING:
+            assert t1 - t0 <= policy.attempt_timeout_us  # no attempt outlives its timeout
+        if s0 is WifiState.RETRY_WAIT:
+            assert s1 is WifiState.CONNECTING
+            assert t1 - t0 in {policy.backoff_us(n) for n in range(1, policy.max_attempts + 1)}
