@@ -55,3 +55,21 @@ def test_bit_errors_are_injected_and_counted() -> None:
         assert flipped == uart.counters.bits_flipped > 0
     finally:
         uart.stop()
+
+
+def test_sustained_output_keeps_up_with_the_baud_rate() -> None:
+    # 46 kB at 921600 8N1 is 0.5 s of wire time; the pacer must not lose time to late wake-ups
+    # (a loose bound: a loaded machine may be slower to read, never faster than the wire).
+    uart = PtyUart(lambda data: None, baud=921600)
+    uart.start()
+    try:
+        with serial.Serial(uart.path, 921600, timeout=5) as host:
+            payload = bytes(range(256)) * 180
+            start = time.monotonic()
+            uart.write(payload)
+            got = host.read(len(payload))
+            elapsed = time.monotonic() - start
+        assert got == payload
+        assert elapsed >= 0.95 * len(payload) * 10 / 921600
+    finally:
+        uart.stop()

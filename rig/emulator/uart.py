@@ -153,7 +153,9 @@ class PtyUart:
 
     def _tx_loop(self) -> None:
         pending = b""
-        next_send = time.monotonic()
+        # When the wire is busy, the byte after this one leaves at ``wire_free``; a thread that
+        # wakes late catches up (the UART kept shifting meanwhile) instead of losing that time.
+        wire_free = time.monotonic()
         while not self._stop.is_set():
             if not pending:
                 with self._out_cond:
@@ -163,15 +165,16 @@ class PtyUart:
                         return
                     pending = b"".join(self._outbox)
                     self._outbox.clear()
+                # an idle line does not bank wire time for later bursts
+                wire_free = max(wire_free, time.monotonic())
             self._wait_pause()
             chunk, pending = pending[:_CHUNK], pending[_CHUNK:]
             chunk = self._impair(chunk)
             if self.pace:
-                now = time.monotonic()
-                next_send = max(next_send, now)
-                if next_send > now:
-                    time.sleep(next_send - now)
-                next_send += len(chunk) * self.byte_time_s
+                delay = wire_free - time.monotonic()
+                if delay > 0:
+                    time.sleep(delay)
+                wire_free += len(chunk) * self.byte_time_s
             self._emit(chunk)
 
     def _emit(self, chunk: bytes) -> None:
