@@ -439,12 +439,12 @@ class EmulatedBoard:
                 psk_store,
                 net_config_for(self.config, self.settings),
             )
+            # A reboot (not the first boot, which start() finishes once the ports are open):
+            # hand the new stack to the running network host and tell the services.
             if self.net is not None:
                 self.net.stack = self._stack
                 self.net.telemetry_dest = (self.options.host, self.telemetry_port)
-            if self.net is not None:
                 self._log_boot()
-            if self.net is not None:
                 for service in self.services:
                     service.on_boot(firmware)
             return firmware
