@@ -23,6 +23,7 @@ from firmware_ref.wifi import (
     WifiState,
     ap_ssid_for,
 )
+from firmware_ref.wifi.manager import AP_RETRY_PERIOD_US
 from firmware_ref.wifi.portal import HttpRequest
 from rig.sim.radio import RadioTiming, SimAccessPoint, SimRadio
 
@@ -202,3 +203,39 @@ def test_the_portal_reports_a_failed_save_and_keeps_the_old_pair() -> None:
     assert (loaded.wifi_ssid, loaded.wifi_password) == ("OldNet", "old-passphrase")
     board.at(60 * S)
     assert board.restarts == []
+
+
+@pytest.mark.req("PROV-WIFI")
+def test_a_network_that_was_off_at_boot_is_joined_later_from_ap_mode() -> None:
+    store = MemorySettingsStore(PersistedSettings(wifi_ssid="LateNet", wifi_password="late-pass-1"))
+    board = Board(store)
+    board.boot()
+    assert board.at(ms(10_800)) is WifiState.AP_MODE  # three scans found nothing
+    board.radio.add(SimAccessPoint("LateNet", "late-pass-1", rssi_dbm=-66))  # router boots
+    assert board.at(ms(10_800) + AP_RETRY_PERIOD_US - 1) is WifiState.AP_MODE
+    assert board.at(ms(10_800) + AP_RETRY_PERIOD_US + ms(1800)) is WifiState.CONNECTED
+    assert board.wifi.status().rssi_dbm == -66
+    assert board.wifi.http_request(HttpRequest("GET", "/", "/", "", (1, 1), ())) is None
+    joins = board.radio.joins
+    board.at(10 * 60 * S)
+    assert board.radio.joins == joins  # no more probes once joined
+    assert board.wifi.state is WifiState.CONNECTED
+
+
+def test_a_refused_passphrase_is_not_retried_in_ap_mode() -> None:
+    store = MemorySettingsStore(PersistedSettings(wifi_ssid="HomeNet", wifi_password="wrong-one!"))
+    board = Board(store)
+    board.boot()
+    board.at(10 * 60 * S)
+    assert board.wifi.state is WifiState.AP_MODE and board.radio.joins == 2
+
+
+def test_failed_probes_keep_the_portal_up_and_a_pending_restart_stops_them() -> None:
+    store = MemorySettingsStore(PersistedSettings(wifi_ssid="Gone", wifi_password="gone-pass-1"))
+    board = Board(store)
+    board.boot()
+    board.at(ms(10_800) + 3 * AP_RETRY_PERIOD_US + 5 * S)
+    assert board.wifi.state is WifiState.AP_MODE and board.radio.joins == 3 + 3
+    assert submit(board.wifi, "HomeNet", "correct horse battery") == 200
+    board.at(ms(10_800) + 4 * AP_RETRY_PERIOD_US + 5 * S)
+    assert board.radio.joins == 6  # the probe after the save was skipped

@@ -35,6 +35,12 @@ AP_SSID_PREFIX = "RobotPlatform_"
 SOFTAP_ADDRESS = "192.168.4.1"  # ESP-IDF's default soft-AP address (its DHCP server's gateway)
 RESTART_DELAY_US = 1 * US_PER_S  # lets the "restarting" page reach the phone first
 SCAN_PERIOD_US = 15 * US_PER_S  # the portal's network list is refreshed this often
+# In AP mode, credentials that failed for a reason that can pass by itself (the router was
+# off, out of range, busy) are tried again this often; a refused passphrase is not.
+AP_RETRY_PERIOD_US = 60 * US_PER_S
+_RETRYABLE = frozenset(
+    {FailureReason.NETWORK_NOT_FOUND, FailureReason.CONNECT_TIMEOUT, FailureReason.ASSOC_REFUSED}
+)
 
 _REASON_TEXT = {
     FailureReason.WRONG_PASSPHRASE: "the passphrase was refused",
@@ -107,6 +113,7 @@ class WifiManager:
         self.restarts_requested = 0
         self.ap_started_us: int | None = None
         self._timers: list[Timer] = []
+        self._ap_timers: list[Timer] = []
         self._down = False
 
     ap_ssid_of = staticmethod(ap_ssid_for)
@@ -165,6 +172,13 @@ class WifiManager:
         )
         if event.state is WifiState.FAILED and not self._down:
             self._start_ap(event.reason, event.ssid)
+        elif event.state is WifiState.CONNECTED and self.ap_started_us is not None:
+            # a background probe joined: the access point and the portal go down
+            log.warning(
+                "wifi: joined %r from AP mode; access point %s down", event.ssid, self.ap_ssid
+            )
+            self._stop_ap_timers()
+            self.ap_started_us = None
 
     def _start_ap(self, reason: FailureReason, failed_ssid: str | None) -> None:
         self.ap_started_us = self.clock.now_us()
@@ -172,7 +186,21 @@ class WifiManager:
         self.station.enter_ap_mode(reason)
         log.warning("wifi: access point %s up, captive portal serving", self.ap_ssid)
         self._scan()
-        self._timers.append(self.scheduler.call_every(SCAN_PERIOD_US, self._scan, "wifi_ap_scan"))
+        self._ap_timers = [self.scheduler.call_every(SCAN_PERIOD_US, self._scan, "wifi_ap_scan")]
+        if reason in _RETRYABLE:
+            self._ap_timers.append(
+                self.scheduler.call_every(AP_RETRY_PERIOD_US, self._probe, "wifi_ap_retry")
+            )
+        self._timers.extend(self._ap_timers)
+
+    def _stop_ap_timers(self) -> None:
+        for timer in self._ap_timers:
+            timer.cancel()
+        self._ap_timers = []
+
+    def _probe(self) -> None:
+        if not self.portal.restarting:
+            self.station.probe()
 
     def _scan(self) -> None:
         self.scan_results = list(self.radio.scan())

@@ -216,6 +216,23 @@ class WifiStation:
         self.rssi_dbm = None
         self._set(WifiState.AP_MODE, reason)
 
+    def probe(self) -> bool:
+        """One background join while the access point is up (APSTA); the state stays AP_MODE
+        unless it connects. False when there is nothing to probe (no credentials, not in AP
+        mode, or a probe already in flight)."""
+        if self.state is not WifiState.AP_MODE or self.credentials is None or self._timer:
+            return False
+        self.total_attempts += 1
+        result = self.radio.join(self.credentials.ssid, self.credentials.password)
+        if result.outcome is JoinOutcome.CONNECTED and result.after_us <= (
+            self.policy.attempt_timeout_us
+        ):
+            self._schedule(max(0, result.after_us), lambda: self._join_done(result), "wifi_probe")
+        else:
+            wait = min(max(0, result.after_us), self.policy.attempt_timeout_us)
+            self._schedule(wait, lambda: None, "wifi_probe_failed")
+        return True
+
     # -- the machine -----------------------------------------------------------------------
     def _reset_episode(self) -> None:
         self.attempt = 0
