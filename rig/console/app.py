@@ -92,9 +92,10 @@ class ConsoleApp(App[None]):
         yield Footer()
 
     def on_mount(self) -> None:
-        self.backend.start()
         self.set_interval(1 / self.refresh_hz, self.refresh_view)
         self.refresh_view()
+        # the first frame goes out before an emulator process competes for the CPU
+        self.call_after_refresh(self.backend.start)
 
     def on_unmount(self) -> None:
         self.backend.stop()

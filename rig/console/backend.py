@@ -36,7 +36,7 @@ from rig.target import Target
 
 log = logging.getLogger("rig.console")
 
-POLL_S = 0.025  # ground truth and telemetry are folded in at 40 Hz; the screen redraws at 20 Hz
+POLL_S = 0.05  # ground truth is fetched at 20 Hz, the screen's rate; telemetry as it arrives
 DRIVE_REPEAT_S = 0.1  # 10 Hz keeps a held twist far inside the 500 ms cmd_vel timeout
 COUNTERS_EVERY_S = 1.0
 RECONNECT_EVERY_S = 2.0
@@ -55,7 +55,7 @@ ACTIONS: dict[str, str] = {
     "soft_stop": "SOFT_STOP over DTLS (-> SAFETY_ESTOPPED)",
     "estop_press": "bench E-stop: press the button",
     "estop_release": "bench E-stop: release the button (releases request a reset)",
-    "reset": "reset request: pulse the bench E-stop (press, release -> safety_reset)",
+    "reset": "reset request: RECOVERY_REQUEST, else pulse the bench E-stop (release resets)",
     "confirm": "RECOVERY_CONFIRM over DTLS (RECOVERY_PENDING -> NORMAL)",
     "claim": "claim authority (a zero VELOCITY, authority-bearing)",
     "release": "RELEASE authority",
@@ -370,6 +370,8 @@ class LiveBackend:
             self._bench().estop_release()
             self.note("action", "bench E-stop released")
         elif action == "reset":
+            if self._request_reset_over_dtls():
+                return
             bench = self._bench()
             bench.estop_press()
             self._stop.wait(ESTOP_PULSE_S)
@@ -385,6 +387,19 @@ class LiveBackend:
             self._start_provisioning(args)
         else:
             raise ActionError(f"unknown console action {action!r}")
+
+    def _request_reset_over_dtls(self) -> bool:
+        """RECOVERY_REQUEST (safety_reset) when the protocol and the robot have it; False
+        means: use the bench E-stop pulse instead (its release requests the reset)."""
+        message = getattr(cp, "RecoveryRequest", None)
+        client = self._dtls
+        if message is None or client is None or not client.connected:
+            return False
+        reply = client.request(message(client.next_seq()))
+        if reply.result in (cp.ResultCode.UNSUPPORTED_TYPE, cp.ResultCode.MALFORMED):
+            return False
+        self._reply("reset request", reply, authority=True)
+        return True
 
     def _client(self) -> DtlsControlClient:
         if self._dtls is None or not self._dtls.connected:
