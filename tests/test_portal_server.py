@@ -3,8 +3,10 @@ flow, hostile and concurrent clients, and no password in any response or telemet
 
 from __future__ import annotations
 
+import contextlib
 import socket
 import threading
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from urllib.parse import quote
@@ -94,8 +96,13 @@ def test_first_boot_serves_the_portal_and_dns_and_restarts_into_station_mode(
     bench.call("advance", ms=1800)
     status = bench.call("wifi_status")
     assert (status["state"], status["ssid"], status["rssi_dbm"]) == ("CONNECTED", "HomeNet", -48)
-    # station mode: the access point is gone, nothing answers on the portal
+    # station mode: the access point is gone, nothing answers on the portal or its DNS
     assert get(ready["portal"]) == b""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as udp:
+        udp.settimeout(0.5)
+        udp.sendto(build_query("example.org"), (host, int(port)))
+        with pytest.raises(TimeoutError):
+            udp.recv(512)
 
 
 @pytest.mark.req("PROV-WIFI")
@@ -224,3 +231,32 @@ def test_a_board_side_failure_closes_one_connection_and_the_server_keeps_serving
     assert wifi.errors == 1 and isinstance(wifi.first_error, RuntimeError)
     monkeypatch.undo()
     assert get(emu.ready["portal"]).startswith(b"HTTP/1.1 200")
+
+
+def test_connections_beyond_the_limit_are_closed_at_once(
+    emulator: tuple[InProcessEmulator, WifiService, BenchClient], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import rig.emulator.wifi_service as service
+
+    monkeypatch.setattr(service, "MAX_CONNECTIONS", 8)
+    emu, wifi, _ = emulator
+    host, _, port = emu.ready["portal"].removeprefix("http://").rstrip("/").rpartition(":")
+    idle = [socket.create_connection((host, int(port)), timeout=5) for _ in range(8)]
+    try:
+        extra = socket.create_connection((host, int(port)), timeout=5)  # accepted after them
+        with contextlib.suppress(ConnectionResetError):  # or reset: either way, no answer
+            assert extra.recv(10) == b""
+        extra.close()
+        assert wifi.http_refused == 1
+    finally:
+        for sock in idle:
+            sock.close()
+    for _ in range(40):  # the server notices the closed ones, and has slots again
+        try:
+            if get(emu.ready["portal"]).startswith(b"HTTP/1.1 200"):
+                break
+        except ConnectionResetError:
+            pass
+        time.sleep(0.05)
+    else:
+        pytest.fail("the portal did not serve again after the idle connections closed")
