@@ -49,7 +49,7 @@ def test_provision_keys_wifi_credentials_make_the_board_join(tmp_path: Path) -> 
         )  # fmt: skip
         assert prov.returncode == 0, prov.stdout + prov.stderr
         assert PASSWORD not in prov.stdout + prov.stderr
-        for _ in range(200):  # the board reboots once esptool lets go of the port
+        for _ in range(600):  # the board reboots once esptool lets go of the port (<= 30 s)
             status = wifi(emu)
             if status.get("boots", 0) >= 2:
                 break
