@@ -177,6 +177,25 @@ async def _test_bench_estop_press_and_release(rig: Rig) -> None:
     await until(lambda: rig.state() == "SAFETY_NORMAL", 3, "confirmed")
 
 
+@pytest.mark.req("SAFE-RECOVERY")
+def test_a_held_twist_does_not_resume_after_an_estop_and_recovery(live: tuple[Any, ...]) -> None:
+    async def body(rig: Rig) -> None:
+        await rig.press("w", "w")
+        await until(lambda: all(d > 0 for d in rig.drives()), 3, "driving")
+        await rig.press("b")
+        await until(lambda: rig.state() == "SAFETY_ESTOPPED", 2, "E-stopped")
+        await until(lambda: rig.backend.view().drive.is_zero, 2, "console forgot the twist")
+        await rig.press("n")
+        await until(lambda: rig.state() == "SAFETY_RECOVERY_PENDING", 3, "reset")
+        await rig.press("c")
+        await until(lambda: rig.state() == "SAFETY_NORMAL", 3, "confirmed")
+        await rig.pilot.pause(0.5)  # five drive repeat periods
+        assert all(d == 0 for d in rig.drives())
+        assert any("drive cancelled" in e.text for e in rig.backend.log.entries)
+
+    run(live, body)
+
+
 def test_claim_and_release_authority(live: tuple[Any, ...]) -> None:
     async def body(rig: Rig) -> None:
         await _test_claim_and_release_authority(rig)

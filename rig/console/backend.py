@@ -237,6 +237,9 @@ class LiveBackend:
         with self._lock:
             self._builder.on_ground_truth(gt, now)
             self._builder.bench = f"ok ({target.info.control})"
+        safety = gt.get("safety") or {}
+        if safety.get("state") not in (None, "SAFETY_NORMAL"):
+            self._cancel_drive(f"state {safety.get('state')}")
 
     def _poll_counters(self, counters: dict[str, Any], now: float) -> None:
         uart = counters.get("uart") or {}
@@ -340,12 +343,10 @@ class LiveBackend:
                 limit = b.build(self.now_s()).speed_limit_mps or 1.0
                 b.drive = step_twist(b.drive, action, limit)
                 twist = b.drive
-            self.note("action", f"drive {twist.describe()}")
             self._send_drive(twist, force=True)
         elif action == "stop":
             with self._lock:
                 b.drive = Twist()
-            self.note("action", "stop: twist zeroed")
             self._send_drive(Twist(), force=True)
         elif action == "soft_stop":
             with self._lock:
@@ -435,8 +436,18 @@ class LiveBackend:
                 self._builder.last_authority_request_s = self.now_s()
         name = reply.result.name
         if force or self._last_result.get("drive") != name:
-            self.note("reply", f"velocity: {name}")
+            self.note("reply", f"drive {twist.describe()}: {name}")
         self._last_result["drive"] = name
+        if reply.result in (cp.ResultCode.ESTOPPED, cp.ResultCode.NOT_NORMAL):
+            self._cancel_drive(f"robot refused it ({name})")
+
+    def _cancel_drive(self, why: str) -> None:
+        """Forget the held twist: after a stop, recovery must not resume an old command."""
+        with self._lock:
+            if self._builder.drive.is_zero:
+                return
+            self._builder.drive = Twist()
+        self.note("action", f"drive cancelled: {why}; press a drive key again after recovery")
 
     def _repeat_drive(self) -> None:
         with self._lock:

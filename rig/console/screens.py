@@ -104,8 +104,8 @@ class ProvisionScreen(ModalScreen[None]):
 
     def compose(self) -> ComposeResult:
         with Vertical(id="prov-box", classes="dialog"):
-            yield Label("provision-keys against the target's ROM port. Operator identities "
-                        "(comma separated, optional); enter starts. Keys are never shown.")
+            yield Label("provision-keys via the ROM port; keys are never shown")
+            yield Label("operator names, comma separated (optional); enter starts:")
             yield Input(placeholder="alice, bob", id="prov-operators")
             yield ProgressBar(total=100, show_eta=False, id="prov-bar")
             yield Static("", id="prov-log")

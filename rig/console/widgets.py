@@ -31,7 +31,7 @@ STATE_STYLE = {
 def signed_bar(value: float, half: int = 8) -> Text:
     """A bar centred on zero: left for reverse, right for forward, |value| <= 1."""
     v = max(-1.0, min(1.0, value)) if math.isfinite(value) else 0.0
-    n = round(abs(v) * half)
+    n = min(half, max(1, round(abs(v) * half))) if v != 0 else 0
     left = "·" * (half - (n if v < 0 else 0)) + ("█" * n if v < 0 else "")
     right = ("█" * n if v > 0 else "") + "·" * (half - (n if v > 0 else 0))
     text = Text()
@@ -54,6 +54,10 @@ def sparkline(values: tuple[float, ...], width: int, top: float = 4.0) -> str:
 
 def _r(value: float | None, digits: int) -> float | None:
     return None if value is None or not math.isfinite(value) else round(value, digits)
+
+
+def _deg(value: float | None) -> float | None:
+    return None if value is None or not math.isfinite(value) else value % 360.0
 
 
 def _num(value: float | None, fmt: str, unit: str = "") -> str:
@@ -127,7 +131,7 @@ class LinksPanel(Panel):
             idle = lk.authority_idle_left_s
             t.append("this console", style="bold green")
             if idle is not None:
-                t.append(f", idle release {idle:.0f} s")
+                t.append(f", idle {idle:.0f} s left")
         elif lk.authority_holder:
             t.append(f"{lk.authority_holder}", style="yellow")
         else:
@@ -189,7 +193,7 @@ class SensorsPanel(Panel):
         t.append(sparkline(view.range_history, 20), style="cyan")
         t.append("\n")
         t.append("IMU   ", style="dim")
-        t.append(f"heading {_num(view.heading_deg, '5.1f', '°')}  "
+        t.append(f"heading {_num(_deg(view.heading_deg), '5.1f', '°')}  "
                  f"yaw {_num(view.yaw_deg, '5.1f', '°')}\n")
         t.append("power ", style="dim")
         t.append(f"{_num(view.current_a, '5.2f', ' A')}  {_num(view.bus_voltage_v, '4.1f', ' V')}"
