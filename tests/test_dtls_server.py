@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import random
 
 import pytest
 from hypothesis import given, settings
@@ -377,15 +378,20 @@ def test_malformed_requests_inside_a_session_get_a_reply_and_no_call(payload: by
     assert rig.target.calls == []
 
 
+# Seeded, not os.urandom: pytest-xdist workers must collect identical parameters.
+_GARBAGE = random.Random(0x5684)
+
+
 @pytest.mark.parametrize(
     "datagram",
     [
         b"",
         b"\x00" * 5,
-        os.urandom(200),
-        b"\x16\xfe\xfd\x00\x00" + os.urandom(40),  # a handshake record that is not a hello
+        _GARBAGE.randbytes(200),
+        b"\x16\xfe\xfd\x00\x00" + _GARBAGE.randbytes(40),  # a handshake record, not a hello
         bytes(MAX_DTLS_DATAGRAM + 1),
     ],
+    ids=["empty", "zeros", "random", "handshake-not-hello", "oversized"],
 )
 def test_garbage_on_the_dtls_port_is_dropped_and_counted(datagram: bytes) -> None:
     rig = Rig()
