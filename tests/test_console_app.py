@@ -376,3 +376,26 @@ async def _provisioning(tmp_path: Path) -> None:
             screen = screen_text(app.export_screenshot())
             for key in keys:
                 assert key not in screen
+
+
+def test_no_target_starts_a_real_time_emulator_and_quitting_stops_it(tmp_path: Path) -> None:
+    from rig.commands.console import target_factory
+
+    factory, name = target_factory(None)
+    backend = LiveBackend(factory, name)
+
+    async def main() -> None:
+        app = ConsoleApp(backend, log_dir=tmp_path)
+        async with app.run_test(size=(80, 24)) as pilot:
+            await until(lambda: backend.view().state == "SAFETY_NORMAL", 30, "emulator up")
+            assert backend.target is not None and backend.target.kind == "emu"
+            assert backend.target.info.extra["clock"] == "real"
+            await until(lambda: "LOOPBACK EMULATOR" in screen_text(app.export_screenshot()),
+                        2, "banner")
+            await pilot.press("ctrl+q")
+
+    asyncio.run(main())
+    target = backend.target
+    assert target is not None
+    process = target.process  # type: ignore[attr-defined]
+    assert process.poll() == 0  # SIGTERM -> clean exit

@@ -13,7 +13,7 @@ from rich.text import Text
 from textual.widgets import Static
 
 from firmware_ref.config import DEFAULT_CONFIG
-from rig.console.model import CMD_TIMEOUT_MS, MOTOR_NAMES, View
+from rig.console.model import CMD_TIMEOUT_MS, MOTOR_NAMES, RANGE_HISTORY, View
 
 SPARK = " ▁▂▃▄▅▆▇█"
 STATE_STYLE = {
@@ -180,7 +180,8 @@ class MotionPanel(Panel):
 
 class SensorsPanel(Panel):
     def key(self, view: View) -> Hashable:
-        return (_r(view.range_m, 2), view.range_history[-20:], _r(view.heading_deg, 0),
+        return (self.content_size.width, _r(view.range_m, 2), view.range_history,
+                _r(view.heading_deg, 0),
                 _r(view.yaw_deg, 0), _r(view.current_a, 2), _r(view.bus_voltage_v, 1),
                 _r(view.temperature_c, 1), view.thermal_warning, view.relays,
                 view.relay_faults, view.nfault, view.button_pressed)
@@ -190,7 +191,8 @@ class SensorsPanel(Panel):
         t = Text()
         t.append("range ", style="dim")
         t.append(f"{_num(view.range_m, '4.2f', ' m')} ")
-        t.append(sparkline(view.range_history, 20), style="cyan")
+        width = max(8, min(RANGE_HISTORY, self.content_size.width - 14))
+        t.append(sparkline(view.range_history, width), style="cyan")
         t.append("\n")
         t.append("IMU   ", style="dim")
         t.append(f"heading {_num(_deg(view.heading_deg), '5.1f', '°')}  "
