@@ -81,6 +81,7 @@ from firmware_ref.xrce.streams import (
     StreamFullError,
     is_best_effort_stream,
     is_reliable_stream,
+    seq_cmp,
 )
 
 US_PER_MS = 1_000
@@ -816,6 +817,10 @@ class AgentSession:
         self.backlog: deque[tuple[int, Submessage]] = deque(maxlen=AGENT_REPLY_BACKLOG)
         self.pending_samples: dict[ObjectId, deque[bytes]] = {}
         self.last_rx_us = 0
+        # Per reliable output stream, the message carrying the newest STATUS reply: until the
+        # client acknowledges it, the client is still waiting on that STATUS (one CREATE at
+        # a time, as rmw_microxrcedds creates), so its graph is not complete yet.
+        self._reply_marks: dict[int, tuple[ReliableOutputStream, int]] = {}
 
     def retransmissions(self) -> int:
         return self.endpoint.streams.retransmissions()
@@ -826,6 +831,26 @@ class AgentSession:
             if len(self.backlog) == self.backlog.maxlen:
                 self.endpoint.stats.dropped_writes += 1
             self.backlog.append((in_stream, sub))
+            return
+        self._mark_reply(in_stream)
+
+    def _mark_reply(self, stream_id: int) -> None:
+        if is_reliable_stream(stream_id):
+            stream = self.endpoint.streams.output_reliable(stream_id)
+            self._reply_marks[stream_id] = (stream, stream.last_written)
+
+    def replies_in_flight(self) -> bool:
+        """True while a STATUS reply waits for history room or for the client's ACKNACK, or
+        the client announced (HEARTBEAT) reliable messages this side has not received: on a
+        lossy link the client's entity creation is then still going on."""
+        if self.backlog:
+            return True
+        streams = self.endpoint.streams
+        for stream_id, (stream, seq) in self._reply_marks.items():
+            # a stream replaced by a re-login no longer owes anything
+            if streams.out_rel.get(stream_id) is stream and seq_cmp(stream.last_acknown, seq) < 0:
+                return True
+        return any(not stream.up_to_date for stream in streams.in_rel.values())
 
     def drain(self, now_us: int) -> None:
         while self.backlog:
@@ -833,6 +858,7 @@ class AgentSession:
             if not self.endpoint.send(stream_id, sub, now_us, count_drop=False):
                 break
             self.backlog.popleft()
+            self._mark_reply(stream_id)
         if not self.backlog:
             self._drain_samples(now_us)
         self.endpoint.flush(now_us)
@@ -1096,6 +1122,22 @@ class Agent:
 
     def counters(self) -> dict[str, int]:
         return link_counters(self.stats, self.decoder.stats, self.retransmissions())
+
+    def output_acknowledged(self) -> bool:
+        """True once every client has acknowledged everything the agent sent it on reliable
+        streams and no reply or sample waits for history room: what a publisher that is
+        about to go away waits for, since nothing resends after it."""
+        for session in self.sessions.values():
+            if session.backlog or any(session.pending_samples.values()):
+                return False
+            if not all(s.up_to_date for s in session.endpoint.streams.out_rel.values()):
+                return False
+        return True
+
+    def replies_in_flight(self) -> bool:
+        """True while any client's STATUS replies or announced messages are still unresolved
+        (see :meth:`AgentSession.replies_in_flight`)."""
+        return any(session.replies_in_flight() for session in self.sessions.values())
 
     def topic_graph(self) -> dict[str, TopicInfo]:
         graph: dict[str, TopicInfo] = {}

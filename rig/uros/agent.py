@@ -7,6 +7,7 @@ nothing of click, the emulator's internals or the firmware.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import threading
 import time
@@ -41,9 +42,13 @@ BITS_PER_BYTE_8N1 = 10
 # A node that lost its previous agent logs in again within about 1.5 s (ping, or the next
 # CREATE_CLIENT retry), and creates its ~23 entities in well under a second at 921600.
 DEFAULT_WAIT_S = 6.0
-# The graph is taken as complete once no entity has been created for this long.
+# The graph is taken as complete once no entity has been created for this long and no STATUS
+# reply or announced client message is still being recovered (a lossy link).
 GRAPH_SETTLE_S = 0.3
 _READ_SLICE_S = 0.005
+# A lost reliable message is resent after the agent's next HEARTBEAT (200 ms) and the
+# client's ACKNACK: a few rounds of that before closing gives up on the last samples.
+FLUSH_TIMEOUT_S = 1.0
 
 
 class UrosError(UserError):
@@ -163,7 +168,7 @@ class SerialAgent:
         self.port: PortLike = self._open(port, baud) if isinstance(port, str) else port
         self.stats = AgentLinkStats(started_us=clock())
         self._listeners: list[Callable[[Event], None]] = []
-        self._last_entity_us: int | None = None
+        self._last_graph_activity_us: int | None = None
         self.closed = False
 
     @staticmethod
@@ -181,7 +186,11 @@ class SerialAgent:
         return cast(PortLike, port)
 
     def close(self) -> None:
+        """Close the port, after serving it until the client has acknowledged what this agent
+        sent (bounded by FLUSH_TIMEOUT_S): nothing resends a lost sample once it is closed."""
         if not self.closed and self._owns_port:
+            with contextlib.suppress(UrosError):  # a failed port has nothing left to flush to
+                self.run_until(self.agent.output_acknowledged, FLUSH_TIMEOUT_S)
             self.port.close()
         self.closed = True
 
@@ -220,6 +229,9 @@ class SerialAgent:
             self._note(event, now)
             for listener in list(self._listeners):
                 listener(event)
+        if self._last_graph_activity_us is not None and self.agent.replies_in_flight():
+            # a lost STATUS or CREATE is being recovered: the client is still creating
+            self._last_graph_activity_us = now
 
     def _send(self) -> None:
         out = self.agent.data_to_send()
@@ -232,11 +244,14 @@ class SerialAgent:
     def _note(self, event: Event, now: int) -> None:
         if isinstance(event, SessionEstablished):
             self.stats.sessions += 1
+            # a (re)login starts the graph over: a client that gave up on a lost STATUS,
+            # logged out and in again has created nothing in this session yet
+            self._last_graph_activity_us = None
         elif isinstance(event, SessionLost):
             self.stats.sessions_lost += 1
         elif isinstance(event, EntityCreated):
             self.stats.entities_created += 1
-            self._last_entity_us = now
+            self._last_graph_activity_us = now
         elif isinstance(event, DataWritten):
             seen = self.stats.samples_in
             seen[event.topic_name] = seen.get(event.topic_name, 0) + 1
@@ -264,9 +279,9 @@ class SerialAgent:
         """Wait for a client and for its entity creation to go quiet."""
 
         def settled() -> bool:
-            if not self.agent.sessions or self._last_entity_us is None:
+            if not self.agent.sessions or self._last_graph_activity_us is None:
                 return False
-            return self.clock() - self._last_entity_us >= settle_s * 1e6
+            return self.clock() - self._last_graph_activity_us >= settle_s * 1e6
 
         # a client whose entities all existed already creates nothing: that is settled too
         if not self.run_until(settled, timeout_s) and not self.agent.sessions:
@@ -377,6 +392,15 @@ class SerialAgent:
                 "(the link may be saturated or the reader's READ_DATA not yet arrived)"
             )
         return delivered
+
+    def flush(self, timeout_s: float = FLUSH_TIMEOUT_S) -> None:
+        """Keep serving until the client has acknowledged every reliable sample and reply
+        (a lost one is resent after the next HEARTBEAT); closing the port earlier loses it."""
+        if not self.run_until(self.agent.output_acknowledged, timeout_s):
+            raise UrosError(
+                f"the client did not acknowledge the last reliable sample(s) within "
+                f"{timeout_s:g} s; the link may be losing frames or the client stopped reading"
+            )
 
     def call(
         self, service: str, request: Mapping[str, Any], timeout_s: float = 3.0
