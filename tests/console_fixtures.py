@@ -5,10 +5,10 @@ from __future__ import annotations
 
 import asyncio
 import html
-import json
 import math
 import re
 import shutil
+import subprocess
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -25,7 +25,7 @@ from rig.emulator.board import EmulatorOptions, PortPlan
 from rig.emulator.faults import BenchActions
 from rig.emulator.process import InProcessEmulator
 from rig.links.dtls_client import load_credentials
-from rig.target import AttachedEmulator, ReadyInfo
+from rig.target import AttachedEmulator, SpawnedEmulator
 
 MAC = "7C:DF:A1:00:12:34"
 
@@ -56,12 +56,15 @@ def provision_template(root: Path) -> tuple[Path, Path]:
 @contextmanager
 def live_console_backend(
     state_template: Path | None, tmp: Path, creds: Path | None
-) -> Iterator[tuple[LiveBackend, BenchActions, InProcessEmulator]]:
+) -> Iterator[tuple[LiveBackend, BenchActions, SpawnedEmulator]]:
+    """A real-time emulator in its own process (an in-process one would keep this process
+    busy, and the pilot waits for CPU idle after every key), attached by its ready line."""
     state = tmp / "board"
     if state_template is not None:
         shutil.copytree(state_template, state)
-    with emulator(state) as emu:
-        info = ReadyInfo.parse(json.dumps(emu.ready))
+    emu = SpawnedEmulator.start(state, clock="real", mac=MAC, stderr=subprocess.DEVNULL)
+    try:
+        info = emu.info
         credentials = load_credentials(creds) if creds is not None else None
         backend = LiveBackend(lambda: AttachedEmulator(info), "emu-test", credentials, creds)
         bench = BenchActions(BenchClient(info.control or ""))
@@ -69,6 +72,8 @@ def live_console_backend(
             yield backend, bench, emu
         finally:
             bench.client.close()
+    finally:
+        emu.close()
 
 
 async def until(cond: Callable[[], bool], timeout_s: float = 5.0, what: str = "") -> None:

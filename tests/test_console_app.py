@@ -20,7 +20,7 @@ from textual.pilot import Pilot
 
 from rig.console.app import DIALOGS, KEYS, ConsoleApp
 from rig.console.backend import ACTIONS, LiveBackend
-from rig.console.screens import FaultScreen, HelpScreen, ProvisionScreen, SpeedLimitScreen
+from rig.console.screens import FAULTS, FaultScreen, HelpScreen, ProvisionScreen, SpeedLimitScreen
 from rig.emulator.faults import BenchActions
 from rig.links.dtls_client import load_credentials
 
@@ -336,6 +336,7 @@ async def _test_command_palette_has_every_action_and_runs_one(rig: Rig) -> None:
     for _, method, _ in DIALOGS:
         if method != "quit":
             assert any(t.startswith(method.replace("_", " ") + " [") for t in titles), method
+    assert sum(t.startswith("fault: ") for t in titles) == len(FAULTS)
     await rig.press("ctrl+p")
     await rig.pilot.pause(0.2)
     await rig.press(*"soft stop", "enter")

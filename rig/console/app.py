@@ -21,7 +21,13 @@ from textual.widgets import Footer, RichLog
 
 from rig.console.backend import ACTIONS, Backend
 from rig.console.model import LogEntry, View
-from rig.console.screens import FaultScreen, HelpScreen, ProvisionScreen, SpeedLimitScreen
+from rig.console.screens import (
+    FAULTS,
+    FaultScreen,
+    HelpScreen,
+    ProvisionScreen,
+    SpeedLimitScreen,
+)
 from rig.console.widgets import LinksPanel, MotionPanel, Panel, SafetyPanel, SensorsPanel
 
 REFRESH_HZ = 20
@@ -156,6 +162,9 @@ class ConsoleApp(App[None]):
                 f"{action.replace('_', ' ')} [{_key_name(key)}]", ACTIONS[action],
                 lambda a=action: self.backend.submit(a),
             )
+        for label, op, args in FAULTS.values():
+            yield SystemCommand(f"fault: {label}", f"bench API {op} {args}",
+                                lambda o=op, a=args: self.backend.submit(o, **a))
         for key, method, what in DIALOGS:
             if method == "quit":
                 continue
