@@ -1,0 +1,406 @@
+"""The rig's pytest plugin (entry point ``pytest11``): target options, fixtures, requirement
+markers and the per-test records the report is built from.
+
+It drives targets through rig.target and the links only; it never imports the firmware, so the
+same suites run on the loopback emulator and on a real bench.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Callable, Generator, Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from rig.pytest_plugin.recorder import Measurement, RunPart, TestRecord, Timeline
+from rig.pytest_plugin.requirements import REQUIREMENTS, unknown
+
+RECORD_KEY = pytest.StashKey[TestRecord]()
+PART_KEY = pytest.StashKey[RunPart]()
+DEFAULT_OPERATORS = ("alice", "bob")
+FAULT_KINDS_TO_CLEAR = ("relay", "nfault", "current", "brownout", "i2c_nack", "obstacle", "jam")
+
+
+def pytest_addoption(parser: pytest.Parser) -> None:
+    group = parser.getgroup("rig", "bench rig targets and reports")
+    group.addoption("--target", dest="rig_target", default="emu",
+                    help="emu (default: start own emulators) | emu-attach:READY_FILE | "
+                    "board:uart=/dev/ttyUSB0,host=IP[,rom=PORT][,faults=i2c-1]")
+    group.addoption("--clock", dest="rig_clock", choices=("stepped", "real"), default="stepped",
+                    help="clock of the emulators the plugin starts (default stepped)")
+    group.addoption("--credentials", dest="rig_credentials", default=None,
+                    help="provision-keys credentials JSON for emu-attach/board targets")
+    group.addoption("--rig-report-dir", dest="rig_report_dir", default=None,
+                    help="write per-test records here and render the report at the end")
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    config.addinivalue_line("markers", "req(id): the DESIGN.md requirement id this test proves")
+    config.addinivalue_line(
+        "markers", "emulator_only(reason): needs the emulator's bench API; skipped on hardware"
+    )
+    config.addinivalue_line("markers", "needs_uart: uses the micro-ROS UART link")
+    spec = str(config.getoption("rig_target", "emu"))
+    kind = spec.partition(":")[0]
+    if kind not in ("emu", "emu-attach", "board"):
+        raise pytest.UsageError(
+            f"--target {spec!r}: use emu, emu-attach:READY_FILE or board:uart=...,host=..."
+        )
+    worker = os.environ.get("PYTEST_XDIST_WORKER", "main")
+    config.stash[PART_KEY] = RunPart(worker=worker)
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    bad: list[str] = []
+    on_hardware = str(config.getoption("rig_target", "emu")).startswith("board")
+    for item in items:
+        ids = [str(a) for m in item.iter_markers("req") for a in m.args]
+        for missing in unknown(ids):
+            bad.append(f"{item.nodeid}: {missing}")
+        if on_hardware:
+            for mark in item.iter_markers("emulator_only"):
+                reason = mark.args[0] if mark.args else "needs the emulator's bench API"
+                item.add_marker(pytest.mark.skip(reason=f"emulator only: {reason}"))
+    if bad:
+        raise pytest.UsageError(
+            "unknown requirement id(s) in @pytest.mark.req: " + "; ".join(bad)
+            + f". Known ids: {', '.join(REQUIREMENTS)}"
+        )
+
+
+@pytest.hookimpl(wrapper=True)
+def pytest_runtest_makereport(
+    item: pytest.Item, call: pytest.CallInfo[None]
+) -> Generator[None, pytest.TestReport, pytest.TestReport]:
+    report = yield
+    record = _record_of(item)
+    record.duration_s += report.duration
+    if report.skipped:
+        record.outcome = "skipped"
+        if isinstance(report.longrepr, tuple):
+            record.skip_reason = str(report.longrepr[2])
+    elif report.failed:
+        record.outcome = "failed" if report.when == "call" else "error"
+        record.longrepr = str(report.longreprtext)[-4000:]
+    return report
+
+
+def _record_of(item: pytest.Item) -> TestRecord:
+    record = item.stash.get(RECORD_KEY, None)
+    if record is None:
+        record = TestRecord(
+            nodeid=item.nodeid, reqs=[str(a) for m in item.iter_markers("req") for a in m.args]
+        )
+        item.stash[RECORD_KEY] = record
+    return record
+
+
+def pytest_runtest_teardown(item: pytest.Item) -> None:
+    record = item.stash.get(RECORD_KEY, None)
+    if record is not None and item.config.getoption("rig_report_dir"):
+        item.config.stash[PART_KEY].records.append(record)
+
+
+def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
+    folder = session.config.getoption("rig_report_dir")
+    if not folder:
+        return
+    part = session.config.stash[PART_KEY]
+    # records of tests whose teardown never ran are still in their items' stash
+    seen = {r.nodeid for r in part.records}
+    for item in session.items:
+        record = item.stash.get(RECORD_KEY, None)
+        if record is not None and record.nodeid not in seen:
+            part.records.append(record)
+    part.write(Path(folder) / "parts")
+    if part.worker == "main" or not os.environ.get("PYTEST_XDIST_WORKER"):
+        from rig.report import render_run
+
+        render_run(Path(folder))
+
+
+# -- targets -----------------------------------------------------------------------------------
+
+
+def provision_emulator(target: Any, credentials_out: Path,
+                       operators: tuple[str, ...] = DEFAULT_OPERATORS) -> float:
+    """Provision a spawned emulator with the real provision-keys over its ROM port; returns
+    the wall time it took (the board reboots into the new settings by itself)."""
+    tool = Path(sys.executable).parent / "provision-keys"
+    cmd = [str(tool) if tool.exists() else "provision-keys", "--port", target.info.rom,
+           "--credentials-out", str(credentials_out), "--force", "--host", "127.0.0.1",
+           "--dtls-port", str(target.info.dtls_port), "-q"]
+    for name in operators:
+        cmd += ["--operator", name]
+    start = time.monotonic()
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    if proc.returncode != 0:
+        from rig.target import TargetError
+
+        raise TargetError(f"provision-keys failed on the emulator: {proc.stderr.strip()[-300:]}")
+    for _ in range(200):
+        if target.actions.hello()["provisioned"]:
+            break
+        time.sleep(0.02)
+    return time.monotonic() - start
+
+
+def spawn_emulator(config: pytest.Config, tmp: Path, sdkconfig_lines: list[str] | None = None,
+                   provision: bool = True, operators: tuple[str, ...] = DEFAULT_OPERATORS) -> Any:
+    """An emulator of this run (own ports, own state dir), provisioned and booted."""
+    from rig.target import SpawnedEmulator
+
+    extra: list[str] = []
+    if sdkconfig_lines:
+        sdk = tmp / "sdkconfig"
+        sdk.write_text("\n".join(sdkconfig_lines) + "\n")
+        extra += ["--sdkconfig", str(sdk)]
+    tmp.mkdir(parents=True, exist_ok=True)
+    log = (tmp / "emulator.log").open("w")
+    emu = SpawnedEmulator.start(tmp / "board", clock=str(config.getoption("rig_clock")),
+                                extra_args=[*extra, "--no-pace"], stderr=log)
+    emu.log_file = log  # type: ignore[attr-defined]
+    if provision:
+        provision_emulator(emu, tmp / "credentials.json", operators)
+        emu.wait(300)
+    return emu
+
+
+@pytest.fixture(scope="session")
+def rig_workdir() -> Iterator[Path]:
+    with tempfile.TemporaryDirectory(prefix="rig-suite-") as tmp:
+        yield Path(tmp)
+
+
+@pytest.fixture(scope="session")
+def rig_target(request: pytest.FixtureRequest, rig_workdir: Path) -> Iterator[Any]:
+    """The target of this pytest process (each xdist worker starts its own emulator)."""
+    from rig.target import AttachedEmulator, BoardTarget, parse_board_spec
+
+    config = request.config
+    spec = str(config.getoption("rig_target"))
+    kind, _, rest = spec.partition(":")
+    if kind == "emu":
+        target = spawn_emulator(config, rig_workdir / "emu")
+    elif kind == "emu-attach":
+        target = AttachedEmulator.from_file(rest)
+    else:
+        target = BoardTarget(parse_board_spec(rest))
+    part = config.stash[PART_KEY]
+    part.target = describe_target(target, spec)
+    try:
+        yield target
+    finally:
+        target.close()
+        log = getattr(target, "log_file", None)
+        if log is not None:
+            log.close()
+
+
+def describe_target(target: Any, spec: str) -> dict[str, Any]:
+    info = target.info
+    desc: dict[str, Any] = {"kind": target.kind, "spec": spec.split(":")[0], "mac": info.mac,
+                            "host": info.host}
+    for key in ("firmware_version", "clock", "plaintext_ctrl", "uart_baud", "uros_node"):
+        if key in info.extra:
+            desc[key] = info.extra[key]
+    return desc
+
+
+@pytest.fixture(scope="session")
+def credentials(request: pytest.FixtureRequest, rig_target: Any, rig_workdir: Path) -> Any:
+    """The provisioned identities (robot, operators) of the target; never printed."""
+    from rig.links.dtls_client import load_credentials
+
+    path = request.config.getoption("rig_credentials")
+    if path is None:
+        path = rig_workdir / "emu" / "credentials.json"
+        if not Path(path).exists():
+            pytest.skip("no credentials: pass --credentials FILE for this target")
+    return load_credentials(path)
+
+
+def reset_to_baseline(target: Any, credentials: Any) -> None:
+    """A known start for every test: no injected faults, button up, no relay history, fresh
+    boot in SAFETY_NORMAL at the 1.0 m/s default limit."""
+    if not target.is_emulator:
+        return
+    faults = target.faults
+    for kind in FAULT_KINDS_TO_CLEAR:
+        faults.clear(kind)
+    actions = target.actions
+    gt = actions.ground_truth()
+    if gt["button_pressed"]:
+        actions.estop_release()
+    safety = gt.get("safety") or {}
+    if safety.get("relay_fault_count") or safety.get("relay_fault_latched"):
+        actions.service_relay()
+    actions.power_cycle()
+    target.wait(300)
+    gt = actions.ground_truth()
+    if gt["safety"]["speed_limit_mps"] != 1.0 and credentials is not None:
+        with target.dtls_client(credentials, role="operator") as client:
+            client.connect()
+            client.set_speed_limit(1.0)
+            client.release()
+        actions.power_cycle()
+        target.wait(300)
+        gt = actions.ground_truth()
+    state = gt["safety"]["state"]
+    if state != "SAFETY_NORMAL":
+        raise AssertionError(f"could not bring the target to SAFETY_NORMAL (it is {state})")
+
+
+@pytest.fixture
+def target(rig_target: Any, credentials: Any) -> Any:
+    """The target, reset to a known baseline before the test (fresh boot, no faults)."""
+    reset_to_baseline(rig_target, credentials)
+    return rig_target
+
+
+@pytest.fixture
+def ground_truth(target: Any) -> Callable[[], dict[str, Any]]:
+    if not target.is_emulator:
+        pytest.skip("ground truth needs the emulator's bench API")
+    fn: Callable[[], dict[str, Any]] = target.ground_truth
+    return fn
+
+
+@pytest.fixture
+def faults(target: Any, request: pytest.FixtureRequest) -> Any:
+    """The fault injector: the emulator's bench API, or the bench fault board on hardware."""
+    if target.is_emulator:
+        return target.faults
+    bus = target.info.extra.get("faults")
+    if not bus:
+        pytest.skip("this board target has no fault board (add faults=i2c-N to --target)")
+    from rig.faultboard import FaultBoard
+
+    board = FaultBoard.open(str(bus))
+    request.addfinalizer(board.close)
+    return board
+
+
+@pytest.fixture
+def dtls(target: Any, credentials: Any) -> Iterator[Callable[..., Any]]:
+    """``dtls(identity=None, role=None)``: a connected DTLS control client; closed after."""
+    clients: list[Any] = []
+
+    def connect(identity: str | None = None, role: str | None = None) -> Any:
+        client = target.dtls_client(credentials, identity=identity, role=role, timeout_s=3.0)
+        clients.append(client)
+        client.connect()
+        return client
+
+    yield connect
+    for client in clients:
+        client.close()
+
+
+@pytest.fixture
+def operator(dtls: Callable[..., Any]) -> Any:
+    """The first provisioned operator (op-alice), connected."""
+    return dtls(identity="op-alice")
+
+
+@pytest.fixture
+def operator2(dtls: Callable[..., Any]) -> Any:
+    return dtls(identity="op-bob")
+
+
+@pytest.fixture
+def unlisted(dtls: Callable[..., Any], credentials: Any) -> Any:
+    """An authenticated identity that is not on the operator allow-list (the robot's own)."""
+    return dtls(role="robot")
+
+
+@pytest.fixture
+def uros(target: Any) -> Iterator[Any]:
+    """A fresh micro-ROS agent on the target's UART (so no session of an earlier boot lingers),
+    with the node's graph up."""
+    from rig.pytest_plugin.links import UrosLink
+
+    link = UrosLink.open(target)
+    try:
+        link.wait_graph()
+        yield link
+    finally:
+        link.close()
+
+
+@pytest.fixture(scope="session")
+def _telemetry_session(rig_target: Any) -> Iterator[Any]:
+    listener = rig_target.telemetry_listener()
+    try:
+        yield listener
+    finally:
+        listener.close()
+
+
+@pytest.fixture
+def telemetry(target: Any, _telemetry_session: Any) -> Any:
+    """The UDP telemetry listener (port 9999 or the emulator's), drained of older datagrams."""
+    _telemetry_session.drain()
+    return _telemetry_session
+
+
+@pytest.fixture
+def record(request: pytest.FixtureRequest) -> TestRecord:
+    node: pytest.Item = request.node
+    return _record_of(node)
+
+
+@pytest.fixture
+def measure(record: TestRecord) -> Callable[..., Measurement]:
+    """``measure(name, value, spec, unit, tolerance=None, req=None)``: record a figure for the
+    report (and return it); the test still asserts on it."""
+
+    def add(name: str, value: float, spec: float | None, unit: str,
+            tolerance: float | None = None, req: str | None = None) -> Measurement:
+        m = Measurement(name, float(value), spec, unit, tolerance,
+                        req or (record.reqs[0] if record.reqs else None))
+        record.measurements.append(m)
+        return m
+
+    return add
+
+
+@pytest.fixture
+def probe(target: Any, record: TestRecord) -> Callable[..., Any]:
+    """``probe(title)``: a :class:`~rig.pytest_plugin.links.Probe` whose timeline (motor drive
+    and safety state against board time) goes into the report."""
+    from rig.pytest_plugin.links import Probe
+
+    if not target.is_emulator:
+        pytest.skip("timelines need the emulator's ground truth")
+
+    def make(title: str, req: str | None = None) -> Probe:
+        tl = Timeline(title, req or (record.reqs[0] if record.reqs else None))
+        record.timelines.append(tl)
+        return Probe(target, tl)
+
+    return make
+
+
+@pytest.fixture
+def fresh_emulator(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[Any]:
+    """An unprovisioned emulator of its own (provisioning tests)."""
+    if str(request.config.getoption("rig_target")) != "emu":
+        pytest.skip("needs an emulator the plugin starts (--target emu)")
+    emu = spawn_emulator(request.config, tmp_path, provision=False)
+    try:
+        yield emu
+    finally:
+        emu.close()
+        emu.log_file.close()
+
+
+def load_json(path: Path) -> Any:
+    return json.loads(path.read_text())

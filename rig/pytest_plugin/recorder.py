@@ -1,0 +1,84 @@
+"""Per-test records the report is built from: requirement ids, verdict, measured values and
+timeline samples, written as one JSON part per pytest process (xdist workers included).
+
+It knows pytest's outcomes and nothing of targets or rendering.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+
+@dataclass
+class Measurement:
+    name: str
+    value: float
+    spec: float | None
+    unit: str
+    tolerance: float | None = None
+    req: str | None = None
+
+    @property
+    def within(self) -> bool | None:
+        if self.spec is None or self.tolerance is None:
+            return None
+        return abs(self.value - self.spec) <= self.tolerance
+
+
+@dataclass
+class TimelineSample:
+    t_ms: float
+    state: str
+    motor_drive: float
+
+
+@dataclass
+class Timeline:
+    title: str
+    req: str | None
+    samples: list[TimelineSample] = field(default_factory=list)
+    marks: list[tuple[float, str]] = field(default_factory=list)
+
+
+@dataclass
+class TestRecord:
+    nodeid: str
+    reqs: list[str]
+    outcome: str = "passed"
+    duration_s: float = 0.0
+    longrepr: str = ""
+    skip_reason: str = ""
+    measurements: list[Measurement] = field(default_factory=list)
+    timelines: list[Timeline] = field(default_factory=list)
+
+    def to_json(self) -> dict[str, Any]:
+        body = asdict(self)
+        for m, raw in zip(self.measurements, body["measurements"], strict=True):
+            raw["within"] = m.within
+        return body
+
+
+@dataclass
+class RunPart:
+    """What one pytest process saw."""
+
+    worker: str
+    target: dict[str, Any] = field(default_factory=dict)
+    records: list[TestRecord] = field(default_factory=list)
+
+    def write(self, folder: Path) -> Path:
+        folder.mkdir(parents=True, exist_ok=True)
+        path = folder / f"part-{self.worker}-{os.getpid()}.json"
+        doc = {
+            "worker": self.worker,
+            "target": self.target,
+            "records": [r.to_json() for r in self.records],
+        }
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(doc, indent=1, default=str))
+        tmp.replace(path)
+        return path

@@ -1,0 +1,179 @@
+"""Renders ``reports/<run-id>/``: summary.json, report.html (inline SVG plots via matplotlib,
+no network needed) from the plugin's ``parts/*.json``.
+
+Knows the record format (rig.pytest_plugin.recorder) and nothing of targets or pytest.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import jinja2
+
+from rig.pytest_plugin.requirements import REQUIREMENTS, TIMING_SPECS_MS
+
+VERDICT_ORDER = {"FAIL": 0, "PASS": 1, "SKIPPED": 2, "NOT RUN": 3}
+
+
+@dataclass
+class RequirementRow:
+    id: str
+    rule: str
+    verdict: str
+    tests: list[dict[str, Any]] = field(default_factory=list)
+    measurements: list[dict[str, Any]] = field(default_factory=list)
+
+    def to_json(self) -> dict[str, Any]:
+        return {"id": self.id, "rule": self.rule, "verdict": self.verdict,
+                "tests": [{"nodeid": t["nodeid"], "outcome": t["outcome"]} for t in self.tests],
+                "measurements": self.measurements}
+
+
+@dataclass
+class RunSummary:
+    run_id: str
+    target: dict[str, Any]
+    requirements: list[RequirementRow]
+    records: list[dict[str, Any]]
+    counts: dict[str, int]
+    wall_time_s: float | None = None
+
+    @property
+    def ok(self) -> bool:
+        return all(r.verdict == "PASS" for r in self.requirements) and not (
+            self.counts.get("failed", 0) or self.counts.get("error", 0)
+        )
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "run_id": self.run_id,
+            "ok": self.ok,
+            "target": self.target,
+            "counts": self.counts,
+            "wall_time_s": self.wall_time_s,
+            "requirements": [r.to_json() for r in self.requirements],
+            "tests": [
+                {"nodeid": r["nodeid"], "reqs": r["reqs"], "outcome": r["outcome"],
+                 "duration_s": round(r["duration_s"], 4), "measurements": r["measurements"]}
+                for r in self.records
+            ],
+        }
+
+
+def load_parts(run_dir: Path) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+    target: dict[str, Any] = {}
+    records: list[dict[str, Any]] = []
+    for part in sorted((run_dir / "parts").glob("part-*.json")):
+        doc = json.loads(part.read_text())
+        if doc.get("target") and not target:
+            target = doc["target"]
+        records.extend(doc.get("records", []))
+    records.sort(key=lambda r: r["nodeid"])
+    return target, records
+
+
+def build_summary(run_dir: Path) -> RunSummary:
+    target, records = load_parts(run_dir)
+    rows: list[RequirementRow] = []
+    for rid, rule in REQUIREMENTS.items():
+        tests = [r for r in records if rid in r["reqs"]]
+        outcomes = {t["outcome"] for t in tests}
+        if outcomes & {"failed", "error"}:
+            verdict = "FAIL"
+        elif "passed" in outcomes:
+            verdict = "PASS"
+        elif tests:
+            verdict = "SKIPPED"
+        else:
+            verdict = "NOT RUN"
+        meas = [m for t in tests for m in t["measurements"] if m.get("req") in (rid, None)]
+        rows.append(RequirementRow(rid, rule, verdict, tests, meas))
+    counts: dict[str, int] = {}
+    for r in records:
+        counts[r["outcome"]] = counts.get(r["outcome"], 0) + 1
+    wall = None
+    meta = run_dir / "run.json"
+    if meta.exists():
+        wall = json.loads(meta.read_text()).get("wall_time_s")
+    return RunSummary(run_dir.name, target, rows, records, counts, wall)
+
+
+def timeline_svg(timeline: dict[str, Any]) -> str:
+    """Motor drive and safety state against board time, as an inline SVG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    samples = timeline["samples"]
+    t = [s["t_ms"] for s in samples]
+    drive = [s["motor_drive"] for s in samples]
+    states = sorted({s["state"] for s in samples})
+    level = {name: i for i, name in enumerate(states)}
+    fig, (ax1, ax2) = plt.subplots(2, 1, sharex=True, figsize=(7.5, 3.4),
+                                   gridspec_kw={"height_ratios": [3, 2]})
+    ax1.step(t, drive, where="post", color="#1f77b4")
+    ax1.set_ylabel("max |duty|")
+    ax1.set_ylim(-0.05, 1.05)
+    ax2.step(t, [level[s["state"]] for s in samples], where="post", color="#d62728")
+    ax2.set_yticks(range(len(states)), [s.removeprefix("SAFETY_") for s in states], fontsize=7)
+    ax2.set_xlabel("board time (ms)")
+    for at, label in timeline.get("marks", []):
+        for ax in (ax1, ax2):
+            ax.axvline(at, color="#888", linestyle="--", linewidth=0.8)
+        ax1.annotate(label, (at, 1.0), fontsize=7, rotation=90, va="top", ha="right")
+    ax1.set_title(timeline["title"], fontsize=9)
+    fig.tight_layout()
+    buf = io.StringIO()
+    fig.savefig(buf, format="svg")
+    plt.close(fig)
+    svg = buf.getvalue()
+    return svg[svg.find("<svg"):]
+
+
+def render_html(summary: RunSummary) -> str:
+    env = jinja2.Environment(
+        loader=jinja2.FunctionLoader(_template), autoescape=True,
+        undefined=jinja2.StrictUndefined,
+    )
+    plots = []
+    for rec in summary.records:
+        for tl in rec["timelines"]:
+            if tl["samples"]:
+                plots.append({"nodeid": rec["nodeid"], "req": tl.get("req"),
+                              "svg": timeline_svg(tl)})
+    failures = [r for r in summary.records if r["outcome"] in ("failed", "error")]
+    return env.get_template("report.html.j2").render(
+        s=summary, plots=plots, failures=failures, timing_specs=TIMING_SPECS_MS,
+        generated=datetime.now(UTC).strftime("%Y-%m-%d %H:%M:%S UTC"),
+    )
+
+
+def _template(name: str) -> str:
+    return resources.files("rig.report").joinpath(name).read_text()
+
+
+def render_run(run_dir: Path) -> RunSummary:
+    """Write summary.json and report.html into ``run_dir`` from its parts."""
+    summary = build_summary(run_dir)
+    (run_dir / "summary.json").write_text(json.dumps(summary.to_json(), indent=2))
+    (run_dir / "report.html").write_text(render_html(summary))
+    return summary
+
+
+def update_latest(reports_dir: Path, run_dir: Path) -> Path:
+    """Point ``reports/latest`` at ``run_dir`` (relative symlink, replaced atomically)."""
+    link = reports_dir / "latest"
+    tmp = reports_dir / f".latest-{os.getpid()}"
+    if tmp.is_symlink() or tmp.exists():
+        tmp.unlink()
+    tmp.symlink_to(run_dir.name)
+    tmp.replace(link)
+    return link
