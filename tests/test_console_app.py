@@ -4,6 +4,7 @@ emulator; each test checks the emulator's ground truth (bench API), not only the
 from __future__ import annotations
 
 import asyncio
+import os
 from collections.abc import Awaitable, Callable, Iterator
 from pathlib import Path
 from typing import Any
@@ -400,3 +401,24 @@ def test_no_target_starts_a_real_time_emulator_and_quitting_stops_it(tmp_path: P
     assert target is not None
     process = target.process  # type: ignore[attr-defined]
     assert process.poll() == 0  # SIGTERM -> clean exit
+
+
+def test_uart_link_shows_an_agent_only_when_the_host_side_talks(live: tuple[Any, ...]) -> None:
+    async def body(rig: Rig) -> None:
+        await rig.pilot.pause(1.5)
+        assert rig.backend.view().links.uart.startswith("no agent")
+        target = rig.backend.target
+        assert target is not None
+        fd = os.open(target.info.uart, os.O_RDWR | os.O_NOCTTY)
+        try:
+            before = int(rig.bench.counters()["uart"]["bytes_from_host"])
+            for _ in range(3):
+                os.write(fd, b"\x7e\x00\x00" * 8)  # bytes from "an agent" (framing noise)
+                await rig.pilot.pause(0.3)
+            assert int(rig.bench.counters()["uart"]["bytes_from_host"]) > before
+            await until(lambda: rig.backend.view().links.uart.startswith("agent talking"), 3,
+                        "agent traffic shown")
+        finally:
+            os.close(fd)
+
+    run(live, body)

@@ -242,15 +242,16 @@ class LiveBackend:
             self._cancel_drive(f"state {safety.get('state')}")
 
     def _poll_counters(self, counters: dict[str, Any], now: float) -> None:
+        # an agent shows as bytes from the host; the node alone only sends (discovery)
         uart = counters.get("uart") or {}
-        moved = int(uart.get("bytes_from_host", 0)) + int(uart.get("bytes_to_host", 0))
-        if self._uart_bytes is not None and moved != self._uart_bytes:
+        from_host = int(uart.get("bytes_from_host", 0))
+        to_host = int(uart.get("bytes_to_host", 0))
+        if self._uart_bytes is not None and from_host != self._uart_bytes:
             self._uart_active_until = now + 2 * COUNTERS_EVERY_S
-        self._uart_bytes = moved
-        assert self.target is not None
-        state = "agent active" if now < self._uart_active_until else "no agent traffic"
+        self._uart_bytes = from_host
+        state = "agent talking" if now < self._uart_active_until else "no agent"
         with self._lock:
-            self._builder.uart = f"{state}, {moved} B"
+            self._builder.uart = f"{state}, in {from_host} B out {to_host} B"
 
     def _poll_dtls(self, now: float) -> None:
         target = self.target
