@@ -239,6 +239,7 @@ def reset_to_baseline(target: Any, credentials: Any) -> None:
     gt = actions.ground_truth()
     if gt["button_pressed"]:
         actions.estop_release()
+        target.wait(100)  # past the debounce, so the next boot sees the button up
     safety = gt.get("safety") or {}
     if safety.get("relay_fault_count") or safety.get("relay_fault_latched"):
         actions.service_relay()
@@ -258,10 +259,44 @@ def reset_to_baseline(target: Any, credentials: Any) -> None:
         raise AssertionError(f"could not bring the target to SAFETY_NORMAL (it is {state})")
 
 
+# DTLS clients of the running test: drained while board time passes, since the robot keeps
+# sending telemetry (20 Hz) and a socket nobody reads overflows and then drops the next reply.
+_LIVE_CLIENTS: list[Any] = []
+DRAIN_EVERY_MS = 500.0
+
+
+def drain_clients() -> None:
+    from rig.links.dtls_client import DtlsLinkError, DtlsTimeout
+
+    for client in list(_LIVE_CLIENTS):
+        if not client.connected:
+            continue
+        try:
+            while True:
+                client.receive_telemetry(timeout_s=0.0)
+        except DtlsTimeout:
+            pass
+        except DtlsLinkError:
+            continue
+
+
 @pytest.fixture
-def target(rig_target: Any, credentials: Any) -> Any:
-    """The target, reset to a known baseline before the test (fresh boot, no faults)."""
+def target(rig_target: Any, credentials: Any, monkeypatch: pytest.MonkeyPatch) -> Any:
+    """The target, reset to a known baseline before the test (fresh boot, no faults); its
+    ``wait(ms)`` keeps the test's DTLS clients drained."""
     reset_to_baseline(rig_target, credentials)
+    plain_wait = type(rig_target).wait
+
+    def wait(ms: float) -> None:
+        left = ms
+        while left > 0:
+            chunk = min(left, DRAIN_EVERY_MS)
+            plain_wait(rig_target, chunk)
+            left -= chunk
+            if _LIVE_CLIENTS:
+                drain_clients()
+
+    monkeypatch.setattr(rig_target, "wait", wait)
     return rig_target
 
 
@@ -296,11 +331,13 @@ def dtls(target: Any, credentials: Any) -> Iterator[Callable[..., Any]]:
     def connect(identity: str | None = None, role: str | None = None) -> Any:
         client = target.dtls_client(credentials, identity=identity, role=role, timeout_s=3.0)
         clients.append(client)
+        _LIVE_CLIENTS.append(client)
         client.connect()
         return client
 
     yield connect
     for client in clients:
+        _LIVE_CLIENTS.remove(client)
         client.close()
 
 
@@ -384,7 +421,9 @@ def probe(target: Any, record: TestRecord) -> Callable[..., Any]:
     def make(title: str, req: str | None = None) -> Probe:
         tl = Timeline(title, req or (record.reqs[0] if record.reqs else None))
         record.timelines.append(tl)
-        return Probe(target, tl)
+        made = Probe(target, tl)
+        made.on_idle = drain_clients  # type: ignore[method-assign]
+        return made
 
     return make
 

@@ -207,12 +207,20 @@ class Probe:
         self.timeline.marks.append((t, label))
         return t
 
+    def _step(self, index: int) -> None:
+        self.target.wait(self.step_ms)
+        if index % 50 == 49:
+            self.on_idle()
+
+    def on_idle(self) -> None:
+        """Every 50 steps: let the test's links read what arrived (set by the plugin)."""
+
     def run(self, ms: float) -> dict[str, Any]:
         """Let ``ms`` pass in steps, sampling after each; returns the last ground truth."""
         gt = self.sample()
         steps = max(1, round(ms / self.step_ms))
-        for _ in range(steps):
-            self.target.wait(self.step_ms)
+        for i in range(steps):
+            self._step(i)
             gt = self.sample()
         return gt
 
@@ -223,10 +231,12 @@ class Probe:
         if ``limit_ms`` ran out, the last ground truth)."""
         gt = self.sample()
         waited = 0.0
+        i = 0
         while not predicate(gt):
             if waited >= limit_ms:
                 return None, gt
-            self.target.wait(self.step_ms)
+            self._step(i)
+            i += 1
             waited += self.step_ms
             gt = self.sample()
         return self.timeline.samples[-1].t_ms, gt

@@ -1,0 +1,151 @@
+"""SAFE-CMDVEL-TIMEOUT on every channel and SAFE-WATCHDOG: stall under and over 1000 ms, and a
+watchdog that is not armed before the first feed."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import pytest
+
+from firmware_ref.net.control_proto import ResultCode
+from suites.conftest import CONTROL_PERIOD_MS, drive, first_transition, last_seq, now_us, state
+
+CMD_VEL_TIMEOUT_MS = 500.0
+WATCHDOG_MS = 1000.0
+
+
+def _time_to_stop(target: Any, t_cmd_us: int, probe: Any, title: str) -> float:
+    p = probe(title)
+    p.mark("last command")
+    p.run(CMD_VEL_TIMEOUT_MS - 20)
+    assert drive(target) > 0, "motors stopped before the cmd_vel timeout"
+    p.step_ms = 1.0
+    at, gt = p.until(lambda g: all(m["drive"] == 0 for m in g["motors"]), 100)
+    assert at is not None, "motors still running 580 ms after the last command"
+    return (int(gt["now_us"]) - t_cmd_us) / 1000
+
+
+@pytest.mark.req("SAFE-CMDVEL-TIMEOUT")
+def test_dtls_commands_stop_500_ms_after_the_last_one(target: Any, operator: Any,
+                                                      probe: Any, measure: Any) -> None:
+    assert operator.velocity(0.4).result == ResultCode.ACCEPTED
+    t_cmd = now_us(target)
+    waited = _time_to_stop(target, t_cmd, probe, "cmd_vel timeout (DTLS)")
+    measure("last DTLS command -> motors stopped", waited, CMD_VEL_TIMEOUT_MS, "ms",
+            CONTROL_PERIOD_MS)
+    assert CMD_VEL_TIMEOUT_MS <= waited <= CMD_VEL_TIMEOUT_MS + CONTROL_PERIOD_MS
+    assert state(target) == "SAFETY_NORMAL"  # a timeout is not a fault: the next command drives
+    assert operator.velocity(0.4).result == ResultCode.ACCEPTED
+    target.wait(20)
+    assert drive(target) > 0
+
+
+@pytest.mark.req("SAFE-CMDVEL-TIMEOUT")
+def test_commands_every_400_ms_keep_the_motors_running(target: Any, operator: Any) -> None:
+    for _ in range(6):
+        assert operator.velocity(0.4).result == ResultCode.ACCEPTED
+        target.wait(400)
+        assert drive(target) > 0
+
+
+@pytest.mark.req("SAFE-CMDVEL-TIMEOUT")
+@pytest.mark.needs_uart
+def test_uros_cmd_vel_stops_500_ms_after_the_last_one(target: Any, uros: Any, probe: Any,
+                                                      measure: Any) -> None:
+    before = target.ground_truth()["safety"]["counters"]["cmd_accepted"]
+    uros.cmd_vel(0.4)
+    # the ticker moved time while the sample travelled: find when it was applied
+    t_cmd = None
+    for _ in range(20):
+        gt = target.ground_truth()
+        if gt["safety"]["counters"]["cmd_accepted"] > before:
+            t_cmd = int(gt["now_us"])
+            break
+        target.wait(5)
+    assert t_cmd is not None, "the /cmd_vel sample never reached the firmware"
+    waited = _time_to_stop(target, t_cmd, probe, "cmd_vel timeout (micro-ROS)")
+    measure("last /cmd_vel -> motors stopped", waited, CMD_VEL_TIMEOUT_MS, "ms",
+            CONTROL_PERIOD_MS + 5)
+    # t_cmd is known to one ticker step (5 ms) after the sample was applied
+    assert CMD_VEL_TIMEOUT_MS - 5 <= waited <= CMD_VEL_TIMEOUT_MS + CONTROL_PERIOD_MS
+
+
+@pytest.mark.req("SAFE-CMDVEL-TIMEOUT")
+@pytest.mark.req("NET-UDP")
+def test_plaintext_commands_time_out_too(plain: tuple[Any, Any], measure: Any) -> None:
+    emu, sock = plain
+    reply = sock.velocity(0.4)
+    assert reply is not None and reply.result == ResultCode.ACCEPTED
+    t_cmd = now_us(emu)
+    emu.wait(CMD_VEL_TIMEOUT_MS - 20)
+    assert drive(emu) > 0
+    emu.wait(30)
+    assert drive(emu) == 0
+    measure("last plaintext command -> stopped (bound)", (now_us(emu) - t_cmd) / 1000,
+            CMD_VEL_TIMEOUT_MS, "ms", 10.0)
+
+
+@pytest.mark.req("SAFE-WATCHDOG")
+@pytest.mark.emulator_only("stalls the control loop through the bench API")
+def test_stall_under_1000_ms_is_tolerated(target: Any, faults: Any, probe: Any) -> None:
+    p = probe("control loop stalled 990 ms")
+    p.mark("stall 990 ms")
+    faults.stall(990)
+    p.run(1200)
+    assert state(target) == "SAFETY_NORMAL"
+    assert target.ground_truth()["safety"]["counters"]["watchdog_expiries"] == 0
+
+
+@pytest.mark.req("SAFE-WATCHDOG")
+@pytest.mark.emulator_only("stalls the control loop through the bench API")
+def test_stall_over_1000_ms_estops_at_1000_ms(target: Any, operator: Any, faults: Any,
+                                             probe: Any, measure: Any) -> None:
+    assert operator.velocity(0.4).result == ResultCode.ACCEPTED
+    seq = last_seq(target)
+    p = probe("control loop stalled 1500 ms -> watchdog")
+    t_stall = now_us(target)
+    p.mark("stall 1500 ms")
+    faults.stall(1500)
+    at, gt = p.until(lambda g: g["safety"]["state"] == "SAFETY_ESTOPPED", 1400)
+    assert at is not None, "the watchdog never fired"
+    event = first_transition(target, seq, "SAFETY_ESTOPPED")
+    assert event is not None and "WATCHDOG" in str(event["reason"]).upper()
+    fired = (int(event["t_us"]) - t_stall) / 1000
+    measure("stall start -> watchdog E-stop", fired, WATCHDOG_MS, "ms", CONTROL_PERIOD_MS)
+    assert abs(fired - WATCHDOG_MS) <= CONTROL_PERIOD_MS
+    assert all(m["drive"] == 0 for m in gt["motors"])
+
+
+@pytest.mark.req("SAFE-WATCHDOG")
+@pytest.mark.req("SAFE-RECOVERY")
+@pytest.mark.needs_uart
+@pytest.mark.emulator_only("stalls the control loop through the bench API")
+def test_after_a_watchdog_estop_recovery_takes_reset_then_confirm(
+    target: Any, faults: Any, uros: Any, operator: Any
+) -> None:
+    faults.stall(1500)
+    target.wait(1600)
+    assert state(target) == "SAFETY_ESTOPPED"
+    assert operator.velocity(0.3).result == ResultCode.ESTOPPED
+    assert uros.call("/safety/reset")["success"] is True
+    target.wait(20)
+    assert state(target) == "SAFETY_RECOVERY_PENDING"
+    assert operator.confirm_recovery().result == ResultCode.ACCEPTED
+    target.wait(20)
+    assert state(target) == "SAFETY_NORMAL"
+
+
+@pytest.mark.req("SAFE-WATCHDOG")
+@pytest.mark.emulator_only("power-cycles the board and stalls its loop before the first tick")
+def test_watchdog_is_not_armed_before_the_first_feed(target: Any, faults: Any) -> None:
+    target.actions.power_cycle()
+    gt = target.ground_truth()
+    assert gt["safety"]["watchdog_armed"] is False
+    seq = last_seq(target)
+    faults.stall(2000)  # the loop never ran: nothing was fed, so nothing may fire
+    target.wait(1900)
+    assert first_transition(target, seq, "SAFETY_ESTOPPED") is None
+    target.wait(400)
+    gt = target.ground_truth()
+    assert gt["safety"]["watchdog_armed"] is True
+    assert gt["safety"]["counters"]["watchdog_expiries"] == 0
