@@ -186,12 +186,14 @@ class SerialAgent:
         return cast(PortLike, port)
 
     def close(self) -> None:
-        """Close the port, after serving it until the client has acknowledged what this agent
-        sent (bounded by FLUSH_TIMEOUT_S): nothing resends a lost sample once it is closed."""
-        if not self.closed and self._owns_port:
+        """Stop serving (and close the port if this agent opened it), after serving it until
+        the client has acknowledged what this agent sent (at most FLUSH_TIMEOUT_S): nothing
+        resends a lost sample afterwards."""
+        if not self.closed:
             with contextlib.suppress(UrosError):  # a failed port has nothing left to flush to
                 self.run_until(self.agent.output_acknowledged, FLUSH_TIMEOUT_S)
-            self.port.close()
+            if self._owns_port:
+                self.port.close()
         self.closed = True
 
     def __enter__(self) -> SerialAgent:
