@@ -126,7 +126,7 @@ def test_view_from_telemetry_only_counts_gaps_and_times_the_command() -> None:
     b.on_telemetry(_telemetry(1, 100, "op-alice"), 1.00, "udp")
     b.on_telemetry(_telemetry(4, 0xFFFFFFFF), 1.05, "udp")  # two lost
     v = b.build(1.10)
-    assert v.links.telemetry_gaps == 2 and v.links.telemetry_hz == 2.0
+    assert v.links.telemetry_gaps == 2 and v.links.telemetry_hz == pytest.approx(20.0)
     assert v.last_cmd_age_ms is None and v.range_m is None
     assert not v.links.holds_authority and v.state == "SAFETY_NORMAL"
     b.on_telemetry(_telemetry(5, 450, "op-alice"), 1.2, "udp")

@@ -246,9 +246,13 @@ class ViewBuilder:
         self._arrivals.append(now_s)
         self.ranges.append(t.range_m if math.isfinite(t.range_m) else math.nan)
 
-    def telemetry_rate(self, now_s: float, window_s: float = 1.0) -> float:
+    def telemetry_rate(self, now_s: float, window_s: float = 2.0) -> float:
+        """Arrivals per second over the last ``window_s`` (intervals, not a count, so a
+        steady 20 Hz reads 20.0 rather than flickering between 19 and 21)."""
         recent = [a for a in self._arrivals if now_s - a <= window_s]
-        return len(recent) / window_s
+        if len(recent) < 2 or recent[-1] <= recent[0]:
+            return 0.0
+        return (len(recent) - 1) / (recent[-1] - recent[0])
 
     def build(self, now_s: float) -> View:
         gt = self.gt

@@ -180,19 +180,22 @@ class MotionPanel(Panel):
 
 class SensorsPanel(Panel):
     def key(self, view: View) -> Hashable:
-        return (self.content_size.width, _r(view.range_m, 2), view.range_history,
+        # the sparkline as drawn, not the raw history: redraw only when a column changes
+        return (sparkline(view.range_history, self._spark_width()), _r(view.range_m, 2),
                 _r(view.heading_deg, 0),
                 _r(view.yaw_deg, 0), _r(view.current_a, 2), _r(view.bus_voltage_v, 1),
                 _r(view.temperature_c, 1), view.thermal_warning, view.relays,
                 view.relay_faults, view.nfault, view.button_pressed)
+
+    def _spark_width(self) -> int:
+        return max(8, min(RANGE_HISTORY, self.content_size.width - 14))
 
     def render_view(self, view: View) -> Text:
         cfg = DEFAULT_CONFIG
         t = Text()
         t.append("range ", style="dim")
         t.append(f"{_num(view.range_m, '4.2f', ' m')} ")
-        width = max(8, min(RANGE_HISTORY, self.content_size.width - 14))
-        t.append(sparkline(view.range_history, width), style="cyan")
+        t.append(sparkline(view.range_history, self._spark_width()), style="cyan")
         t.append("\n")
         t.append("IMU   ", style="dim")
         t.append(f"heading {_num(_deg(view.heading_deg), '5.1f', '°')}  "
