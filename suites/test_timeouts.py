@@ -8,7 +8,15 @@ from typing import Any
 import pytest
 
 from firmware_ref.net.control_proto import ResultCode
-from suites.conftest import CONTROL_PERIOD_MS, drive, first_transition, last_seq, now_us, state
+from suites.conftest import (
+    CONTROL_PERIOD_MS,
+    drive,
+    first_transition,
+    last_seq,
+    now_us,
+    state,
+    uros_reset,
+)
 
 CMD_VEL_TIMEOUT_MS = 500.0
 WATCHDOG_MS = 1000.0
@@ -127,8 +135,7 @@ def test_after_a_watchdog_estop_recovery_takes_reset_then_confirm(
     target.wait(1600)
     assert state(target) == "SAFETY_ESTOPPED"
     assert operator.velocity(0.3).result == ResultCode.ESTOPPED
-    assert uros.call("/safety/reset")["success"] is True
-    target.wait(20)
+    assert uros_reset(uros, target)
     assert state(target) == "SAFETY_RECOVERY_PENDING"
     assert operator.confirm_recovery().result == ResultCode.ACCEPTED
     target.wait(20)
