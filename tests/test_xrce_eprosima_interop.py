@@ -25,6 +25,7 @@ from firmware_ref.xrce.framing import FrameDecoder, encode_frame
 from firmware_ref.xrce.messages import (
     AckNack,
     Create,
+    Fragment,
     Heartbeat,
     Info,
     MessageHeader,
@@ -45,7 +46,7 @@ from firmware_ref.xrce.session import (
 )
 from firmware_ref.xrce.types import STRING, TWIST
 from rig.uros import agent as agent_mod
-from rig.uros.agent import SerialAgent
+from rig.uros.agent import SerialAgent, UrosError
 
 pytestmark = pytest.mark.req("NET-UROS")
 
@@ -422,3 +423,29 @@ def test_close_gives_up_after_the_flush_bound(monkeypatch: pytest.MonkeyPatch) -
         s for _, subs in _messages(bytes(port.written)) for s in subs if isinstance(s, Heartbeat)
     ]
     assert heartbeats
+
+
+def test_no_data_longer_than_the_clients_input_history() -> None:
+    """eProsima's client (v3.0.0, 4-slot input stream at MTU 512) reassembled a 1992-byte
+    String in 4 FRAGMENTs and spun for ever in check_last_fragment on 5 (1998 bytes): the
+    agent never sends a chain longer than ``client_input_history``."""
+    agent = Agent()
+    _replay(agent, range(len(EPROSIMA_SESSION)))
+    assert agent.largest_sample("rt/cmd_vel") == 1992
+    assert agent.publish("rt/cmd_vel", bytes(1993), 1_100_000) == 0
+    assert agent.counters()["dropped_writes"] == 1
+    assert agent.data_to_send() == b""
+    assert agent.publish("rt/cmd_vel", bytes(1992), 1_100_000) == 1
+    fragments = [
+        s for _, subs in _messages(agent.data_to_send()) for s in subs if isinstance(s, Fragment)
+    ]
+    assert len(fragments) == 4 and fragments[-1].last
+    assert agent.largest_sample("rt/chatter") is None  # no reader there
+
+
+def test_rig_publish_refuses_a_sample_the_client_cannot_take() -> None:
+    port = ScriptedPort(*(_frame(i) for i in range(len(EPROSIMA_SESSION))))
+    agent = SerialAgent(port, agent=Agent(client_input_history=0))
+    agent.wait_for_graph(timeout_s=1.0, settle_s=0.05)
+    with pytest.raises(UrosError, match="more than the client on /cmd_vel can take"):
+        agent.publish("/cmd_vel", {"linear": {"x": 0.5}})

@@ -229,6 +229,8 @@ def test_lossy_link_reliable_data_arrives_complete_and_in_order(seed: int) -> No
 def test_fragmented_messages_reassemble_both_ways_under_loss() -> None:
     config = ClientConfig(mtu=128, output_history=8, input_history=8, entity_timeout_us=10_000_000)
     b = make_bench(seed=7, bit_error_rate=0.005, config=config)
+    # the agent may fragment a DATA over as many messages as the client's input holds
+    b.agent.client_input_history = config.input_history
     _establish(b, timeout_us=20_000_000)
     _create_node(b, timeout_us=10_000_000)
     b.client.read_data(DR, b.now_us)

@@ -39,6 +39,7 @@ from firmware_ref.xrce.messages import (
     STREAM_ID_BEST_EFFORT,
     STREAM_ID_NONE,
     STREAM_ID_RELIABLE,
+    SUBHEADER_SIZE,
     XRCE_COOKIE,
     XRCE_VERSION_MAJOR,
     AckNack,
@@ -86,6 +87,12 @@ from firmware_ref.xrce.streams import (
 
 US_PER_MS = 1_000
 SAMPLE_IDENTITY_SIZE = 24
+# What a micro-ROS client's reliable input stream holds (rmw_microxrcedds
+# RMW_UXRCE_STREAM_HISTORY, 4): eProsima's client reassembles a FRAGMENT chain in those slots
+# and, given a longer chain, spins for ever in check_last_fragment (seen with v3.0.0).
+CLIENT_INPUT_HISTORY = 4
+# DATA's BaseObjectRequest (request id, reader id) before the sample
+_DATA_PREFIX_SIZE = 4
 AGENT_REPLY_BACKLOG = 256  # GUID 16 + sequence number (i32 high, u32 low)
 
 
@@ -1006,6 +1013,10 @@ class AgentSession:
         req = self.read_requests.get(reader)
         if req is None:
             return False
+        largest = self.largest_sample(reader)
+        if largest is not None and len(data) > largest:
+            self.endpoint.stats.dropped_writes += 1
+            return False
         if not is_reliable_stream(req.stream_id):
             return self._send_sample(reader, req, data, now_us)
         queue = self.pending_samples.get(reader)
@@ -1017,6 +1028,18 @@ class AgentSession:
             self.endpoint.stats.dropped_writes += 1
         queue.append(data)
         return True
+
+    def largest_sample(self, reader: ObjectId) -> int | None:
+        """The largest sample (CDR bytes) ``reader`` can take as one DATA: one message on a
+        best-effort stream, ``client_input_history`` fragments on a reliable one; None
+        without an active READ_DATA."""
+        req = self.read_requests.get(reader)
+        if req is None:
+            return None
+        capacity = self.endpoint.mtu - self.endpoint.header_size
+        if is_reliable_stream(req.stream_id):
+            capacity = self.agent.client_input_history * (capacity - SUBHEADER_SIZE)
+        return capacity - SUBHEADER_SIZE - _DATA_PREFIX_SIZE
 
     def _reader_depth(self, reader: ObjectId) -> int:
         entity = self.entities.get(reader)
@@ -1063,12 +1086,14 @@ class Agent:
         output_history: int = 16,
         max_frame_payload: int = 0xFFFF,
         epoch_offset_ns: int = 0,
+        client_input_history: int = CLIENT_INPUT_HISTORY,
     ) -> None:
         self.local_addr = local_addr
         self.heartbeat_period_us = heartbeat_period_us
         self.input_window = input_window
         self.output_history = output_history
         self.epoch_offset_ns = epoch_offset_ns
+        self.client_input_history = client_input_history
         self.decoder = FrameDecoder(local_addr=local_addr, max_payload=max_frame_payload)
         self.stats = LinkStats()
         self._out = bytearray()
@@ -1152,7 +1177,9 @@ class Agent:
 
     def publish(self, topic_name: str, data: bytes, now_us: int) -> int:
         """Deliver a sample to every reader of ``topic_name`` that asked for data (READ_DATA);
-        returns how many took it (sent or queued behind a full reliable history)."""
+        returns how many took it (sent or queued behind a full reliable history). A reader
+        whose client could not take a sample that large (:meth:`largest_sample`) is skipped
+        and counted in ``dropped_writes``."""
         count = 0
         for session in self.sessions.values():
             for ent in list(session.entities.values()):
@@ -1160,6 +1187,18 @@ class Agent:
                     count += session.deliver(ent.object_id, data, now_us)
             session.endpoint.flush(now_us)
         return count
+
+    def largest_sample(self, topic_name: str) -> int | None:
+        """The largest sample every reader of ``topic_name`` with an active READ_DATA can
+        take (see :meth:`AgentSession.largest_sample`); None if there is no such reader."""
+        sizes = [
+            size
+            for session in self.sessions.values()
+            for ent in session.entities.values()
+            if ent.object_id.kind == OBJK_DATAREADER and ent.topic_name == topic_name
+            if (size := session.largest_sample(ent.object_id)) is not None
+        ]
+        return min(sizes) if sizes else None
 
     def call_service(self, service_name: str, request: bytes, now_us: int) -> int | None:
         """Send a request to the client's replier for ``service_name``; returns the sequence

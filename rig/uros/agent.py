@@ -380,6 +380,13 @@ class SerialAgent:
             data = mt.encode(value)
         except (MessageValueError, ValueError) as exc:
             raise UrosError(f"bad {mt.ros_name} for {ros_topic}: {exc}") from None
+        largest = self.agent.largest_sample(dds)
+        if largest is not None and len(data) > largest:
+            raise UrosError(
+                f"a {len(data)}-byte {mt.ros_name} is more than the client on {ros_topic} can "
+                f"take ({largest} bytes: {self.agent.client_input_history} fragments of its MTU); "
+                "send a smaller sample"
+            )
         delivered = 0
 
         def sent() -> bool:
