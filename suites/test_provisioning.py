@@ -1,0 +1,149 @@
+"""PROV-PSK, PROV-WIFI, PROV-OPS on a fresh emulator with the real provision-keys (esptool over
+the emulated ROM loader): identity from the eFuse MAC, key length and randomness, NVS layout
+read back from the board, rotation, operator allow-list, Wi-Fi credentials."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from firmware_ref.net.control_proto import ResultCode
+from rig.links.dtls_client import DtlsControlClient, DtlsLinkError, load_credentials
+from rig.pytest_plugin import provision_emulator
+
+TOOL = str(Path(sys.executable).parent / "provision-keys")
+WIFI_PASSWORD = "bench-wifi-secret-77"
+
+pytestmark = pytest.mark.emulator_only("provisions a fresh emulated board")
+
+
+def _inspect(emu: Any) -> dict[str, Any]:
+    out = subprocess.run([TOOL, "inspect", "--json", emu.info.rom], capture_output=True,
+                         text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    for _ in range(200):  # the board reboots once esptool lets go of the port
+        if not emu.actions.hello().get("download_mode", False):
+            break
+    emu.wait(300)
+    doc: dict[str, Any] = json.loads(out.stdout)
+    return doc
+
+
+def _wait_booted(emu: Any) -> None:
+    import time
+
+    for _ in range(200):
+        gt = emu.ground_truth()
+        if not gt["download_mode"] and gt["safety"] is not None:
+            break
+        time.sleep(0.02)
+    emu.wait(300)
+
+
+@pytest.mark.req("PROV-PSK")
+@pytest.mark.req("PROV-OPS")
+def test_provisioned_identity_key_and_allowlist(fresh_emulator: Any, tmp_path: Path,
+                                                measure: Any) -> None:
+    emu = fresh_emulator
+    creds_path = tmp_path / "creds.json"
+    took = provision_emulator(emu, creds_path, ("alice", "bob"))
+    measure("provision-keys on the emulator (wall)", took * 1000, None, "ms")
+    _wait_booted(emu)
+    creds = load_credentials(creds_path)
+    robot = creds.choose(role="robot")
+    assert robot.identity == "robot-" + emu.info.mac.replace(":", "").upper()
+    keys = [c.key for c in creds.identities]
+    assert all(len(k) >= 16 for k in keys) and len(set(keys)) == len(keys)
+    nvs = _inspect(emu)
+    assert "dtls_psk" in nvs["security"]
+    assert "bob" in json.dumps(nvs.get("operators", {})) or "op-bob" in json.dumps(nvs)
+    _wait_booted(emu)
+    with DtlsControlClient.from_credentials(creds, identity="op-bob", host="127.0.0.1",
+                                            port=emu.info.dtls_port) as bob:
+        bob.connect()
+        assert bob.velocity(0.2).result == ResultCode.ACCEPTED
+    with DtlsControlClient.from_credentials(creds, role="robot", host="127.0.0.1",
+                                            port=emu.info.dtls_port) as robot_client:
+        robot_client.connect()
+        assert robot_client.velocity(0.2).result in (ResultCode.NOT_OPERATOR,
+                                                     ResultCode.NOT_AUTHORITY)
+
+
+@pytest.mark.req("PROV-PSK")
+def test_rotation_replaces_only_the_robot_key(fresh_emulator: Any, tmp_path: Path) -> None:
+    emu = fresh_emulator
+    first = tmp_path / "first.json"
+    provision_emulator(emu, first, ("alice",))
+    _wait_booted(emu)
+    second = tmp_path / "second.json"
+    out = subprocess.run([TOOL, "--port", emu.info.rom, "--rotate", "--credentials-out",
+                          str(second), "-q"], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    _wait_booted(emu)
+    old, new = load_credentials(first), load_credentials(second)
+    assert old.choose(role="robot").key != new.choose(role="robot").key
+    assert old.choose("op-alice").key == new.choose("op-alice").key
+    stale = DtlsControlClient.from_credentials(old, role="robot", host="127.0.0.1",
+                                               port=emu.info.dtls_port, timeout_s=1.5)
+    try:
+        with pytest.raises(DtlsLinkError):
+            stale.connect()
+    finally:
+        stale.close()
+    with DtlsControlClient.from_credentials(new, role="robot", host="127.0.0.1",
+                                            port=emu.info.dtls_port) as fresh:
+        fresh.connect()
+        assert fresh.ping(1).token == 1
+
+
+@pytest.mark.req("PROV-PSK")
+def test_too_short_keys_are_refused_and_the_board_untouched(fresh_emulator: Any,
+                                                           tmp_path: Path) -> None:
+    out = subprocess.run([TOOL, "--port", fresh_emulator.info.rom, "--key-bytes", "8",
+                          "--credentials-out", str(tmp_path / "c.json")],
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode != 0 and "16" in out.stderr
+    assert not (tmp_path / "c.json").exists()
+    assert fresh_emulator.actions.hello()["provisioned"] is False
+
+
+@pytest.mark.req("PROV-WIFI")
+def test_wifi_credentials_land_in_the_wifi_namespace_and_never_in_output(
+    fresh_emulator: Any, tmp_path: Path
+) -> None:
+    emu = fresh_emulator
+    out = subprocess.run([TOOL, "--port", emu.info.rom, "--wifi-ssid", "BenchNet",
+                          "--credentials-out", str(tmp_path / "c.json")],
+                         capture_output=True, text=True, timeout=120,
+                         env={**__import__("os").environ,
+                              "PROVISION_KEYS_WIFI_PASSWORD": WIFI_PASSWORD})
+    assert out.returncode == 0, out.stderr
+    assert WIFI_PASSWORD not in out.stdout + out.stderr
+    _wait_booted(emu)
+    nvs = _inspect(emu)
+    assert "wifi" in nvs and "BenchNet" in json.dumps(nvs["wifi"])
+    assert WIFI_PASSWORD not in json.dumps(nvs)  # redacted without --show-secrets
+
+
+@pytest.mark.req("PROV-WIFI")
+def test_first_boot_without_credentials_opens_the_captive_portal_ap(fresh_emulator: Any,
+                                                                   tmp_path: Path) -> None:
+    emu = fresh_emulator
+    emu.wait(500)
+    emu.log_file.flush()
+    log = (tmp_path / "emulator.log").read_text()  # the board's console, as on a serial monitor
+    suffix = emu.info.mac.replace(":", "")[-4:].upper()
+    assert f"RobotPlatform_{suffix}" in log, log[-500:]
+    assert "captive portal" in log
+
+
+@pytest.mark.req("PROV-PSK")
+def test_unprovisioned_board_serves_no_dtls_at_all(fresh_emulator: Any) -> None:
+    counters = fresh_emulator.actions.counters()["net"]
+    assert fresh_emulator.actions.hello()["provisioned"] is False
+    assert counters.get("dtls.sessions", 0) == 0
