@@ -43,8 +43,9 @@ from firmware_ref.xrce.session import (
     Event,
     ReadRequested,
     SessionEstablished,
+    split_sample_identity,
 )
-from firmware_ref.xrce.types import STRING, TWIST
+from firmware_ref.xrce.types import STRING, TRIGGER, TWIST
 from rig.uros import agent as agent_mod
 from rig.uros.agent import SerialAgent, UrosError
 
@@ -449,3 +450,40 @@ def test_rig_publish_refuses_a_sample_the_client_cannot_take() -> None:
     agent.wait_for_graph(timeout_s=1.0, settle_s=0.05)
     with pytest.raises(UrosError, match="more than the client on /cmd_vel can take"):
         agent.publish("/cmd_vel", {"linear": {"x": 0.5}})
+
+
+# [CAP] uxr_buffer_create_replier_bin(participant 0, "/safety/confirm_reset",
+# "std_srvs::srv::dds_::Trigger_Request_", "std_srvs::srv::dds_::Trigger_Response_",
+# "rq/safety/confirm_resetRequest", "rr/safety/confirm_resetReply", reliable keep-last 10,
+# REUSE | REPLACE): the CREATE payload, request id 17
+EPROSIMA_REPLIER_CREATE = bytes.fromhex(
+    "0011000808030000b9000000160000002f7361666574792f636f6e6669726d5f726573657400050026000000"
+    "7374645f737276733a3a7372763a3a6464735f3a3a547269676765725f526571756573745f002b0a27000000"
+    "7374645f737276733a3a7372763a3a6464735f3a3a547269676765725f526573706f6e73655f00011f000000"
+    "72712f7361666574792f636f6e6669726d5f72657365745265717565737400011d00000072722f7361666574"
+    "792f636f6e6669726d5f72657365745265706c79000001"
+)
+# [CAP] uxr_buffer_reply's WRITE_DATA sample for `rig uros call /safety/confirm_reset`: the
+# agent's SampleIdentity echoed, then Trigger_Response {true, pad 87 2b 0a, "accepted by ..."}
+EPROSIMA_TRIGGER_REPLY = bytes.fromhex(
+    "7269672d6167656e7400000000000103000000000100000001872b0a180000006163636570746564206279"
+    "206550726f73696d6120233100"
+)
+
+
+def test_node_replier_create_is_eprosimas_bin_payload() -> None:
+    f = EntityFactory()
+    node = f.participant("interop_node")
+    replier = f.replier(node.object_id, "/safety/confirm_reset", TRIGGER)
+    message = encode_message(
+        MessageHeader(0x81, 0x80, 0), [Create(17, replier.object_id, replier.representation)]
+    )
+    ours = next(iter_raw_submessages(message, 4)).payload
+    # pads after the service name and the request type name
+    assert ours == _zero(EPROSIMA_REPLIER_CREATE, (38, 39, 82, 83))
+
+
+def test_eprosimas_service_reply_decodes() -> None:
+    seq, body = split_sample_identity(EPROSIMA_TRIGGER_REPLY)
+    assert seq == 1
+    assert TRIGGER.response.decode(body) == {"success": True, "message": "accepted by eProsima #1"}
