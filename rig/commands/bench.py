@@ -1,23 +1,135 @@
-"""``rig bench``: the main job, run by the README's first command.
+"""``rig bench``: the main job (``./dev bench``): runs every HIL suite against emulators the
+plugin starts (or a given target), writes ``reports/<run-id>/`` and prints the verdicts.
 
-Until the fault-injection suites exist it runs the safety scenario of ``rig sim-demo`` on the
-simulated board in real time and fails if any step breaks a SAFE-* rule.
+A thin shell over :func:`run_bench`; the suites and the report know nothing of this command.
 """
 
 from __future__ import annotations
 
-import click
+import json
+import os
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from pathlib import Path
 
-from rig.commands.sim_demo import DemoFailed, run_sim_demo
+import click
+from rich.console import Console
+from rich.table import Table
+
+from rig.errors import UserError
+from rig.report import RunSummary, render_run, update_latest
+
+
+class BenchFailed(UserError):
+    """At least one requirement has a failing test (or none that passed)."""
+
+
+@dataclass
+class BenchRun:
+    run_dir: Path
+    summary: RunSummary
+    wall_time_s: float
+    pytest_status: int
+
+
+def project_root() -> Path:
+    return Path(__file__).resolve().parents[2]
+
+
+def run_bench(
+    reports_dir: Path,
+    target: str = "emu",
+    clock: str = "stepped",
+    workers: int = 0,
+    extra: tuple[str, ...] = (),
+    suites: Path | None = None,
+    progress: bool = True,
+    env: dict[str, str] | None = None,
+) -> BenchRun:
+    """Run the suites in a pytest subprocess (so xdist and emulators stay apart from us)."""
+    root = project_root()
+    suites = suites or root / "suites"
+    if not suites.exists():
+        raise UserError(f"no suites at {suites}; run rig bench from the project checkout")
+    run_id = datetime.now(UTC).strftime("%Y%m%d-%H%M%S") + f"-{os.getpid()}"
+    run_dir = reports_dir / run_id
+    run_dir.mkdir(parents=True, exist_ok=True)
+    cmd = [sys.executable, "-m", "pytest", str(suites), "-p", "no:cacheprovider",
+           f"--target={target}", f"--clock={clock}", f"--rig-report-dir={run_dir}",
+           f"--junitxml={run_dir / 'junit.xml'}", "-o", "junit_family=xunit2",
+           "--rootdir", str(root), "-q", "-rfE"]
+    if workers:
+        cmd += ["-n", str(workers)]
+    if progress:
+        cmd += ["--tb=line"]
+    else:
+        cmd += ["--tb=short", "-p", "no:terminalprogress"]
+    cmd += list(extra)
+    start = time.monotonic()
+    proc = subprocess.run(cmd, cwd=root, env=env, check=False,
+                          stdout=None if progress else subprocess.DEVNULL)
+    wall = time.monotonic() - start
+    (run_dir / "run.json").write_text(json.dumps(
+        {"wall_time_s": round(wall, 2), "target": target, "clock": clock, "workers": workers,
+         "pytest_exit_status": proc.returncode}, indent=2))
+    if not (run_dir / "parts").exists():
+        raise UserError(f"pytest wrote no results (exit status {proc.returncode}); run "
+                        f"`pytest {suites}` by hand to see why")
+    summary = render_run(run_dir)
+    update_latest(reports_dir, run_dir)
+    return BenchRun(run_dir, summary, wall, proc.returncode)
+
+
+def print_summary(run: BenchRun, console: Console) -> None:
+    table = Table(title=f"bench run {run.summary.run_id}")
+    table.add_column("requirement")
+    table.add_column("verdict")
+    table.add_column("tests", justify="right")
+    table.add_column("measured vs spec")
+    for row in run.summary.requirements:
+        colour = {"PASS": "green", "FAIL": "red"}.get(row.verdict, "yellow")
+        figures = "; ".join(
+            f"{m['value']:.1f}{m['unit']} (spec {m['spec']:g})"
+            for m in row.measurements if m.get("spec") is not None
+        )
+        passed = sum(t["outcome"] == "passed" for t in row.tests)
+        table.add_row(row.id, f"[{colour}]{row.verdict}[/]", f"{passed}/{len(row.tests)}",
+                      figures[:90])
+    console.print(table)
+    counts = ", ".join(f"{v} {k}" for k, v in sorted(run.summary.counts.items()))
+    console.print(f"tests: {counts}; wall time {run.wall_time_s:.1f} s")
+    console.print(f"report: {run.run_dir / 'report.html'}")
 
 
 @click.command("bench")
-@click.option("--clock", type=click.Choice(["real", "stepped"]), default="real", show_default=True,
-              help="real: as on the bench; stepped: instant and exact.")
-def bench(clock: str) -> None:
-    """Run the main job on the loopback emulator and exit non-zero if a rule fails."""
-    click.echo("rig bench: safety scenario on the simulated board (suites arrive with issue 6)")
-    result = run_sim_demo("real" if clock == "real" else "stepped", echo=click.echo)
-    if not result.ok:
-        raise DemoFailed("the safety scenario misbehaved: " + "; ".join(result.failures))
-    click.echo("PASS   every step behaved as the SAFE-* rules require")
+@click.option("--target", default="emu", show_default=True,
+              help="emu | emu-attach:READY_FILE | board:uart=...,host=...[,faults=i2c-1]")
+@click.option("--clock", type=click.Choice(["stepped", "real"]), default="stepped",
+              show_default=True, help="Clock of the emulators the suites start.")
+@click.option("-n", "workers", type=click.IntRange(0, 16), default=0,
+              help="pytest-xdist workers (each starts its own emulator).")
+@click.option("--reports", "reports_dir", type=click.Path(file_okay=False, path_type=Path),
+              default=None, help="Report folder (default: reports/ of the checkout).")
+@click.option("-k", "keyword", default=None, help="Only suite tests matching this expression.")
+@click.option("--quiet", is_flag=True, help="No per-test progress, only the summary.")
+def bench(target: str, clock: str, workers: int, reports_dir: Path | None,
+          keyword: str | None, quiet: bool) -> None:
+    """Run every HIL suite, write reports/<run-id>/ (HTML, JUnit XML, JSON) and print the
+    verdict per requirement; exits non-zero if any requirement fails."""
+    console = Console()
+    reports = reports_dir or project_root() / "reports"
+    extra = ("-k", keyword) if keyword else ()
+    console.print(f"rig bench: suites against {target} ({clock} clock"
+                  f"{f', {workers} workers' if workers else ''})")
+    run = run_bench(reports, target, clock, workers, extra, progress=not quiet)
+    print_summary(run, console)
+    failing = [r.id for r in run.summary.requirements if r.verdict != "PASS"]
+    if failing or not run.summary.ok:
+        raise BenchFailed(
+            f"requirements not proven: {', '.join(failing) or 'none'}; failed tests: "
+            f"{run.summary.counts.get('failed', 0) + run.summary.counts.get('error', 0)}; "
+            f"see {run.run_dir / 'report.html'}"
+        )
