@@ -46,6 +46,8 @@ class Timeline:
 
 @dataclass
 class TestRecord:
+    __test__ = False  # not a pytest test class, despite its name
+
     nodeid: str
     reqs: list[str]
     outcome: str = "passed"
