@@ -1,0 +1,122 @@
+"""``rig benchmark``: every performance figure of the issues in one run, side by side: timing
+error of each safety rule against its spec, command latency per channel, DTLS handshake
+against openssl, provisioning against bare esptool, UART throughput against capacity, suite
+wall time. Writes ``reports/<run-id>/benchmark.json``.
+
+It reuses the project's benchmarks/*.py (run as scripts, figures parsed from their output or
+imported) and the suites through ``rig bench``; it measures nothing on its own beyond timing.
+"""
+
+from __future__ import annotations
+
+import json
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import click
+from rich.console import Console
+from rich.table import Table
+
+from rig.commands.bench import project_root, run_bench
+from rig.errors import UserError
+
+TIMING_SUITES = ("test_button_press_estops or no_confirm_within_10_s or stops_500_ms or "
+                 "estops_at_1000_ms or for_3_cycles_stops or thermal_ramp or released_after_30")
+
+
+def _script(name: str, *args: str, timeout_s: float = 600) -> tuple[str, float]:
+    path = project_root() / "benchmarks" / name
+    if not path.exists():
+        return f"(benchmarks/{name} is missing)", 0.0
+    start = time.monotonic()
+    proc = subprocess.run([sys.executable, str(path), *args], capture_output=True, text=True,
+                          timeout=timeout_s, cwd=project_root())
+    took = time.monotonic() - start
+    if proc.returncode != 0:
+        return f"(benchmarks/{name} failed: {proc.stderr.strip()[-300:]})", took
+    return proc.stdout.strip(), took
+
+
+def timing_errors(reports: Path) -> tuple[list[dict[str, Any]], float, Path]:
+    run = run_bench(reports, extra=("-k", TIMING_SUITES), progress=False)
+    rows = []
+    for req in run.summary.requirements:
+        for m in req.measurements:
+            if m.get("spec") is None:
+                continue
+            rows.append({"req": req.id, "name": m["name"], "measured": m["value"],
+                         "spec": m["spec"], "unit": m["unit"],
+                         "error": round(m["value"] - m["spec"], 3),
+                         "ratio": round(m["value"] / m["spec"], 4) if m["spec"] else None})
+    return rows, run.wall_time_s, run.run_dir
+
+
+def full_suite_wall_time(reports: Path) -> tuple[float, bool]:
+    run = run_bench(reports, progress=False)
+    return run.wall_time_s, run.summary.ok
+
+
+@click.command("benchmark")
+@click.option("--samples", type=click.IntRange(5, 1000), default=30, show_default=True,
+              help="Samples per latency figure (medians are reported).")
+@click.option("--skip-suite", is_flag=True, help="Do not time the full suite run.")
+@click.option("--reports", "reports_dir", type=click.Path(file_okay=False, path_type=Path),
+              default=None, help="Report folder (default: reports/ of the checkout).")
+def benchmark(samples: int, skip_suite: bool, reports_dir: Path | None) -> None:
+    """Print every performance figure (medians and ratios, one run) and write them as JSON."""
+    console = Console()
+    reports = reports_dir or project_root() / "reports"
+    figures: dict[str, Any] = {}
+    console.print("timing rules on the stepped emulator ...")
+    rows, timing_wall, run_dir = timing_errors(reports)
+    figures["timing_rules"] = rows
+    table = Table(title="safety timing vs spec (stepped clock, one control period = 10 ms)")
+    for col in ("requirement", "measurement", "measured", "spec", "error", "ratio"):
+        table.add_column(col)
+    for r in rows:
+        table.add_row(r["req"], r["name"], f"{r['measured']:.2f} {r['unit']}",
+                      f"{r['spec']:g}", f"{r['error']:+.2f}", f"{r['ratio']}")
+    console.print(table)
+
+    console.print("network: DTLS handshake vs openssl, command latency per channel ...")
+    out, took = _script("net_bench.py", "--samples", str(samples), "--handshakes", "5")
+    figures["network"] = {"output": out, "wall_s": round(took, 1)}
+    console.print(out)
+
+    console.print("micro-ROS UART: /cmd_vel latency, throughput vs link capacity ...")
+    out, took = _script("uros_bench.py", "--samples", str(samples), "--duration", "2",
+                        "--rounds", "2", "--json")
+    try:
+        figures["uart"] = json.loads(out.splitlines()[-1])
+        lat = figures["uart"]["cmd_vel_latency"]
+        sat = figures["uart"]["telemetry_saturated"]
+        console.print(f"/cmd_vel -> motor p50 {lat['p50_ms']} ms (wire {lat['wire_time_ms']} ms);"
+                      f" saturated link {sat['link_fraction'] * 100:.1f} % of capacity")
+    except (ValueError, IndexError, KeyError):
+        figures["uart"] = {"output": out}
+        console.print(out)
+
+    console.print("provisioning vs bare esptool ...")
+    out, took = _script("provision_vs_esptool.py", "--runs", "3")
+    figures["provisioning"] = {"output": out, "wall_s": round(took, 1)}
+    console.print(out)
+
+    figures["suite"] = {"timing_subset_wall_s": round(timing_wall, 1)}
+    if not skip_suite:
+        console.print("full suite on the stepped emulator ...")
+        wall, ok = full_suite_wall_time(reports)
+        figures["suite"].update({"full_wall_s": round(wall, 1), "all_pass": ok,
+                                 "budget_s": 120, "ratio_to_budget": round(wall / 120, 3)})
+        console.print(f"full suite wall time {wall:.1f} s (budget 120 s), all pass: {ok}")
+    errors = [abs(r["error"]) for r in rows if r["unit"] == "ms"]
+    if errors:
+        figures["timing_error_median_ms"] = statistics.median(errors)
+    out_path = run_dir / "benchmark.json"
+    out_path.write_text(json.dumps(figures, indent=2))
+    console.print(f"figures: {out_path}")
+    if not rows:
+        raise UserError("the timing suites recorded no measurement; see " + str(run_dir))
