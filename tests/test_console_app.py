@@ -225,13 +225,13 @@ def test_speed_limit_dialog_validates_then_sets_the_limit(live: tuple[Any, ...])
 
 async def _test_speed_limit_dialog_validates_then_sets_the_limit(rig: Rig) -> None:
     await rig.press("l")
-    assert isinstance(rig.app.screen, SpeedLimitScreen)
+    await until(lambda: isinstance(rig.app.screen, SpeedLimitScreen), 3, "limit dialog")
     await rig.press("5", "enter")  # above the hard cap: refused in the dialog
-    assert isinstance(rig.app.screen, SpeedLimitScreen)
+    await until(lambda: isinstance(rig.app.screen, SpeedLimitScreen), 3, "limit dialog")
     assert "hard cap" in str(rig.app.screen.query_one("#limit-error").render())
     assert rig.gt()["safety"]["speed_limit_mps"] == 1.0
     await rig.press("backspace", "0", ".", "5", "enter")
-    assert not isinstance(rig.app.screen, SpeedLimitScreen)
+    await until(lambda: not isinstance(rig.app.screen, SpeedLimitScreen), 3, "dialog closed")
     await until(lambda: rig.gt()["safety"]["speed_limit_mps"] == 0.5, 3, "limit 0.5")
     await until(lambda: "0.50 m/s" in rig.screen_text(), 2, "limit on screen")
 
@@ -260,7 +260,7 @@ def test_fault_panel_injects_into_the_emulator(
 
 async def _test_fault_panel_injects_into_the_emulator(rig: Rig, index: int, check: Any) -> None:
     await rig.press("f")
-    assert isinstance(rig.app.screen, FaultScreen)
+    await until(lambda: isinstance(rig.app.screen, FaultScreen), 3, "FaultScreen shown")
     await rig.press(*(["down"] * index), "enter")
     await until(lambda: check(rig), 4, f"fault option {index}")
     await rig.press("escape")
@@ -313,14 +313,14 @@ def test_help_screen_lists_every_key(live: tuple[Any, ...]) -> None:
 
 async def _test_help_screen_lists_every_key(rig: Rig) -> None:
     await rig.press("question_mark")
-    assert isinstance(rig.app.screen, HelpScreen)
+    await until(lambda: isinstance(rig.app.screen, HelpScreen), 3, "HelpScreen shown")
     rows = dict(rig.app.screen.rows)
     for _key, action, _, _ in KEYS:
         assert ACTIONS[action] in rows.values()
     for _key, _, what in DIALOGS:
         assert what in rows.values()
     await rig.press("escape")
-    assert not isinstance(rig.app.screen, HelpScreen)
+    await until(lambda: not isinstance(rig.app.screen, HelpScreen), 3, "help closed")
 
 
 def test_command_palette_has_every_action_and_runs_one(live: tuple[Any, ...]) -> None:
@@ -358,7 +358,7 @@ async def _provisioning(tmp_path: Path) -> None:
             assert bench.hello()["provisioned"] is False
             assert backend.view().links.dtls == "no credentials"
             await pilot.press("k")
-            assert isinstance(app.screen, ProvisionScreen)
+            await until(lambda: isinstance(app.screen, ProvisionScreen), 3, "provisioning")
             await pilot.press(*"bob", "enter")
             await until(lambda: backend.provision_status().finished, 60, "provisioning")
             status = backend.provision_status()

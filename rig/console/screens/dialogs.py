@@ -40,6 +40,13 @@ FAULTS: dict[str, tuple[str, str, dict[str, Any]]] = {
 }
 
 
+def _steady_cursor(screen: ModalScreen[Any]) -> None:
+    """No cursor blink headless: a snapshot must not depend on the blink phase."""
+    if screen.app.is_headless:
+        for field in screen.query(Input):
+            field.cursor_blink = False
+
+
 class HelpScreen(ModalScreen[None]):
     BINDINGS: ClassVar[list[BindingType]] = [Binding("escape,q,question_mark", "dismiss", "close")]
 
@@ -65,6 +72,9 @@ class SpeedLimitScreen(ModalScreen[float | None]):
             yield Label("Speed limit in m/s (0.001 .. 1.2), enter to set, escape to cancel")
             yield Input(placeholder="e.g. 0.5", id="limit-input")
             yield Label("", id="limit-error")
+
+    def on_mount(self) -> None:
+        _steady_cursor(self)
 
     def on_input_changed(self, event: Input.Changed) -> None:
         self.query_one("#limit-error", Label).update("")
@@ -111,6 +121,7 @@ class ProvisionScreen(ModalScreen[None]):
             yield Static("", id="prov-log")
 
     def on_mount(self) -> None:
+        _steady_cursor(self)
         self.set_interval(0.1, self._refresh)
 
     def on_input_submitted(self, event: Input.Submitted) -> None:
