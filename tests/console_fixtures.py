@@ -115,7 +115,7 @@ def fixed_view(state: str = "SAFETY_RECOVERY_PENDING") -> View:
     """A rich, fully deterministic view (recovery pending, alice holds authority)."""
     b = ViewBuilder("emu (snapshot fixture)")
     b.banner = "LOOPBACK EMULATOR started by the console (real time); it stops on quit"
-    b.uart = "agent talking, in 2048 B out 5120 B"
+    b.uart = "agent 2048/5120 B in/out"
     b.bench = "ok (127.0.0.1:40000)"
     b.dtls = "up AES-128-GCM"
     b.identity = "alice"

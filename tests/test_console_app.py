@@ -416,7 +416,7 @@ def test_uart_link_shows_an_agent_only_when_the_host_side_talks(live: tuple[Any,
                 os.write(fd, b"\x7e\x00\x00" * 8)  # bytes from "an agent" (framing noise)
                 await rig.pilot.pause(0.3)
             assert int(rig.bench.counters()["uart"]["bytes_from_host"]) > before
-            await until(lambda: rig.backend.view().links.uart.startswith("agent talking"), 3,
+            await until(lambda: rig.backend.view().links.uart.startswith("agent "), 3,
                         "agent traffic shown")
         finally:
             os.close(fd)

@@ -249,9 +249,9 @@ class LiveBackend:
         if self._uart_bytes is not None and from_host != self._uart_bytes:
             self._uart_active_until = now + 2 * COUNTERS_EVERY_S
         self._uart_bytes = from_host
-        state = "agent talking" if now < self._uart_active_until else "no agent"
+        state = "agent" if now < self._uart_active_until else "no agent"
         with self._lock:
-            self._builder.uart = f"{state}, in {from_host} B out {to_host} B"
+            self._builder.uart = f"{state} {from_host}/{to_host} B in/out"
 
     def _poll_dtls(self, now: float) -> None:
         target = self.target

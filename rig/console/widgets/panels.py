@@ -125,7 +125,10 @@ class LinksPanel(Panel):
         t.append("UART  ", style="dim")
         t.append(f"{lk.uart}\n")
         t.append("DTLS  ", style="dim")
-        t.append(f"{lk.dtls}" + (f", {lk.identity}" if lk.identity else "") + "\n")
+        t.append(f"{lk.dtls}\n")
+        if lk.identity:
+            t.append("id    ", style="dim")
+            t.append(f"{lk.identity}\n")
         t.append("auth  ", style="dim")
         if lk.holds_authority:
             idle = lk.authority_idle_left_s
