@@ -24,6 +24,9 @@ K2_MIRROR_FORCE_OPEN = 4
 K2_MIRROR_FORCE_CLOSED = 5
 # Port B bits
 LOAD_SWITCH = 0  # high-side load switch: a 1.2 ohm power resistor across the motor supply
+# opens a relay contact in series with the DUT's E-stop button loop: exactly a press, seen by
+# the hardware coil cut and the GPIO alike (the button itself stays wired and still works)
+ESTOP_LOOP_OPEN = 1
 
 RELAY_BITS = {
     # a stuck-open relay: coil energised but mirror still reads released
@@ -122,6 +125,18 @@ class FaultBoard:
         """Any positive current switches the fixed load in (about 6 A at 7.4 V)."""
         self._set(1, LOAD_SWITCH, amps > 0)
         return {"kind": "current", "load_switch": amps > 0}
+
+    def estop_press(self) -> None:
+        """Open the E-stop loop: the DUT sees its button pressed."""
+        self._set(1, ESTOP_LOOP_OPEN, True)
+
+    def estop_release(self) -> None:
+        """Close the E-stop loop again: the DUT sees its button released."""
+        self._set(1, ESTOP_LOOP_OPEN, False)
+
+    @property
+    def estop_pressed(self) -> bool:
+        return bool(self._olat[1] & (1 << ESTOP_LOOP_OPEN))
 
     def clear(self, kind: str, **args: Any) -> dict[str, Any]:
         if kind == "relay":

@@ -77,3 +77,18 @@ def test_missing_board_and_impossible_faults_are_one_line_errors() -> None:
         board.nfault("middle")
     with pytest.raises(FaultBoardError, match="i2c-N"):
         FaultBoard.open("spi0")
+
+
+def test_estop_actuator_opens_and_closes_the_button_loop() -> None:
+    bus = FakeSMBus()
+    board = FaultBoard(bus)
+    board.current(6.0)
+    board.estop_press()
+    assert board.estop_pressed
+    assert bus.regs[(FAULTBOARD_ADDR, OLATB)] == 0b11  # load switch kept, loop opened
+    board.estop_release()
+    assert not board.estop_pressed
+    assert bus.regs[(FAULTBOARD_ADDR, OLATB)] == 0b01
+    board.estop_press()
+    board.close()
+    assert board.outputs() == (0, 0)  # closing never leaves the robot E-stopped by the rig

@@ -30,6 +30,7 @@ from rig.console.model import (
 )
 from rig.emulator.bench_api import BenchApiError
 from rig.errors import UserError
+from rig.faultboard import FaultBoard
 from rig.links.dtls_client import Credentials, DtlsControlClient, load_credentials
 from rig.links.telemetry import TelemetryListener
 from rig.target import Target
@@ -141,6 +142,7 @@ class LiveBackend:
         self.provision = ProvisionProgress()
         self._provision_thread: threading.Thread | None = None
         self._temp: tempfile.TemporaryDirectory[str] | None = None
+        self._fault_board: FaultBoard | None = None
         self.error: str = ""
         self.ready = threading.Event()
 
@@ -366,10 +368,10 @@ class LiveBackend:
             self._reply("speed_limit", self._client().set_speed_limit(float(args["value"])),
                         authority=True)
         elif action == "estop_press":
-            self._bench().estop_press()
+            self._estop().estop_press()
             self.note("action", "bench E-stop pressed")
         elif action == "estop_release":
-            self._bench().estop_release()
+            self._estop().estop_release()
             self.note("action", "bench E-stop released")
         elif action == "reset":
             if self._request_reset_over_dtls():
@@ -380,10 +382,14 @@ class LiveBackend:
             bench.estop_release()
             self.note("action", "reset request: bench E-stop pulsed (release -> safety_reset)")
         elif action == "fault":
-            result = self._bench().client.call("fault", **args)
+            result = self._inject(dict(args))
             self.note("fault", f"injected {result}")
         elif action == "fault_clear":
-            result = self._bench().client.call("fault_clear", **args)
+            if self.target is not None and self.target.is_emulator:
+                result = self._bench().client.call("fault_clear", **args)
+            else:
+                fields = dict(args)
+                result = self._board_faults().clear(str(fields.pop("kind")), **fields)
             self.note("fault", f"cleared {result}")
         elif action == "provision":
             self._start_provisioning(args)
@@ -393,11 +399,10 @@ class LiveBackend:
     def _request_reset_over_dtls(self) -> bool:
         """RECOVERY_REQUEST (safety_reset) when the protocol and the robot have it; False
         means: use the bench E-stop pulse instead (its release requests the reset)."""
-        message = getattr(cp, "RecoveryRequest", None)
         client = self._dtls
-        if message is None or client is None or not client.connected:
+        if client is None or not client.connected:
             return False
-        reply = client.request(message(client.next_seq()))
+        reply = client.request(cp.RecoveryRequest(client.next_seq()))
         if reply.result in (cp.ResultCode.UNSUPPORTED_TYPE, cp.ResultCode.MALFORMED):
             return False
         self._reply("reset request", reply, authority=True)
@@ -409,6 +414,37 @@ class LiveBackend:
                 if self.credentials is None else self._builder.dtls
             raise ActionError(f"no DTLS session: {why}")
         return self._dtls
+
+    def _board_faults(self) -> FaultBoard:
+        """The real bench's fault board (``faults=i2c-N`` in the board target), opened once."""
+        if self._fault_board is None:
+            bus = None if self.target is None else self.target.info.extra.get("faults")
+            if not bus:
+                raise ActionError(
+                    "this board target has no fault board: add faults=i2c-N to --target "
+                    "(docs/bench-wiring.md)"
+                )
+            self._fault_board = FaultBoard.open(str(bus))
+        return self._fault_board
+
+    def _estop(self) -> Any:
+        """Whatever presses the E-stop here: the emulator's bench, or the fault board's loop."""
+        if self.target is not None and self.target.is_emulator:
+            return self._bench()
+        return self._board_faults()
+
+    def _inject(self, args: dict[str, Any]) -> Any:
+        if self.target is not None and self.target.is_emulator:
+            return self._bench().client.call("fault", **args)
+        board = self._board_faults()
+        kind = args.pop("kind")
+        if kind == "relay":
+            return board.relay(args["channel"], args["mode"])
+        if kind == "nfault":
+            return board.nfault(args["driver"], args.get("cycles"), args.get("ms"))
+        if kind == "current":
+            return board.current(float(args["amps"]))
+        raise ActionError(f"the fault board cannot inject {kind!r}: that fault needs the emulator")
 
     def _bench(self) -> Any:
         if self.target is None or not self.target.is_emulator:
@@ -538,6 +574,9 @@ class LiveBackend:
             self._listener.close()
         if self._provision_thread is not None:
             self._provision_thread.join(10)
+        if self._fault_board is not None:
+            with contextlib.suppress(Exception):
+                self._fault_board.close()  # releases every line: never leave the DUT E-stopped
         if self.target is not None:
             self.target.close()
         if self._temp is not None:
