@@ -86,12 +86,3 @@ def plain(plain_emulator: Any) -> Iterator[tuple[Any, PlaintextControl]]:
         yield plain_emulator, sock
     finally:
         sock.close()
-
-
-def uros_reset(uros: Any, target: Any) -> bool:
-    """/safety/reset over micro-ROS; True if the board took it. A retried call (the agent can
-    miss a reply) answers 'refused' once the first one was applied, so the state decides."""
-    reply = uros.call("/safety/reset")
-    target.wait(20)
-    return bool(reply["success"]) or state(target) in (
-        "SAFETY_RECOVERY_PENDING", "SAFETY_SELF_TEST")

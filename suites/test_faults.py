@@ -17,7 +17,6 @@ from suites.conftest import (
     now_us,
     safety,
     state,
-    uros_reset,
 )
 
 pytestmark = pytest.mark.emulator_only("injects faults through the emulated chips")
@@ -194,7 +193,8 @@ def test_thermal_ramp_warning_then_critical_then_hysteresis_back(
     at, gt = p.until(lambda g: g["safety"]["temperature_c"] < CRITICAL_CLEAR_C, 10000)
     assert at is not None, "never cooled below 75 C"
     p.mark("below 75 C")
-    assert uros_reset(uros, target)
+    reply = uros.call("/safety/reset")
+    assert reply == {"success": True, "message": "accepted"}, reply
     assert operator.confirm_recovery().result == ResultCode.ACCEPTED
     target.wait(20)
     s = safety(target)

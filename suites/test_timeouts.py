@@ -15,7 +15,6 @@ from suites.conftest import (
     last_seq,
     now_us,
     state,
-    uros_reset,
 )
 
 CMD_VEL_TIMEOUT_MS = 500.0
@@ -135,7 +134,9 @@ def test_after_a_watchdog_estop_recovery_takes_reset_then_confirm(
     target.wait(1600)
     assert state(target) == "SAFETY_ESTOPPED"
     assert operator.velocity(0.3).result == ResultCode.ESTOPPED
-    assert uros_reset(uros, target)
+    reply = uros.call("/safety/reset")
+    assert reply == {"success": True, "message": "accepted"}, reply
+    target.wait(20)
     assert state(target) == "SAFETY_RECOVERY_PENDING"
     assert operator.confirm_recovery().result == ResultCode.ACCEPTED
     target.wait(20)

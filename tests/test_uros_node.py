@@ -14,6 +14,7 @@ from firmware_ref.uros.node import (
     SERVICE_GET_SPEED_LIMIT,
     SERVICE_RESET,
     SERVICE_SET_SPEED_LIMIT,
+    TOPIC_SAFETY_STATE,
     UrosConfig,
 )
 from firmware_ref.uros.transport import BufferUart
@@ -25,7 +26,7 @@ from firmware_ref.xrce.messages import (
     ParticipantBinary,
     ServiceBinary,
 )
-from firmware_ref.xrce.session import SessionLost
+from firmware_ref.xrce.session import DataWritten, SessionLost, split_sample_identity
 from firmware_ref.xrce.types import GET_SPEED_LIMIT, SET_SPEED_LIMIT, TRIGGER
 
 S = SafetyState
@@ -220,6 +221,49 @@ def test_reset_service_is_refused_in_normal_and_reports_why() -> None:
     reply = call(bench, SERVICE_RESET, TRIGGER, {}, 500)
     assert reply is not None and reply["success"] is False
     assert str(reply["message"]).startswith("refused")
+
+
+def _replies(bench: UrosBench, service: str, seq: int) -> list[bytes]:
+    return [
+        split_sample_identity(e.data)[1]
+        for e in bench.events
+        if isinstance(e, DataWritten)
+        and e.topic_name == service
+        and split_sample_identity(e.data)[0] == seq
+    ]
+
+
+@pytest.mark.req("NET-UROS")
+@pytest.mark.req("SAFE-CLAMP")
+def test_a_reply_behind_a_full_reliable_history_waits_for_room_and_is_not_lost() -> None:
+    """The suites' "first reply missing" bug: an agent not pumped between exchanges leaves
+    the node's state samples unacknowledged, the 4-slot history of stream 0x80 fills, and
+    the reply to the next request was dropped although the request had been carried out."""
+    # state keep-alives every 200 ms fill the history quickly, before the node's 2 s
+    # silence timeout would give up the session
+    bench = ready_bench(uros_config=UrosConfig(state_period_us=200_000))
+    assert call(bench, SERVICE_GET_SPEED_LIMIT, GET_SPEED_LIMIT, {}, 500) is not None
+    bench.hold_uplink = True
+    state_pub = bench.node.publishers[TOPIC_SAFETY_STATE]
+    # a state sample found no slot: stream 0x80's history is full of unacknowledged samples
+    assert bench.run_until(lambda: state_pub.pending is not None, 1_500)
+    seq = bench.agent.call_service(
+        SERVICE_SET_SPEED_LIMIT, SET_SPEED_LIMIT.request.encode({"limit_mps": 0.7}), bench.now_us
+    )
+    assert seq is not None
+    bench.run_ms(10)
+    assert bench.node.firmware.safety_get_speed_limit() == pytest.approx(0.7)  # carried out
+    bench.hold_uplink = False
+    assert bench.run_until(lambda: _replies(bench, SERVICE_SET_SPEED_LIMIT, seq), 500)
+    (reply,) = _replies(bench, SERVICE_SET_SPEED_LIMIT, seq)
+    assert SET_SPEED_LIMIT.response.decode(reply) == {
+        "success": True,
+        "message": "speed limit 0.7 m/s",
+    }
+    # and the next service's first reply comes at once, as the suites call them
+    got = call(bench, SERVICE_GET_SPEED_LIMIT, GET_SPEED_LIMIT, {}, 500)
+    assert got is not None and got["limit_mps"] == pytest.approx(0.7)
+
 
 
 @pytest.mark.req("NET-UROS")

@@ -284,6 +284,32 @@ def test_service_call_round_trip() -> None:
     assert written.topic_name == "/confirm_reset"
 
 
+def test_a_reply_waits_for_history_room_instead_of_being_dropped() -> None:
+    b = make_bench()
+    _establish(b)
+    _create_node(b)
+    b.client.read_data(SRV, b.now_us)
+    b.run(20_000)
+    seq = b.agent.call_service("/confirm_reset", TRIGGER.request.encode({}), b.now_us)
+    assert seq is not None
+    b.run(20_000)
+    (request,) = [e for e in b.client_events if isinstance(e, DataReceived) and e.object_id == SRV]
+    history = b.client.config.output_history
+    # unacknowledged samples fill the reliable history (nothing runs, no ACKNACK comes)
+    for i in range(history):
+        assert b.client.write_data(DW, STRING.encode({"data": str(i)}), b.now_us)
+    reply = request.data[:24] + TRIGGER.response.encode({"success": True, "message": "ok"})
+    assert not b.client.write_data(SRV, reply, b.now_us)  # a topic sample is dropped ...
+    assert b.client.waiting_for_room() == 0
+    assert b.client.write_data(SRV, reply, b.now_us, wait_for_room=True)  # ... a reply waits
+    assert b.client.waiting_for_room() == 1
+    b.run(500_000)
+    assert b.client.waiting_for_room() == 0
+    (written,) = [e for e in b.agent_events if isinstance(e, DataWritten) and e.object_id == SRV]
+    assert split_sample_identity(written.data) == (seq, reply[24:])
+    assert [STRING.decode(d)["data"] for d in _written(b)] == [str(i) for i in range(history)]
+
+
 def test_create_with_unknown_parent_fails_with_status() -> None:
     b = make_bench()
     _establish(b)

@@ -28,6 +28,10 @@ class UrosBench:
     step_us: int = 1_000
     events: list[Event] = field(default_factory=list)
     keys: int = 1
+    # While set, the node's bytes wait (as in a pty nobody reads) and reach the agent at
+    # the first step after it is cleared: an agent that is not pumped between exchanges.
+    hold_uplink: bool = False
+    held: bytearray = field(default_factory=bytearray)
 
     @property
     def now_us(self) -> int:
@@ -39,6 +43,12 @@ class UrosBench:
         up = self.up.carry(self.uart.take())
         if not self.agent_alive:
             return
+        if self.hold_uplink:
+            self.held += up
+            up = b""
+        elif self.held:
+            up = bytes(self.held) + up
+            self.held.clear()
         if up:
             self.agent.receive_data(up, now)
         self.agent.poll(now)

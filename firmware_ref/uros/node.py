@@ -414,8 +414,13 @@ class UrosNode:
             return
         self.stats.service_calls += 1
         response = service.st.response.encode(service.handler(request))
-        # the reply repeats the request's SampleIdentity so the caller can match it
-        if not self.session.write_data(event.object_id, identity + response, now):
+        # The reply repeats the request's SampleIdentity so the caller can match it. It must
+        # not be dropped when the reliable history is full (unacknowledged state samples):
+        # the request was already carried out, and the caller's retry would get a different
+        # answer ("refused" for a second reset), so it waits for the agent's ACKNACK.
+        waiting = self.session.waiting_for_room()
+        self.session.write_data(event.object_id, identity + response, now, wait_for_room=True)
+        if self.session.waiting_for_room() > waiting:
             self.stats.deferred += 1
 
     # -- services ----------------------------------------------------------------------------

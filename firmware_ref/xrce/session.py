@@ -524,15 +524,34 @@ class ClientSession:
         return req
 
     def write_data(
-        self, writer_id: ObjectId, data: bytes, now_us: int, stream_id: int = STREAM_ID_RELIABLE
+        self,
+        writer_id: ObjectId,
+        data: bytes,
+        now_us: int,
+        stream_id: int = STREAM_ID_RELIABLE,
+        *,
+        wait_for_room: bool = False,
     ) -> bool:
-        """WRITE_DATA of one sample; False (and counted) if the stream cannot take it now."""
+        """WRITE_DATA of one sample; False (and counted) if the stream cannot take it now.
+
+        With ``wait_for_room`` a sample the stream's history cannot take yet waits behind
+        the requests for the client's acknowledgements instead (True; lost only with the
+        session): what a service reply needs, since its request was already carried out and
+        a repeated request would not be answered the same."""
         if not self.established:
             self.stats.dropped_writes += 1
             return False
-        ok = self._ep.send(stream_id, WriteData(self.next_request_id(), writer_id, data), now_us)
+        sub = WriteData(self.next_request_id(), writer_id, data)
+        if wait_for_room:
+            self._queue(stream_id, sub, now_us)
+            return True
+        ok = self._ep.send(stream_id, sub, now_us)
         self._ep.flush(now_us)
         return ok
+
+    def waiting_for_room(self) -> int:
+        """How many requests and replies wait for the output history to free a slot."""
+        return len(self._backlog)
 
     def read_data(
         self,

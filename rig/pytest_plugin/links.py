@@ -77,21 +77,12 @@ class UrosLink:
             if not self.agent.run_until(ready, timeout_s):
                 raise UrosError(f"the micro-ROS node did not show its graph within {timeout_s} s")
 
-    def call(self, service: str, request: Mapping[str, Any] | None = None) -> dict[str, Any]:
-        """One service call. Retried (twice) when no reply comes within 1 s: the agent
-        sometimes misses the first reply of a replier after another replier answered (seen
-        with set_speed_limit then get_speed_limit); every service of the node is safe to
-        repeat (a second confirm or reset is refused, never applied twice)."""
-        last: UrosError | None = None
-        for _ in range(3):
-            try:
-                return self._run(lambda: self.agent.call(service, request or {}, timeout_s=1.0))
-            except UrosError as exc:
-                if "no reply" not in str(exc):
-                    raise
-                last = exc
-        assert last is not None
-        raise last
+    def call(
+        self, service: str, request: Mapping[str, Any] | None = None, timeout_s: float = 3.0
+    ) -> dict[str, Any]:
+        """One service call and its reply, asked once: the node's services are not all
+        repeatable (a second reset is refused), so the reply itself is what a suite judges."""
+        return self._run(lambda: self.agent.call(service, request or {}, timeout_s=timeout_s))
 
     def publish(self, topic: str, value: Mapping[str, Any]) -> int:
         return self._run(lambda: self.agent.publish(topic, value, timeout_s=5.0))
