@@ -17,63 +17,67 @@ from collections.abc import Iterable, Sequence
 from pathlib import Path
 
 from firmware_ref.settings import HARD_SPEED_CAP_MPS
+from firmware_ref.wifi.credentials import (
+    PASSPHRASE_MAX_CHARS,
+    PASSPHRASE_MIN_CHARS,
+    SSID_MAX_BYTES,
+    WifiProblem,
+    passphrase_problem,
+    ssid_problem,
+)
 from provisioning.errors import ValidationError
-
-SSID_MAX_BYTES = 32
-PASSPHRASE_MIN_CHARS = 8
-PASSPHRASE_MAX_CHARS = 63
-PSK_HEX_DIGITS = 64
 
 OPERATOR_IDENTITY_PREFIX = "op-"
 OPERATOR_NAME_MAX_CHARS = 32
 # count is a u8 in NVS and the allow-list string must stay under NVS's 4000-byte limit
 MAX_OPERATORS = 64
 _OPERATOR_NAME_RE = re.compile(r"^[a-z0-9][a-z0-9_.-]{0,31}$")
-_HEX_RE = re.compile(r"^[0-9A-Fa-f]{64}$")
 
 
 def validate_ssid(ssid: str) -> str:
-    raw = ssid.encode("utf-8")
-    if not raw:
-        raise ValidationError("--wifi-ssid is empty: an SSID has 1 to 32 bytes")
-    if len(raw) > SSID_MAX_BYTES:
-        raise ValidationError(
-            f"--wifi-ssid is {len(raw)} bytes in UTF-8: an SSID has at most {SSID_MAX_BYTES}"
-        )
-    if any(ord(c) < 0x20 or ord(c) == 0x7F for c in ssid):
-        raise ValidationError(
-            "--wifi-ssid contains a control character (or NUL): NVS stores it as a "
-            "C string; use printable characters"
-        )
-    return ssid
+    match ssid_problem(ssid):
+        case None:
+            return ssid
+        case WifiProblem.SSID_EMPTY:
+            raise ValidationError("--wifi-ssid is empty: an SSID has 1 to 32 bytes")
+        case WifiProblem.SSID_TOO_LONG:
+            size = len(ssid.encode("utf-8", "surrogatepass"))
+            raise ValidationError(
+                f"--wifi-ssid is {size} bytes in UTF-8: an SSID has at most {SSID_MAX_BYTES}"
+            )
+        case _:
+            raise ValidationError(
+                "--wifi-ssid contains a control character (or NUL): NVS stores it as a "
+                "C string; use printable characters"
+            )
 
 
 def validate_passphrase(password: str) -> str:
     """A WPA2 passphrase (8-63 printable ASCII) or a raw PSK (64 hex digits)."""
     n = len(password)
-    if n == PSK_HEX_DIGITS:
-        if not _HEX_RE.match(password):
+    match passphrase_problem(password):
+        case None:
+            return password
+        case WifiProblem.PSK_NOT_HEX:
             raise ValidationError(
                 "--wifi-password has 64 characters, so it must be a raw PSK of 64 hex "
                 "digits; a passphrase has 8 to 63 characters"
             )
-        return password
-    if any(not (0x20 <= ord(c) <= 0x7E) for c in password):
-        raise ValidationError(
-            "--wifi-password contains a character outside printable ASCII: a WPA2 "
-            "passphrase uses only printable ASCII (space to ~)"
-        )
-    if n < PASSPHRASE_MIN_CHARS:
-        raise ValidationError(
-            f"--wifi-password is {n} characters: a WPA2 passphrase has "
-            f"{PASSPHRASE_MIN_CHARS} to {PASSPHRASE_MAX_CHARS} characters (or 64 hex digits)"
-        )
-    if n > PASSPHRASE_MAX_CHARS:
-        raise ValidationError(
-            f"--wifi-password is {n} characters: a WPA2 passphrase has at most "
-            f"{PASSPHRASE_MAX_CHARS} characters (or exactly 64 hex digits)"
-        )
-    return password
+        case WifiProblem.PASSPHRASE_NOT_ASCII:
+            raise ValidationError(
+                "--wifi-password contains a character outside printable ASCII: a WPA2 "
+                "passphrase uses only printable ASCII (space to ~)"
+            )
+        case WifiProblem.PASSPHRASE_TOO_SHORT:
+            raise ValidationError(
+                f"--wifi-password is {n} characters: a WPA2 passphrase has "
+                f"{PASSPHRASE_MIN_CHARS} to {PASSPHRASE_MAX_CHARS} characters (or 64 hex digits)"
+            )
+        case _:
+            raise ValidationError(
+                f"--wifi-password is {n} characters: a WPA2 passphrase has at most "
+                f"{PASSPHRASE_MAX_CHARS} characters (or exactly 64 hex digits)"
+            )
 
 
 def validate_wifi(ssid: str | None, password: str | None) -> tuple[str, str] | None:

@@ -22,6 +22,7 @@ from firmware_ref.settings import (
     PersistedSettings,
     PskIdentity,
 )
+from firmware_ref.wifi.credentials import passphrase_problem, ssid_problem
 
 NS_SECURITY = "security"
 NS_OPERATORS = "operators"
@@ -75,16 +76,12 @@ def _valid_psk(value: NvsValue) -> bool:
 
 
 def valid_wifi_ssid(value: NvsValue) -> bool:
-    return isinstance(value, str) and 1 <= len(value.encode()) <= 32
+    return isinstance(value, str) and ssid_problem(value) is None
 
 
 def valid_wifi_password(value: NvsValue) -> bool:
     """WPA2: 8..63 printable ASCII characters, or 64 hex digits (a raw PSK)."""
-    if not isinstance(value, str):
-        return False
-    if len(value) == 64:
-        return all(c in string.hexdigits for c in value)
-    return 8 <= len(value) <= 63 and all(" " <= c <= "~" for c in value)
+    return isinstance(value, str) and passphrase_problem(value) is None
 
 
 class NvsSettingsStore:

@@ -8,19 +8,22 @@ from __future__ import annotations
 
 import html
 import re
-import string
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import NoReturn
 from urllib.parse import parse_qsl, quote
 
-from firmware_ref.nvs.settings_store import valid_wifi_password, valid_wifi_ssid
+from firmware_ref.wifi.credentials import (
+    SSID_MAX_BYTES,
+    WifiProblem,
+    passphrase_problem,
+    ssid_problem,
+)
 from firmware_ref.wifi.radio import JOINABLE_AUTH, ScanResult
 
 MAX_HEAD_BYTES = 4096  # request line + headers
 MAX_BODY_BYTES = 1024  # the form is < 300 bytes even fully percent-encoded
 MAX_HEADERS = 48
-SSID_MAX_BYTES = 32
 MAX_LISTED_NETWORKS = 20
 
 _TOKEN = re.compile(rb"[!#$%&'*+\-.^_`|~0-9A-Za-z]+")
@@ -250,41 +253,41 @@ class FormError(ValueError):
 
 
 def check_ssid(ssid: str) -> None:
-    raw = ssid.encode("utf-8")
-    if not raw:
-        raise FormError("Enter the network name (SSID).")
-    if len(raw) > SSID_MAX_BYTES:
-        raise FormError(
-            f"The network name is {len(raw)} bytes long; Wi-Fi allows at most {SSID_MAX_BYTES}."
-        )
-    if any(ord(c) < 0x20 or ord(c) == 0x7F for c in ssid):
-        raise FormError("The network name contains a control character; type it again.")
-    if not valid_wifi_ssid(ssid):
-        raise FormError("The network name is not a valid SSID.")
+    match ssid_problem(ssid):
+        case None:
+            return
+        case WifiProblem.SSID_EMPTY:
+            raise FormError("Enter the network name (SSID).")
+        case WifiProblem.SSID_TOO_LONG:
+            raise FormError(
+                f"The network name is {len(ssid.encode('utf-8', 'surrogatepass'))} bytes long; "
+                f"Wi-Fi allows at most {SSID_MAX_BYTES}."
+            )
+        case _:
+            raise FormError("The network name contains a control character; type it again.")
 
 
 def check_passphrase(passphrase: str) -> None:
     n = len(passphrase)
-    if n == 64:
-        if not all(c in string.hexdigits for c in passphrase):
+    match passphrase_problem(passphrase):
+        case None:
+            return
+        case WifiProblem.PSK_NOT_HEX:
             raise FormError(
                 "A 64-character passphrase must be 64 hex digits (a raw WPA2 key); "
                 "a typed passphrase has 8 to 63 characters."
             )
-        return
-    if not all(" " <= c <= "~" for c in passphrase):
-        raise FormError(
-            "The passphrase may contain only printable ASCII characters (letters, digits, "
-            "space and punctuation)."
-        )
-    if n < 8:
-        raise FormError(f"The passphrase has {n} characters; WPA2 needs at least 8.")
-    if n > 63:
-        raise FormError(
-            f"The passphrase has {n} characters; WPA2 allows at most 63 (or 64 hex digits)."
-        )
-    if not valid_wifi_password(passphrase):
-        raise FormError("The passphrase is not a valid WPA2 passphrase.")
+        case WifiProblem.PASSPHRASE_NOT_ASCII:
+            raise FormError(
+                "The passphrase may contain only printable ASCII characters (letters, digits, "
+                "space and punctuation)."
+            )
+        case WifiProblem.PASSPHRASE_TOO_SHORT:
+            raise FormError(f"The passphrase has {n} characters; WPA2 needs at least 8.")
+        case _:
+            raise FormError(
+                f"The passphrase has {n} characters; WPA2 allows at most 63 (or 64 hex digits)."
+            )
 
 
 def parse_form(request: HttpRequest) -> tuple[str, str]:

@@ -11,9 +11,9 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 
 from firmware_ref.hal import US_PER_S
-from firmware_ref.nvs.settings_store import valid_wifi_password, valid_wifi_ssid
 from firmware_ref.scheduler import Scheduler, Timer
 from firmware_ref.settings import PersistedSettings
+from firmware_ref.wifi.credentials import passphrase_problem, ssid_problem
 from firmware_ref.wifi.radio import JoinOutcome, JoinResult, Radio
 
 
@@ -74,7 +74,7 @@ def select_credentials(
     if settings.wifi_ssid is not None and settings.wifi_password is not None:
         return WifiCredentials(settings.wifi_ssid, settings.wifi_password, CredentialSource.NVS)
     if build.ssid:
-        if valid_wifi_ssid(build.ssid) and valid_wifi_password(build.password):
+        if ssid_problem(build.ssid) is None and passphrase_problem(build.password) is None:
             return WifiCredentials(build.ssid, build.password, CredentialSource.BUILD_TIME)
         if problems is not None:
             problems.append(
