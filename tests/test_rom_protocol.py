@@ -6,11 +6,10 @@ import hashlib
 import struct
 import zlib
 
-import pytest
 from rom_wire import MAC, STUB_ENTRY, Host, parse_reply, request, xor_checksum
 
 from rig.rom import protocol as p
-from rig.rom.chip import EfuseBlock, format_mac, jedec_id_for, parse_mac
+from rig.rom.chip import EfuseBlock, jedec_id_for
 from rig.rom.protocol import (
     CommandFailed,
     FlashErased,
@@ -345,14 +344,6 @@ def test_checksum_matches_the_byte_by_byte_definition() -> None:
     for n in (0, 1, 7, 8, 9, 1023, 0x4000):
         data = bytes((i * 31 + n) & 0xFF for i in range(n))
         assert checksum(data) == xor_checksum(data)
-
-
-def test_mac_parsing_rules() -> None:
-    assert parse_mac("aa-bb-cc-dd-ee-fe") == MAC
-    assert format_mac(MAC) == "AA:BB:CC:DD:EE:FE"
-    for bad in ("AA:BB:CC:DD:EE", "AA:BB:CC:DD:EE:GG", "01:00:00:00:00:00", ""):
-        with pytest.raises(ValueError):
-            parse_mac(bad)
 
 
 def test_loader_works_on_any_flash_and_efuse() -> None:

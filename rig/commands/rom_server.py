@@ -16,8 +16,9 @@ from types import FrameType
 
 import click
 
+from provisioning.identity import MacAddress
 from rig.errors import UsageError, UserError
-from rig.rom.chip import EfuseBlock, format_mac, parse_mac
+from rig.rom.chip import EfuseBlock
 from rig.rom.flashfile import open_flash_file
 from rig.rom.protocol import Event, RomLoader
 from rig.rom.server import RomServer, esptool_stub_entries
@@ -45,10 +46,8 @@ def rom_server(
 
     Prints one JSON line {"rom": URL_OR_PTY, "mac": MAC} once listening.
     """
-    try:
-        mac_bytes = parse_mac(mac)
-    except ValueError as exc:
-        raise UsageError(str(exc)) from None
+    board_mac = MacAddress.parse(mac)  # a bad MAC is a usage error (exit 2)
+    mac_bytes = board_mac.octets
     if not 0 <= port <= 65535:
         raise UsageError(f"--port {port} is not a TCP port (0..65535)")
     logging.basicConfig(
@@ -92,7 +91,7 @@ def rom_server(
             sig: signal.signal(sig, request_stop) for sig in (signal.SIGINT, signal.SIGTERM)
         }
         try:
-            print(json.dumps({"rom": url, "mac": format_mac(mac_bytes)}), flush=True)
+            print(json.dumps({"rom": url, "mac": str(board_mac)}), flush=True)
             while not stop.wait(0.5):
                 if server.failure is not None:
                     raise UserError(f"ROM loader server failed: {server.failure}")

@@ -6,7 +6,7 @@ Layers: :mod:`~rig.rom.slip` (framing) and :mod:`~rig.rom.protocol` (sans-I/O lo
 pty; :mod:`~rig.rom.flashfile` opens the flash file ``rig rom-server`` serves.
 """
 
-from rig.rom.chip import EfuseBlock, format_mac, jedec_id_for, parse_mac
+from rig.rom.chip import EfuseBlock, jedec_id_for
 from rig.rom.flashfile import FlashFileError, open_flash_file
 from rig.rom.protocol import (
     BaudRateChanged,
@@ -41,9 +41,7 @@ __all__ = [
     "RunUserCode",
     "StubStarted",
     "esptool_stub_entries",
-    "format_mac",
     "is_reboot",
     "jedec_id_for",
     "open_flash_file",
-    "parse_mac",
 ]

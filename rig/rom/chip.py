@@ -64,27 +64,6 @@ class RegisterAccessError(Exception):
     """READ_REG/WRITE_REG of an address where the ESP32-S3 has nothing mapped."""
 
 
-def parse_mac(text: str) -> bytes:
-    """``AA:BB:CC:DD:EE:FF`` (or with ``-``) to 6 bytes; ValueError with a usable message."""
-    parts = text.replace("-", ":").split(":")
-    if len(parts) != 6 or not all(len(p) == 2 for p in parts):
-        raise ValueError(f"MAC {text!r} is not six hex byte pairs like AA:BB:CC:DD:EE:FF")
-    try:
-        mac = bytes(int(p, 16) for p in parts)
-    except ValueError:
-        raise ValueError(f"MAC {text!r} has a non-hex digit; use AA:BB:CC:DD:EE:FF") from None
-    if mac[0] & 0x01:
-        raise ValueError(
-            f"MAC {text!r} is a multicast address (lowest bit of the first byte set); "
-            "a factory base MAC is unicast"
-        )
-    return mac
-
-
-def format_mac(mac: bytes) -> str:
-    return ":".join(f"{b:02X}" for b in mac)
-
-
 @dataclass(frozen=True)
 class EfuseBlock:
     """The read-only eFuse words esptool looks at: base MAC, chip revision, package, features.
