@@ -86,3 +86,48 @@ def test_noisy_link_reports_estop_and_recovers_only_by_confirm() -> None:
     assert bench.run_until(
         lambda: bench.samples("/safety_state")[-1:] == [{"data": "SAFETY_NORMAL"}], 3_000
     )
+
+
+# A literal 1 % bit error rate: each byte keeps all 8 bits with 0.99**8, so 7.7 % of bytes are
+# hit (one flip each: two flips in a byte are 35x rarer and look the same to the CRC).
+LITERAL_1PCT_BER_AS_BYTE_RATE = 1 - 0.99**8
+
+
+@pytest.mark.slow
+@pytest.mark.req("NET-UROS")
+@pytest.mark.req("SAFE-CMDVEL-TIMEOUT")
+@pytest.mark.req("SAFE-ESTOP")
+def test_a_literal_one_percent_bit_error_rate_never_makes_the_robot_unsafe() -> None:
+    bench = make_uros_bench(seed=5)
+    assert bench.run_until(
+        lambda: bench.node.ready and bench.node.firmware.core.state is S.SAFETY_NORMAL, 20_000
+    )
+    fw = bench.node.firmware
+    limit = fw.safety_get_speed_limit()
+    bench.up.bit_error_rate = bench.down.bit_error_rate = LITERAL_1PCT_BER_AS_BYTE_RATE
+    for _ in range(30):  # 3 s of a joystick pushed past the limit, at 10 Hz, through the noise
+        cmd_vel(bench, vx=3.0)
+        for _ in range(10):
+            bench.run_ms(10)
+            rims = [abs(wheel_rim_speed_mps(w)) for w in bench.runner.board.wheel_speeds_radps()]
+            assert max(rims) <= limit * 1.05
+            if duty(bench) > 0:
+                last = fw.core.status().last_command
+                assert last is not None and bench.now_us - last.t_us <= 510_000
+    assert bench.up.corrupted > 0 and bench.down.corrupted > 0
+    # the E-stop does not depend on the link at all
+    bench.runner.board.press_button()
+    bench.run_ms(120)
+    assert fw.core.state is S.SAFETY_ESTOPPED and duty(bench) == 0.0
+    for _ in range(5):
+        cmd_vel(bench, vx=0.5)
+        bench.run_ms(100)
+        assert duty(bench) == 0.0
+    # a clean cable again: the session recovers and the rules are as before
+    bench.up.bit_error_rate = bench.down.bit_error_rate = 0.0
+    bench.runner.board.release_button()
+    bench.run_ms(200)
+    assert fw.core.state is S.SAFETY_RECOVERY_PENDING
+    assert fw.safety_confirm_reset("test").value == "accepted"
+    assert bench.run_until(lambda: bench.node.ready, 20_000)
+    assert bench.run_until(lambda: cmd_vel(bench, vx=0.3) > 0 and duty(bench) > 0, 5_000)
