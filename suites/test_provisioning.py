@@ -7,6 +7,9 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import urllib.error
+import urllib.parse
+import urllib.request
 from pathlib import Path
 from typing import Any
 
@@ -130,16 +133,69 @@ def test_wifi_credentials_land_in_the_wifi_namespace_and_never_in_output(
     assert WIFI_PASSWORD not in json.dumps(nvs)  # redacted without --show-secrets
 
 
+def _http(url: str, data: bytes | None = None) -> tuple[int, str]:
+    """(status, body) of one request to the portal, as a phone's browser would make it."""
+    req = urllib.request.Request(url, data=data, method="POST" if data is not None else "GET")
+    if data is not None:
+        req.add_header("Content-Type", "application/x-www-form-urlencoded")
+    try:
+        with urllib.request.urlopen(req, timeout=5) as rsp:
+            return int(rsp.status), rsp.read().decode("utf-8")
+    except urllib.error.HTTPError as exc:
+        return int(exc.code), exc.read().decode("utf-8", "replace")
+
+
+def _wifi(emu: Any) -> dict[str, Any]:
+    status: dict[str, Any] = emu.bench().call("wifi_status")
+    return status
+
+
+PORTAL_APS = (
+    {"ssid": "BenchHome", "passphrase": WIFI_PASSWORD, "rssi_dbm": -48},
+    {"ssid": "Neighbour <5G>", "passphrase": "not-ours-at-all", "rssi_dbm": -71},
+)
+
+
 @pytest.mark.req("PROV-WIFI")
 def test_first_boot_without_credentials_opens_the_captive_portal_ap(fresh_emulator: Any,
                                                                    tmp_path: Path) -> None:
     emu = fresh_emulator
-    emu.wait(500)
-    emu.log_file.flush()
-    log = (tmp_path / "emulator.log").read_text()  # the board's console, as on a serial monitor
+    for ap in PORTAL_APS:
+        emu.bench().call("wifi_ap_set", **ap)
+    # the networks are on the air before this boot's AP-mode scan (the portal lists what it
+    # heard; it rescans every 15 s)
+    emu.actions.power_cycle()
+    _wait_booted(emu)
     suffix = emu.info.mac.replace(":", "")[-4:].upper()
-    assert f"RobotPlatform_{suffix}" in log, log[-500:]
-    assert "captive portal" in log
+    ap_ssid = f"RobotPlatform_{suffix}"
+    assert emu.info.extra["ap_ssid"] == ap_ssid  # the ready line
+    wifi = _wifi(emu)
+    assert wifi["state"] == "AP_MODE" and wifi["ap_ssid"] == ap_ssid, wifi
+    portal = str(emu.info.extra["portal"])
+    status, page = _http(portal)
+    assert status == 200, page[:300]
+    # every simulated network in range, names HTML-escaped, each a link that fills the form
+    assert "BenchHome" in page and "?ssid=BenchHome" in page
+    assert "Neighbour &lt;5G&gt;" in page and "Neighbour <5G>" not in page
+    status, page = _http(portal + "generate_204")  # a phone's probe lands on the portal
+    assert status == 200 and "BenchHome" in page
+    # valid credentials: saved, the board restarts 1 s later into station mode and joins
+    form = urllib.parse.urlencode({"ssid": "BenchHome", "password": WIFI_PASSWORD}).encode()
+    status, page = _http(portal + "connect", form)
+    assert status == 200 and "restarting" in page.lower(), page[:300]
+    assert WIFI_PASSWORD not in page
+    boots = int(wifi["boots"])
+    for _ in range(40):  # restart after 1 s, join after ~1.8 s: 4 s of board time at most
+        emu.wait(100)
+        wifi = _wifi(emu)
+        if wifi["state"] == "CONNECTED":
+            break
+    assert wifi["state"] == "CONNECTED" and wifi["ssid"] == "BenchHome", wifi
+    assert int(wifi["boots"]) == boots + 1 and wifi["source"] is not None
+    assert WIFI_PASSWORD not in json.dumps(wifi)
+    # station mode: the access point is down, nobody can reach the portal any more
+    with pytest.raises((urllib.error.URLError, ConnectionError, OSError)):
+        _http(portal)
 
 
 @pytest.mark.req("PROV-PSK")

@@ -284,6 +284,26 @@ def test_service_call_round_trip() -> None:
     assert written.topic_name == "/confirm_reset"
 
 
+def test_a_service_request_is_known_acknowledged_or_lost_with_a_relogin() -> None:
+    b = make_bench()
+    _establish(b)
+    _create_node(b)
+    b.client.read_data(SRV, b.now_us)
+    b.run(20_000)
+    seq = b.agent.call_service("/confirm_reset", TRIGGER.request.encode({}), b.now_us)
+    assert seq is not None and not b.agent.call_acknowledged(seq)
+    b.run(300_000)  # delivered, and acknowledged at the agent's next HEARTBEAT
+    assert b.agent.call_acknowledged(seq)
+    lost = b.agent.call_service("/confirm_reset", TRIGGER.request.encode({}), b.now_us)
+    assert lost is not None
+    b.client.connect(b.now_us)  # the client gives the agent up and logs in again at once
+    assert b.run_until(lambda: b.client.established, 2_000_000)
+    b.run(300_000)
+    assert not b.agent.call_acknowledged(lost)
+    requests = [e for e in b.client_events if isinstance(e, DataReceived) and e.object_id == SRV]
+    assert [split_sample_identity(e.data)[0] for e in requests] == [seq]
+
+
 def test_a_reply_waits_for_history_room_instead_of_being_dropped() -> None:
     b = make_bench()
     _establish(b)

@@ -1119,7 +1119,9 @@ class Agent:
         self._events: deque[Event] = deque()
         self.sessions: dict[tuple[int, int], AgentSession] = {}
         self._service_seq = 0
-        self._pending_calls: dict[int, str] = {}
+        # seq of a service request -> the reliable stream and message that carried it (None
+        # while it waits in the replier's queue), to tell whether the client acknowledged it
+        self._calls: dict[int, tuple[ReliableOutputStream, int] | None] = {}
 
     @property
     def framing_stats(self) -> FramingStats:
@@ -1228,11 +1230,36 @@ class Agent:
                     self._service_seq += 1
                     seq = self._service_seq
                     identity = sample_identity(b"rig-agent\x00\x00\x00", seq)
+                    req = session.read_requests.get(ent.object_id)
                     if session.deliver(ent.object_id, identity + request, now_us):
+                        self._note_call(session, ent.object_id, req, seq)
                         session.endpoint.flush(now_us)
                         return seq
                     return None
         return None
+
+    def _note_call(
+        self, session: AgentSession, replier: ObjectId, req: _ReadRequest | None, seq: int
+    ) -> None:
+        if len(self._calls) >= AGENT_REPLY_BACKLOG:
+            self._calls.pop(next(iter(self._calls)))
+        self._calls[seq] = None
+        # a sample behind a full history waits at the end of the replier's queue
+        sent = req is not None and not session.pending_samples.get(replier)
+        if sent and req is not None and is_reliable_stream(req.stream_id):
+            stream = session.endpoint.streams.output_reliable(req.stream_id)
+            self._calls[seq] = (stream, stream.last_written)
+
+    def call_acknowledged(self, seq: int) -> bool:
+        """True once the client acknowledged the message carrying service request ``seq``.
+        A request sent but unacknowledged when the client logged in again (its streams,
+        and with them the message, are gone) never reached the replier: it is safe, and
+        needed, to send it again; one acknowledged may have been carried out."""
+        sent = self._calls.get(seq)
+        if sent is None:
+            return False
+        stream, message_seq = sent
+        return seq_cmp(stream.last_acknown, message_seq) >= 0
 
     def _emit(self, event: Event) -> None:
         self._events.append(event)

@@ -82,7 +82,17 @@ class UrosLink:
     ) -> dict[str, Any]:
         """One service call and its reply, asked once: the node's services are not all
         repeatable (a second reset is refused), so the reply itself is what a suite judges."""
-        return self._run(lambda: self.agent.call(service, request or {}, timeout_s=timeout_s))
+
+        def exchange() -> dict[str, Any]:
+            # While nobody pumped the agent (a long probe on a stepped board) the node may
+            # have given the silent agent up and logged in again: what it sent meanwhile is
+            # read first, and a re-creation of its entities (the repliers' READ_DATA comes
+            # last) is waited out before the request goes.
+            self.agent.pump(0)
+            self.agent.wait_for_graph(timeout_s=10.0)
+            return self.agent.call(service, request or {}, timeout_s=timeout_s)
+
+        return self._run(exchange)
 
     def publish(self, topic: str, value: Mapping[str, Any]) -> int:
         return self._run(lambda: self.agent.publish(topic, value, timeout_s=5.0))

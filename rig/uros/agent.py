@@ -429,9 +429,13 @@ class SerialAgent:
         except (MessageValueError, ValueError) as exc:
             raise UrosError(f"bad {req_t.ros_name} for {name}: {exc}") from None
         replies: dict[int, bytes] = {}
+        relogins = 0
 
         def take(event: Event) -> None:
-            if isinstance(event, DataWritten) and event.object_id == entry.replier:
+            nonlocal relogins
+            if isinstance(event, SessionEstablished) and event.peer == entry.client:
+                relogins += 1
+            elif isinstance(event, DataWritten) and event.object_id == entry.replier:
                 try:
                     seq, payload = split_sample_identity(event.data)
                 except ValueError:
@@ -441,17 +445,35 @@ class SerialAgent:
         remove = self.add_listener(take)
         try:
             seq: int | None = None
+            sent_at_login = 0
+            lost_after_delivery = False
 
             def answered() -> bool:
-                nonlocal seq
+                nonlocal seq, sent_at_login, lost_after_delivery
+                if seq is not None and seq in replies:
+                    return True
+                if seq is not None and relogins != sent_at_login:
+                    # The client logged in again (it had given up on a silent agent): its
+                    # streams restarted, and an unacknowledged request went with them.
+                    # Asked again once the replier reads again; one the client had
+                    # acknowledged may have been carried out, so it is not repeated.
+                    if self.agent.call_acknowledged(seq):
+                        lost_after_delivery = True
+                        return True
+                    seq = None
                 if seq is None:
                     seq = self.agent.call_service(name, body, self.clock())
+                    sent_at_login = relogins
                     self._send()
-                    return False
-                return seq in replies
+                return False
 
             if not self.run_until(answered, timeout_s):
                 raise UrosError(f"no reply from {name} within {timeout_s:g} s")
+            if lost_after_delivery:
+                raise UrosError(
+                    f"the client took the request to {name} but logged in again before its "
+                    "reply arrived; check the service's effect before calling it again"
+                )
         finally:
             remove()
         assert seq is not None
