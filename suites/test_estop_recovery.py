@@ -1,6 +1,6 @@
 """SAFE-ESTOP and SAFE-RECOVERY: the button's 50 ms debounce, nothing re-enabling the motors
 while it is held, and the two-step recovery (confirm in time, too late, from a non-authority
-client) over DTLS and micro-ROS."""
+client) over DTLS and micro-ROS, and the operator's RECOVERY_REQUEST after a software stop."""
 
 from __future__ import annotations
 
@@ -161,3 +161,60 @@ def test_uros_confirm_service_completes_recovery(target: Any, uros: Any, probe: 
     assert uros.call("/safety/confirm_reset")["success"] is True
     target.wait(20)
     assert state(target) == "SAFETY_NORMAL"
+
+
+# -- RECOVERY_REQUEST (0x07) over DTLS: the operator's safety_reset() -------------------------
+
+def _soft_stopped(target: Any, client: Any) -> None:
+    _driving(target, client)  # the client now holds authority
+    assert client.soft_stop().result == ResultCode.ACCEPTED
+    target.wait(20)
+    assert state(target) == "SAFETY_ESTOPPED" and drive(target) == 0
+
+
+@pytest.mark.req("SAFE-RECOVERY")
+def test_after_a_soft_stop_the_holder_recovers_with_request_then_confirm(
+    target: Any, operator: Any
+) -> None:
+    _soft_stopped(target, operator)
+    assert operator.velocity(0.4).result == ResultCode.ESTOPPED
+    # confirming before asking is not a shortcut: the stop needs the request first
+    assert operator.confirm_recovery().result != ResultCode.ACCEPTED
+    target.wait(20)
+    assert state(target) == "SAFETY_ESTOPPED"
+    assert operator.request_recovery().result == ResultCode.ACCEPTED
+    target.wait(20)
+    assert state(target) == "SAFETY_RECOVERY_PENDING" and drive(target) == 0
+    assert operator.velocity(0.4).result == ResultCode.NOT_NORMAL
+    assert operator.confirm_recovery().result == ResultCode.ACCEPTED
+    target.wait(20)
+    assert state(target) == "SAFETY_NORMAL" and drive(target) == 0  # needs a fresh command
+    _driving(target, operator)
+
+
+@pytest.mark.req("SAFE-RECOVERY")
+@pytest.mark.req("NET-AUTH")
+def test_a_recovery_request_from_a_non_holder_is_refused(
+    target: Any, operator: Any, operator2: Any, unlisted: Any
+) -> None:
+    _soft_stopped(target, operator)  # alice holds authority
+    assert operator2.request_recovery().result == ResultCode.NOT_AUTHORITY
+    assert unlisted.request_recovery().result == ResultCode.NOT_OPERATOR
+    target.wait(20)
+    assert state(target) == "SAFETY_ESTOPPED"
+    assert operator.request_recovery().result == ResultCode.ACCEPTED
+    target.wait(20)
+    assert state(target) == "SAFETY_RECOVERY_PENDING"
+
+
+@pytest.mark.req("SAFE-ESTOP")
+@pytest.mark.req("SAFE-RECOVERY")
+def test_a_recovery_request_while_the_button_is_held_is_estopped(
+    target: Any, operator: Any, probe: Any
+) -> None:
+    _driving(target, operator)
+    _press(target, probe("E-stop held: RECOVERY_REQUEST refused"))
+    assert operator.request_recovery().result == ResultCode.ESTOPPED
+    assert operator.confirm_recovery().result != ResultCode.ACCEPTED
+    target.wait(100)
+    assert state(target) == "SAFETY_ESTOPPED" and drive(target) == 0

@@ -144,6 +144,26 @@ def test_after_a_watchdog_estop_recovery_takes_reset_then_confirm(
 
 
 @pytest.mark.req("SAFE-WATCHDOG")
+@pytest.mark.req("SAFE-RECOVERY")
+@pytest.mark.emulator_only("stalls the control loop through the bench API")
+def test_after_a_watchdog_estop_the_holder_recovers_over_dtls(
+    target: Any, faults: Any, operator: Any, operator2: Any
+) -> None:
+    assert operator.velocity(0.3).result == ResultCode.ACCEPTED  # alice holds authority
+    faults.stall(1500)
+    target.wait(1600)
+    assert state(target) == "SAFETY_ESTOPPED"
+    assert operator.velocity(0.3).result == ResultCode.ESTOPPED
+    assert operator2.request_recovery().result == ResultCode.NOT_AUTHORITY
+    assert operator.request_recovery().result == ResultCode.ACCEPTED
+    target.wait(20)
+    assert state(target) == "SAFETY_RECOVERY_PENDING"
+    assert operator.confirm_recovery().result == ResultCode.ACCEPTED
+    target.wait(20)
+    assert state(target) == "SAFETY_NORMAL"
+
+
+@pytest.mark.req("SAFE-WATCHDOG")
 @pytest.mark.emulator_only("power-cycles the board and stalls its loop before the first tick")
 def test_watchdog_is_not_armed_before_the_first_feed(target: Any, faults: Any) -> None:
     target.actions.power_cycle()
