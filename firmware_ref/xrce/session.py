@@ -1252,9 +1252,10 @@ class Agent:
 
     def call_acknowledged(self, seq: int) -> bool:
         """True once the client acknowledged the message carrying service request ``seq``.
-        A request sent but unacknowledged when the client logged in again (its streams,
-        and with them the message, are gone) never reached the replier: it is safe, and
-        needed, to send it again; one acknowledged may have been carried out."""
+        A request still unacknowledged when the client logged in again went with the old
+        streams (a client that received it was live and acknowledges at the agent's next
+        HEARTBEAT, long before it could give the agent up): it is to be sent again. One
+        that was acknowledged may have been carried out, so it must not be repeated."""
         sent = self._calls.get(seq)
         if sent is None:
             return False
