@@ -8,7 +8,6 @@ same suites run on the loopback emulator and on a real bench.
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
 import tempfile
@@ -53,8 +52,14 @@ def pytest_configure(config: pytest.Config) -> None:
         raise pytest.UsageError(
             f"--target {spec!r}: use emu, emu-attach:READY_FILE or board:uart=...,host=..."
         )
-    worker = os.environ.get("PYTEST_XDIST_WORKER", "main")
-    config.stash[PART_KEY] = RunPart(worker=worker)
+    config.stash[PART_KEY] = RunPart(worker=_xdist_worker(config))
+
+
+def _xdist_worker(config: pytest.Config) -> str:
+    """This process's xdist worker id, or "main". Read from the config xdist gives its workers,
+    not from PYTEST_XDIST_WORKER: that variable leaks into any pytest a test runs itself."""
+    workerinput = getattr(config, "workerinput", None)
+    return str(workerinput["workerid"]) if isinstance(workerinput, dict) else "main"
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
@@ -120,7 +125,7 @@ def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
         if record is not None and record.nodeid not in seen:
             part.records.append(record)
     part.write(Path(folder) / "parts")
-    if part.worker == "main" or not os.environ.get("PYTEST_XDIST_WORKER"):
+    if part.worker == "main":  # the controller (or a plain run) renders; workers only record
         from rig.report import render_run
 
         render_run(Path(folder))
