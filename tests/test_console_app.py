@@ -406,7 +406,9 @@ def test_no_target_starts_a_real_time_emulator_and_quitting_stops_it(tmp_path: P
 def test_uart_link_shows_an_agent_only_when_the_host_side_talks(live: tuple[Any, ...]) -> None:
     async def body(rig: Rig) -> None:
         await rig.pilot.pause(1.5)
-        assert rig.backend.view().links.uart.startswith("no agent")
+        # no agent yet: the node keeps trying to log in (its session state, from the bench)
+        assert rig.backend.view().links.uart.startswith(("connecting, no agent",
+                                                         "disconnected, no agent"))
         target = rig.backend.target
         assert target is not None
         fd = os.open(target.info.uart, os.O_RDWR | os.O_NOCTTY)
@@ -416,8 +418,10 @@ def test_uart_link_shows_an_agent_only_when_the_host_side_talks(live: tuple[Any,
                 os.write(fd, b"\x7e\x00\x00" * 8)  # bytes from "an agent" (framing noise)
                 await rig.pilot.pause(0.3)
             assert int(rig.bench.counters()["uart"]["bytes_from_host"]) > before
-            await until(lambda: rig.backend.view().links.uart.startswith("agent "), 3,
+            await until(lambda: ", agent " in rig.backend.view().links.uart, 3,
                         "agent traffic shown")
+            # framing noise is traffic, not a session: the node is still not logged in
+            assert "session up" not in rig.backend.view().links.uart
         finally:
             os.close(fd)
 

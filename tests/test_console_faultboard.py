@@ -83,3 +83,17 @@ def test_teardown_releases_every_line(bench: tuple[LiveBackend, FakeSMBus]) -> N
     backend._do("fault", {"kind": "nfault", "driver": "rear"})
     backend._teardown()
     assert olat(bus) == (0, 0) and bus.closed
+
+
+def test_uart_line_shows_the_nodes_session_from_the_bench(
+    bench: tuple[LiveBackend, FakeSMBus],
+) -> None:
+    backend, _ = bench
+    uart = {"bytes_from_host": 10, "bytes_to_host": 900}
+    backend._poll_counters({"uart": uart, "uros": {"session": "connecting", "ready": False}}, 1.0)
+    assert backend.view().links.uart == "connecting, no agent 10/900 B"
+    uart = {"bytes_from_host": 500, "bytes_to_host": 4000}
+    backend._poll_counters({"uart": uart, "uros": {"session": "established", "ready": True}}, 1.5)
+    assert backend.view().links.uart == "session up, agent 500/4000 B"
+    backend._poll_counters({"uart": uart}, 2.0)  # a board: no bench, traffic only
+    assert backend.view().links.uart.endswith("500/4000 B in/out")

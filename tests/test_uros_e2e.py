@@ -94,6 +94,16 @@ def test_topics_and_services_over_the_pty(board: EmulatedBoard) -> None:
         assert 0 < stats["utilisation_in"] < 1
 
 
+def test_the_bench_api_reports_the_nodes_session(board: EmulatedBoard) -> None:
+    counters = make_handlers(board)["counters"]
+    with SerialAgent(board.ready()["uart"]) as agent:
+        agent.wait_for_graph()
+        uros = counters({})["uros"]
+        assert uros["session"] == "established" and uros["ready"] is True
+        assert uros["logins"] >= 1 and uros["boots"] >= 1
+    assert set(uros) == {"session", "ready", "logins", "lost", "boots"}  # nothing secret
+
+
 @pytest.mark.req("SAFE-CMDVEL-TIMEOUT")
 @pytest.mark.req("SAFE-RECOVERY")
 def test_drive_timeout_estop_and_confirm_over_the_pty(board: EmulatedBoard) -> None:

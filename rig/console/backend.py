@@ -252,8 +252,16 @@ class LiveBackend:
             self._uart_active_until = now + 2 * COUNTERS_EVERY_S
         self._uart_bytes = from_host
         state = "agent" if now < self._uart_active_until else "no agent"
+        line = f"{state} {from_host}/{to_host} B in/out"
+        uros = counters.get("uros")
+        if isinstance(uros, dict):
+            # the node's own XRCE session, from the emulator (36 columns at 80x24)
+            session = str(uros.get("session", "?"))
+            if session == "established":
+                session = "session up" if uros.get("ready") else "creating"
+            line = f"{session}, {state} {from_host}/{to_host} B"
         with self._lock:
-            self._builder.uart = f"{state} {from_host}/{to_host} B in/out"
+            self._builder.uart = line
 
     def _poll_dtls(self, now: float) -> None:
         target = self.target

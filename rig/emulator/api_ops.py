@@ -19,6 +19,7 @@ from firmware_ref.hal import US_PER_MS, SteppedClock
 from firmware_ref.safety.state import RequestResult, SafetyState
 from rig.emulator.bench_api import PROTOCOL_VERSION, BenchApiError
 from rig.emulator.board import EmulatedBoard
+from rig.emulator.uros_service import UrosService
 from rig.sim.relay import RelayFailure
 
 Handler = Callable[[dict[str, Any]], Any]
@@ -247,8 +248,12 @@ class BenchOps:
         b = self.board
         net = {} if b.net is None else b.net.stack.counters()
         uart = {} if b.uart is None else dict(vars(b.uart.counters))
+        uros = next(
+            (s.session_summary() for s in b.services if isinstance(s, UrosService)), None
+        )
         return {
             "net": net,
+            "uros": uros,
             "net_send_errors": 0 if b.net is None else b.net.send_errors,
             "uart": uart,
             "uart_rx_bytes": b.uart_rx_bytes,

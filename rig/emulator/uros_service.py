@@ -70,6 +70,20 @@ class UrosService:
             node.start()
             self.node = node
 
+    def session_summary(self) -> dict[str, Any]:
+        """The node's XRCE session as the bench sees it (no keys): login state, whether every
+        entity is created, and how often it logged in and lost the agent this boot."""
+        node = self.node
+        if node is None:
+            return {"session": "none", "ready": False, "logins": 0, "lost": 0, "boots": 0}
+        return {
+            "session": node.session.state.name.lower(),
+            "ready": node.ready,
+            "logins": node.stats.sessions,
+            "lost": node.stats.sessions_lost,
+            "boots": self.boots,
+        }
+
     def _received(self, data: bytes) -> None:
         # runs on the board thread (EmulatedBoard._uart_received posts it there)
         node = self.node
