@@ -438,7 +438,27 @@ class ClientConfig:
     reconnect_delay_us: int = 500 * US_PER_MS
 
 
-class ClientSession:
+class _SansIoEnd:
+    """What both ends hand their caller, h11-style: bytes to send and events to act on."""
+
+    _out: bytearray
+    _events: deque[Event]
+
+    def data_to_send(self) -> bytes:
+        out = bytes(self._out)
+        self._out.clear()
+        return out
+
+    def next_event(self) -> Event | None:
+        return self._events.popleft() if self._events else None
+
+    def events(self) -> list[Event]:
+        out = list(self._events)
+        self._events.clear()
+        return out
+
+
+class ClientSession(_SansIoEnd):
     """The micro-ROS client's XRCE session over a framed serial link."""
 
     def __init__(self, config: ClientConfig | None = None) -> None:
@@ -639,19 +659,6 @@ class ClientSession:
             self._ep.send_control([GetInfo(REQUEST_ID_PING, OBJECTID_AGENT, INFO_ACTIVITY)])
         self._drain_backlog(now_us)
         self._ep.flush(now_us)
-
-    def data_to_send(self) -> bytes:
-        out = bytes(self._out)
-        self._out.clear()
-        return out
-
-    def next_event(self) -> Event | None:
-        return self._events.popleft() if self._events else None
-
-    def events(self) -> list[Event]:
-        out = list(self._events)
-        self._events.clear()
-        return out
 
     def retransmissions(self) -> int:
         return self._ep.streams.retransmissions()
@@ -1093,7 +1100,7 @@ class AgentSession:
                 del self.pending_samples[reader]
 
 
-class Agent:
+class Agent(_SansIoEnd):
     """The XRCE agent core: accepts sessions on one framed link and routes their samples."""
 
     def __init__(
@@ -1149,19 +1156,6 @@ class Agent:
             if (d := stream.next_deadline_us()) is not None
         ]
         return min(deadlines) if deadlines else None
-
-    def data_to_send(self) -> bytes:
-        out = bytes(self._out)
-        self._out.clear()
-        return out
-
-    def next_event(self) -> Event | None:
-        return self._events.popleft() if self._events else None
-
-    def events(self) -> list[Event]:
-        out = list(self._events)
-        self._events.clear()
-        return out
 
     def retransmissions(self) -> int:
         return sum(s.retransmissions() for s in self.sessions.values())
