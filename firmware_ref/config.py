@@ -76,6 +76,9 @@ class FirmwareConfig:
     udp_telemetry_port: int = 9999
     telemetry_rate_hz: int = 20
     uart_baud: int = 921_600
+    # test-only faults the firmware makes in itself on a DTLS TEST_HOOK request (a stalled
+    # control loop); off in every shipped build
+    test_hooks: bool = False
 
     def __post_init__(self) -> None:
         for name in (

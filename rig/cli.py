@@ -16,6 +16,7 @@ from rig.errors import run_cli
 # name -> "module:attribute" of a click command
 COMMANDS: dict[str, str] = {
     "bench": "rig.commands.bench:bench",
+    "bench-host": "rig.commands.bench_host:bench_host",
     "benchmark": "rig.commands.benchmark:benchmark",
     "sim-demo": "rig.commands.sim_demo:sim_demo",
     "rom-server": "rig.commands.rom_server:rom_server",

@@ -64,6 +64,7 @@ class MessageType(enum.IntEnum):
     SET_SPEED_LIMIT = 0x05
     PING = 0x06
     RECOVERY_REQUEST = 0x07
+    TEST_HOOK = 0x08  # firmware built with CONFIG_ROBOT_TEST_HOOKS only (else NOT_ENABLED)
     REPLY = 0x81
     TELEMETRY = 0x82
 
@@ -85,6 +86,7 @@ class ResultCode(enum.IntEnum):
     REPLAYED = 11  # seq not newer than the last one seen in this session
     NOT_PENDING = 12  # recovery confirm while no recovery is pending
     REFUSED = 13  # refused for another reason (e.g. the plaintext channel is disabled)
+    NOT_ENABLED = 14  # a TEST_HOOK to a firmware built without CONFIG_ROBOT_TEST_HOOKS
 
 
 class WireSafetyState(enum.IntEnum):
@@ -202,6 +204,28 @@ class Ping:
     TYPE: ClassVar[MessageType] = MessageType.PING
 
 
+class TestHookKind(enum.IntEnum):
+    """What a TEST_HOOK asks the firmware to do to itself (a fault no bench makes)."""
+
+    PROBE = 0  # nothing: ACCEPTED tells the hooks are built in
+    STALL_CONTROL_LOOP = 1  # hold the control task for ``arg`` ms (the watchdog keeps counting)
+
+
+# Longest stall a TEST_HOOK may ask for (ms); the watchdog trips after 1000.
+MAX_TEST_HOOK_STALL_MS = 60_000
+
+
+@dataclass(frozen=True)
+class TestHook:
+    """A test-only fault the firmware makes in itself (CONFIG_ROBOT_TEST_HOOKS=y builds)."""
+
+    __test__ = False  # not a pytest test class
+    seq: int
+    hook: TestHookKind
+    arg: int = 0
+    TYPE: ClassVar[MessageType] = MessageType.TEST_HOOK
+
+
 @dataclass(frozen=True)
 class Reply:
     seq: int  # the request's seq (0 if the request's header was unreadable)
@@ -248,6 +272,7 @@ class Telemetry:
 
 Request = (
     Velocity | Release | SoftStop | RecoveryConfirm | RecoveryRequest | SetSpeedLimit | Ping
+    | TestHook
 )
 Message = Request | Reply | Telemetry
 REQUEST_TYPES = frozenset(
@@ -266,6 +291,7 @@ NO_COMMAND_AGE = 0xFFFF_FFFF
 _VELOCITY = struct.Struct("<fff")
 _SPEED = struct.Struct("<f")
 _PING = struct.Struct("<Q")
+_TEST_HOOK = struct.Struct("<B3xI")  # hook, reserved (0), arg
 _REPLY = struct.Struct("<BBBBfQ")
 _STR = struct.Struct(f"<B{SHORT_STRING_BYTES}s")
 _TELEMETRY = struct.Struct(
@@ -295,6 +321,7 @@ BODY_SIZE: dict[MessageType, int] = {
     MessageType.RECOVERY_REQUEST: 0,
     MessageType.SET_SPEED_LIMIT: _SPEED.size,
     MessageType.PING: _PING.size,
+    MessageType.TEST_HOOK: _TEST_HOOK.size,
     MessageType.REPLY: _REPLY.size,
     MessageType.TELEMETRY: _TELEMETRY.size + _TELEMETRY_WIFI.size,
 }
@@ -356,6 +383,8 @@ def encode(message: Message) -> bytes:
             if not 0 <= message.token < 1 << 64:
                 raise ValueError(f"ping token must fit in 64 bits, got {message.token}")
             body = _PING.pack(message.token)
+        case TestHook():
+            body = _TEST_HOOK.pack(int(message.hook), _u32(message.arg, "test hook arg"))
         case Reply():
             if not 0 <= message.request_type <= 0xFF:
                 raise ValueError(f"request type must be a byte, got {message.request_type}")
@@ -475,6 +504,13 @@ def decode(data: bytes) -> Message:
         case MessageType.PING:
             (token,) = _PING.unpack(body)
             return Ping(seq, token)
+        case MessageType.TEST_HOOK:
+            hook, arg = _TEST_HOOK.unpack(body)
+            if body[1:4] != b"\0\0\0":
+                raise MalformedMessage("TEST_HOOK reserved bytes must be zero", seq, raw_type)
+            return TestHook(
+                seq, TestHookKind(_enum(TestHookKind, hook, "test hook", seq, raw_type)), arg
+            )
         case MessageType.REPLY:
             req_type, result, flags, state, limit, token = _REPLY.unpack(body)
             if flags & ~int(ReplyFlag.HOLDS_AUTHORITY | ReplyFlag.RESUMED):

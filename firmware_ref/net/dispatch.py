@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 from firmware_ref.net import control_proto as cp
 from firmware_ref.net.authority import AuthorityDecision, AuthorityManager
-from firmware_ref.net.target import ControlTarget
+from firmware_ref.net.target import ControlTarget, TestHookTarget
 
 
 @dataclass
@@ -103,6 +103,9 @@ class ControlDispatcher:
             case cp.Release():
                 ok = self.authority.release(session)
                 return (cp.ResultCode.ACCEPTED if ok else cp.ResultCode.NOT_AUTHORITY), 0
+            case cp.TestHook() if source.startswith("udp:"):
+                # test hooks only over an authenticated channel, never plaintext
+                return cp.ResultCode.REFUSED, 0
         decision = self.authority.request(session, identity)
         if decision is AuthorityDecision.NOT_OPERATOR:
             self.counters.refused_authority += 1
@@ -120,6 +123,11 @@ class ControlDispatcher:
                 return target.confirm_reset(source), 0
             case cp.SetSpeedLimit():
                 return target.set_speed_limit(source, request.speed_limit_mps), 0
+            case cp.TestHook():
+                # authority-bearing: only the session driving the robot may fault it
+                if not isinstance(target, TestHookTarget):
+                    return cp.ResultCode.NOT_ENABLED, 0
+                return target.test_hook(source, int(request.hook), request.arg), 0
         raise AssertionError(request)  # pragma: no cover - every request type is matched
 
     def _error_reply(

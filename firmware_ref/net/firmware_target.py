@@ -10,7 +10,13 @@ import math
 from typing import Any
 
 from firmware_ref.firmware import Firmware
-from firmware_ref.net.control_proto import ResultCode, WireSafetyState, WireWifiState
+from firmware_ref.net.control_proto import (
+    MAX_TEST_HOOK_STALL_MS,
+    ResultCode,
+    TestHookKind,
+    WireSafetyState,
+    WireWifiState,
+)
 from firmware_ref.net.target import TargetStatus
 from firmware_ref.safety.clamp import SpeedLimitAboveCapError, SpeedLimitError
 from firmware_ref.safety.state import CmdVelResult, RequestResult, SafetyState
@@ -49,6 +55,20 @@ class FirmwareControlTarget:
 
     def __init__(self, firmware: Firmware) -> None:
         self.firmware = firmware
+
+    def test_hook(self, source: str, hook: int, arg: int) -> ResultCode:
+        """A TEST_HOOK request (docs/control-protocol.md): refused unless the build has
+        CONFIG_ROBOT_TEST_HOOKS=y; a stall holds the control task, the watchdog keeps counting."""
+        if not self.firmware.config.test_hooks:
+            return ResultCode.NOT_ENABLED
+        if hook == TestHookKind.PROBE:
+            return ResultCode.ACCEPTED
+        if hook == TestHookKind.STALL_CONTROL_LOOP:
+            if not 0 < arg <= MAX_TEST_HOOK_STALL_MS:
+                return ResultCode.INVALID_VALUE
+            self.firmware.stall_control_loop(float(arg))
+            return ResultCode.ACCEPTED
+        return ResultCode.INVALID_VALUE
 
     def cmd_vel(self, source: str, vx_mps: float, vy_mps: float, wz_radps: float) -> ResultCode:
         result = self.firmware.cmd_vel_callback(source, vx_mps, vy_mps, wz_radps)

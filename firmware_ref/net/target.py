@@ -77,6 +77,14 @@ class ControlTarget(Protocol):
     def status(self) -> TargetStatus: ...
 
 
+@runtime_checkable
+class TestHookTarget(Protocol):
+    """A target that may take TEST_HOOK requests (the firmware decides whether its build has
+    them: NOT_ENABLED without CONFIG_ROBOT_TEST_HOOKS); ``arg`` is the hook's argument."""
+
+    def test_hook(self, source: str, hook: int, arg: int) -> ResultCode: ...
+
+
 def _clip_u32(value: int) -> int:
     return max(0, min(value, 0xFFFF_FFFF))
 

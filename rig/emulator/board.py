@@ -171,6 +171,11 @@ class _GuardedTarget:
             return ResultCode.NOT_NORMAL
         return self._inner.soft_stop(source)
 
+    def test_hook(self, source: str, hook: int, arg: int) -> ResultCode:
+        if not self._alive(self._firmware):
+            return ResultCode.NOT_NORMAL
+        return self._inner.test_hook(source, hook, arg)
+
     def status(self) -> TargetStatus:
         return self._inner.status()
 
@@ -491,6 +496,18 @@ class EmulatedBoard:
             self.sim.mcp.power_on_reset()
             self.sim.ina.reset()
             self.sim.imu.power_on()
+
+    def power_off(self) -> None:
+        """The board's supply cut (a bench's supply switch): firmware off, radio down, until
+        :meth:`power_on`."""
+        with self.lock:
+            self._power_off_locked()
+            self.flash.flush()
+
+    def power_on(self) -> Firmware:
+        """Supply back: boot from flash, as after a power cycle."""
+        with self.lock:
+            return self._boot_locked()
 
     def power_cycle(self) -> Firmware:
         """Cut power and boot again from the flash (NVS is read afresh; injected physical

@@ -165,13 +165,15 @@ class SimBoard:
             ),
         )
         self._motor_supply_a = 0.0
+        # loads outside the board on the motor supply (a bench's load steps), in amps now
+        self._supply_loads: list[Callable[[], float]] = []
 
         # I2C chips
         self.mcp = SimMcp23017()
         self.ina = SimIna219(
             clock,
-            lambda: self._motor_supply_a,
-            lambda: self.battery.terminal_v(self._motor_supply_a + self.ina.injected_current_a()),
+            lambda: self._motor_supply_a + self.external_load_a(),
+            lambda: self.battery.terminal_v(self._drawn_a()),
         )
         self.imu = SimBno055(clock, self.world)
         self.bus.attach(MCP23017_ADDR, self.mcp)
@@ -226,8 +228,20 @@ class SimBoard:
             self._step(dt_s)
         self.mcp.sample_inputs()
 
+    def _drawn_a(self) -> float:
+        """Everything the pack delivers: motors, external loads, injected current."""
+        return self._motor_supply_a + self.external_load_a() + self.ina.injected_current_a()
+
+    def add_supply_load(self, amps: Callable[[], float]) -> None:
+        """Attach a load outside the board to the motor supply (``amps()`` asked at each
+        reading, so it switches exactly when it is switched); the INA219 sees it."""
+        self._supply_loads.append(amps)
+
+    def external_load_a(self) -> float:
+        return sum(load() for load in self._supply_loads)
+
     def _step(self, dt_s: float) -> None:
-        vbat = self.battery.terminal_v(self._motor_supply_a + self.ina.injected_current_a())
+        vbat = self.battery.terminal_v(self._drawn_a())
         vm = vbat if self.relay.motor_power_closed() else 0.0
         for drv in self.drivers:
             drv.step(dt_s, vm)
@@ -355,7 +369,7 @@ class SimBoard:
 
     @property
     def battery_voltage_v(self) -> float:
-        return self.battery.terminal_v(self._motor_supply_a + self.ina.injected_current_a())
+        return self.battery.terminal_v(self._drawn_a())
 
     @property
     def pose(self) -> Pose:
