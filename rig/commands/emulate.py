@@ -45,6 +45,10 @@ PORT = click.IntRange(0, 65535)
 @click.option("--wifi-aps", type=click.Path(dir_okay=False, path_type=Path),
               help='Simulated access points, JSON {"access_points": [{"ssid", "passphrase", '
               '"rssi_dbm", "auth", "channel"}]} (docs/wifi.md); default none.')
+@click.option("--as-board", is_flag=True,
+              help="Dress rehearsal of a real bench: no emulator bench API; a bench host with "
+                   "exactly a real one's ops (docs/bench-host.md) on a simulated fault and "
+                   "instrument board; the ready line adds board_target. Real clock only.")
 @click.option("-v", "--verbose", is_flag=True, help="Log every safety transition to stderr.")
 def emulate(
     state_dir: Path,
@@ -61,6 +65,7 @@ def emulate(
     no_pace: bool,
     seed: int,
     wifi_aps: Path | None,
+    as_board: bool,
     verbose: bool,
 ) -> None:
     """Run the reference firmware on the simulated board until SIGINT/SIGTERM.
@@ -84,6 +89,10 @@ def emulate(
     from rig.emulator.wifi_service import WifiService
 
     wifi = WifiService.from_files(wifi_aps, load_options(sdkconfig), seed)
+    if as_board:
+        from rig.bench_host.rehearsal import run_as_board
+
+        sys.exit(run_as_board(options, services=[*default_services(), wifi]))
     sys.exit(run_emulator(options, services=[*default_services(), wifi]))
 
 
