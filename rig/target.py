@@ -559,6 +559,27 @@ class BoardFaults:
     def current(self, amps: float) -> dict[str, Any]:
         return self._fault("current", amps=amps)
 
+    # the emulator's other kinds, refused unless the bench says it can make them
+    def current_ramp(self, start_a: float, end_a: float, ms: float) -> dict[str, Any]:
+        return self._fault("current_ramp", start_a=start_a, end_a=end_a, ms=ms)
+
+    def brownout(self, volts: float, ms: float | None = None) -> dict[str, Any]:
+        return self._fault("brownout", volts=volts, ms=ms)
+
+    def i2c_nack(self, address: int | str, transactions: int | None = None) -> dict[str, Any]:
+        return self._fault("i2c_nack", address=address, transactions=transactions)
+
+    def obstacle(self, distance_m: float | None) -> dict[str, Any]:
+        return self._fault("obstacle", distance_m=distance_m)
+
+    def uart(self, bit_error_rate: float = 0.0, drop_rate: float = 0.0,
+             pause_ms: float = 0.0) -> dict[str, Any]:
+        return self._fault("uart", bit_error_rate=bit_error_rate, drop_rate=drop_rate,
+                           pause_ms=pause_ms)
+
+    def jam(self, motor: int) -> dict[str, Any]:
+        return self._fault("jam", motor=motor)
+
     def load(self, step: str | None) -> dict[str, Any]:
         self.target.require(FAULTS, "switch a load step")
         result: dict[str, Any] = self.target.bench().call("load", step=step)

@@ -1,0 +1,147 @@
+"""``rig emulate --as-board``: the ready line, and a BoardTarget built from its board_target
+injecting a fault and observing it through the instruments and the board's own channels."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import pytest
+
+from firmware_ref.net import control_proto as cp
+from provisioning.flasher import EsptoolBoard
+from provisioning.flow import ProvisionRequest, provision_board
+from rig.bench_host.rehearsal import BoardRehearsal
+from rig.emulator.board import EmulatorError, EmulatorOptions, PortPlan
+from rig.links.dtls_client import load_credentials
+from rig.target import (
+    GROUND_TRUTH,
+    STEPPED_CLOCK,
+    BoardTarget,
+    MissingCapability,
+    ReadyInfo,
+    SpawnedEmulator,
+    parse_board_spec,
+)
+
+
+def until(cond: Callable[[], bool], timeout_s: float = 10.0, what: str = "") -> None:
+    deadline = time.monotonic() + timeout_s
+    while not cond():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out waiting for {what}")
+        time.sleep(0.05)
+
+
+@pytest.fixture
+def rehearsal(tmp_path: Path) -> Iterator[tuple[BoardRehearsal, Path]]:
+    options = EmulatorOptions(state_dir=tmp_path / "board", clock="real",
+                              ports=PortPlan.from_base(0), pace=False)
+    creds = tmp_path / "creds.json"
+    with BoardRehearsal(options, services=[]) as r:
+        with EsptoolBoard(r.ready()["rom"]) as rom:
+            provision_board(rom, ProvisionRequest(operator_names=("alice", "bob"),
+                                                  credentials_out=creds, force=True))
+        until(lambda: r.board.settings.provisioned and r.board.firmware is not None,
+              what="the board to boot provisioned")
+        yield r, creds
+
+
+def test_fault_injection_observed_through_instruments_and_dtls(
+        rehearsal: tuple[BoardRehearsal, Path]) -> None:
+    r, creds = rehearsal
+    ready = r.ready()
+    assert ready["control"] is None and ready["as_board"] is True
+    spec = ready["board_target"]
+    assert spec.startswith("board:") and f"bench={ready['bench_host']}" in spec
+    target = BoardTarget(parse_board_spec(spec.removeprefix("board:")),
+                         credentials=load_credentials(creds))
+    try:
+        assert not target.is_emulator and STEPPED_CLOCK not in target.capabilities
+        assert {"instruments", "power_control", "estop_actuator"} <= target.capabilities
+        with pytest.raises(MissingCapability) as info:
+            target.ground_truth()
+        assert info.value.capability == GROUND_TRUTH
+        start = target.strategy().to_normal(load_credentials(creds))
+        assert start["state"] == "SAFETY_NORMAL" and start["provisioned"] is True
+        instruments = target.instruments()
+        assert instruments.senses()["motor_supply"] is True
+
+        target.actions.estop_press()
+        until(lambda: not instruments.senses()["motor_supply"], what="motor supply to drop")
+        assert instruments.senses()["estop_loop_closed"] is False
+        assert target.wait_telemetry_state("SAFETY_ESTOPPED", 5.0) == "SAFETY_ESTOPPED"
+        target.actions.estop_release()
+        assert target.wait_telemetry_state("SAFETY_RECOVERY_PENDING", 5.0)
+        with target.dtls_client(load_credentials(creds), identity="op-alice") as client:
+            client.connect()
+            assert client.confirm_recovery().result is cp.ResultCode.ACCEPTED
+            client.release()
+        assert target.wait_telemetry_state("SAFETY_NORMAL", 5.0) == "SAFETY_NORMAL"
+        until(lambda: instruments.senses()["motor_supply"], what="motor supply back")
+
+        # a power cycle through the DUT supply switch: the board boots again
+        boots = r.board.boots
+        target.actions.power_cycle(off_ms=200)
+        assert r.board.boots == boots + 1
+        assert target.wait_telemetry_state("SAFETY_NORMAL", 10.0) == "SAFETY_NORMAL"
+
+        # a stall needs the firmware's test hook, which this build does not have
+        with pytest.raises(MissingCapability, match="test_hooks"):
+            target.faults.stall(1500)
+        with pytest.raises(MissingCapability, match="fault:brownout"):
+            target.faults.brownout(3.0)
+    finally:
+        target.close()
+
+
+def test_test_hook_stall_trips_the_watchdog_when_built_in(tmp_path: Path) -> None:
+    from firmware_ref.config import FirmwareConfig
+
+    options = EmulatorOptions(state_dir=tmp_path / "board", clock="real",
+                              ports=PortPlan.from_base(0), pace=False,
+                              config=FirmwareConfig(test_hooks=True))
+    creds = tmp_path / "creds.json"
+    with BoardRehearsal(options, services=[]) as r:
+        with EsptoolBoard(r.ready()["rom"]) as rom:
+            provision_board(rom, ProvisionRequest(operator_names=("alice",),
+                                                  credentials_out=creds, force=True))
+        until(lambda: r.board.settings.provisioned and r.board.firmware is not None,
+              what="the board to boot provisioned")
+        spec = r.ready()["board_target"]
+        assert "hooks=1" in spec
+        target = BoardTarget(parse_board_spec(spec.removeprefix("board:")),
+                             credentials=load_credentials(creds))
+        try:
+            assert "stall" in target.fault_kinds
+            assert target.wait_telemetry_state("SAFETY_NORMAL", 10.0)
+            target.faults.stall(1500)
+            assert target.wait_telemetry_state("SAFETY_ESTOPPED", 5.0) == "SAFETY_ESTOPPED"
+        finally:
+            target.close()
+
+
+def test_as_board_needs_the_real_clock(tmp_path: Path) -> None:
+    options = EmulatorOptions(state_dir=tmp_path, clock="stepped", ports=PortPlan.from_base(0))
+    with pytest.raises(EmulatorError, match="wall clock"):
+        BoardRehearsal(options, services=[])
+
+
+def test_rig_emulate_as_board_ready_line(tmp_path: Path) -> None:
+    emu = SpawnedEmulator.start(tmp_path / "b", clock="real", extra_args=["--as-board", "--no-pace"],
+                                stderr=subprocess.DEVNULL)
+    try:
+        info: ReadyInfo = emu.info
+        assert info.control is None and info.extra["as_board"] is True
+        board = parse_board_spec(str(info.extra["board_target"]).removeprefix("board:"))
+        assert (board.uart, board.rom, board.dtls_port) == (info.uart, info.rom, info.dtls_port)
+        assert board.extra["bench"] == info.extra["bench_host"]
+    finally:
+        emu.close()
+    proc = subprocess.run([sys.executable, "-m", "rig", "emulate", "--state-dir", str(tmp_path / "c"),
+                           "--port-base", "0", "--clock", "stepped", "--as-board"],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode != 0 and "wall clock" in proc.stderr

@@ -1,0 +1,82 @@
+"""The bench host's op set and refusals (rig/bench_host), on the simulated bench, over TCP."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from rig.bench_host.ops import REFUSED_FAULTS, REFUSED_OPS
+from rig.bench_host.server import BenchHost
+from rig.emulator.bench_api import BenchApiError, BenchClient, Dispatcher, encode_request
+from rig.faultboard import FaultBoard
+from rig.sim.bench_board import SimBenchBoard
+from rig.sim.runner import SimRunner
+
+# the contract of docs/bench-host.md
+SERVED = ["estop", "fault", "fault_clear", "hello", "instruments", "load", "outputs", "power",
+          "power_cycle", "release_all", "senses", "supply"]
+
+
+@pytest.fixture
+def host() -> BenchHost:
+    runner = SimRunner(button_bounce=False)
+    bench = SimBenchBoard(runner.board)
+    runner.boot()
+    runner.run_for_ms(300)
+    return BenchHost(FaultBoard(bench.smbus()))
+
+
+def call(host: BenchHost, op: str, **args: object) -> dict[str, object]:
+    reply: dict[str, object] = json.loads(
+        Dispatcher(host.ops.handlers()).handle_line(encode_request(1, op, args)))
+    return reply
+
+
+def test_op_set_is_the_documented_one(host: BenchHost) -> None:
+    hello = call(host, "hello")["result"]
+    assert isinstance(hello, dict)
+    assert hello["ops"] == SERVED
+    assert hello["clock"] == "real" and hello["fault_kinds"] == ["relay", "nfault", "current"]
+    assert set(hello["refused_ops"]) == set(REFUSED_OPS)
+
+
+@pytest.mark.parametrize("op", sorted(REFUSED_OPS))
+def test_every_op_a_bench_lacks_is_refused_naming_the_capability(host: BenchHost, op: str) -> None:
+    reply = call(host, op)
+    assert reply["ok"] is False
+    assert f"lacks the capability {REFUSED_OPS[op][0]!r}" in str(reply["error"])
+
+
+@pytest.mark.parametrize("kind", sorted(REFUSED_FAULTS))
+def test_faults_a_bench_cannot_make_are_refused(host: BenchHost, kind: str) -> None:
+    reply = call(host, "fault", kind=kind, ms=100)
+    assert reply["ok"] is False and REFUSED_FAULTS[kind][0] in str(reply["error"])
+    assert call(host, "fault_clear", kind=kind)["ok"] is True
+
+
+def test_bench_ops_drive_the_board_and_bad_args_are_clear(host: BenchHost) -> None:
+    assert call(host, "estop", action="press")["result"] == {"button_pressed": True,
+                                                             "loop_open": True}
+    assert call(host, "outputs")["result"]["estop_loop_open"] is True  # type: ignore[index]
+    assert "release" in str(call(host, "estop", action="hold")["error"])
+    assert "in ms, not control cycles" in str(
+        call(host, "fault", kind="nfault", driver="front", cycles=3)["error"])
+    assert "fixed load steps" in str(
+        call(host, "fault", kind="current", start_a=0, end_a=6, ms=100)["error"])
+    loaded = call(host, "load", step="thermal_warning")["result"]
+    assert isinstance(loaded, dict) and loaded["load"] == "thermal_warning"
+    released = call(host, "release_all")["result"]
+    assert isinstance(released, dict) and released["latches"] == [0, 0]
+
+
+def test_served_over_tcp(host: BenchHost) -> None:
+    host.start()
+    try:
+        assert host.ready()["ops"] == SERVED
+        with BenchClient(host.address, timeout_s=10) as client:
+            assert client.call("senses")["estop_loop_closed"] is True
+            with pytest.raises(BenchApiError, match="stepped_clock"):
+                client.call("advance", ms=10)
+    finally:
+        host.stop()
