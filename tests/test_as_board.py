@@ -131,8 +131,8 @@ def test_as_board_needs_the_real_clock(tmp_path: Path) -> None:
 
 
 def test_rig_emulate_as_board_ready_line(tmp_path: Path) -> None:
-    emu = SpawnedEmulator.start(tmp_path / "b", clock="real", extra_args=["--as-board", "--no-pace"],
-                                stderr=subprocess.DEVNULL)
+    emu = SpawnedEmulator.start(tmp_path / "b", clock="real",
+                                extra_args=["--as-board", "--no-pace"], stderr=subprocess.DEVNULL)
     try:
         info: ReadyInfo = emu.info
         assert info.control is None and info.extra["as_board"] is True
@@ -141,7 +141,8 @@ def test_rig_emulate_as_board_ready_line(tmp_path: Path) -> None:
         assert board.extra["bench"] == info.extra["bench_host"]
     finally:
         emu.close()
-    proc = subprocess.run([sys.executable, "-m", "rig", "emulate", "--state-dir", str(tmp_path / "c"),
-                           "--port-base", "0", "--clock", "stepped", "--as-board"],
+    proc = subprocess.run([sys.executable, "-m", "rig", "emulate", "--state-dir",
+                           str(tmp_path / "c"), "--port-base", "0", "--clock", "stepped",
+                           "--as-board"],
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode != 0 and "wall clock" in proc.stderr
