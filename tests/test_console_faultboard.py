@@ -23,6 +23,13 @@ class FakeSMBus:
     def read_byte_data(self, addr: int, reg: int) -> int:
         return self.regs.get((addr, reg), 0xFF)
 
+    # the fault and instrument board's current monitor (INA219, 16-bit registers)
+    def read_i2c_block_data(self, addr: int, reg: int, length: int) -> list[int]:
+        return [0] * length
+
+    def write_i2c_block_data(self, addr: int, reg: int, data: list[int]) -> None:
+        self.regs[(addr, reg)] = data[0] << 8 | data[1]
+
     def close(self) -> None:
         self.closed = True
 
@@ -59,7 +66,7 @@ def test_fault_panel_drives_the_wired_lines(bench: tuple[LiveBackend, FakeSMBus]
     backend, bus = bench
     backend._do("fault", {"kind": "relay", "channel": "K1", "mode": "stuck_open"})
     backend._do("fault", {"kind": "nfault", "driver": "front"})
-    backend._do("fault", {"kind": "current", "amps": 4.0})
+    backend._do("fault", {"kind": "current", "amps": 6.0})  # the over-current load step
     a, b = olat(bus)
     assert a == (1 << 3) | (1 << 0) and b == 0b01
     backend._do("fault_clear", {"kind": "relay"})

@@ -27,6 +27,7 @@ requests = st.one_of(
     st.builds(cp.RecoveryRequest, u32),
     st.builds(cp.SetSpeedLimit, u32, f32),
     st.builds(cp.Ping, u32, u64),
+    st.builds(cp.TestHook, u32, st.sampled_from(cp.TestHookKind), u32),
 )
 replies = st.builds(
     cp.Reply,
@@ -125,6 +126,17 @@ def test_velocity_layout_is_little_endian_and_fixed() -> None:
     assert len(data) == 20
 
 
+def test_test_hook_layout_and_strictness() -> None:
+    data = cp.encode(cp.TestHook(5, cp.TestHookKind.STALL_CONTROL_LOOP, 1500))
+    assert data[3] == 0x08 and data[8] == 1 and data[9:12] == bytes(3)
+    assert struct.unpack("<I", data[12:]) == (1500,)
+    assert cp.decode(data) == cp.TestHook(5, cp.TestHookKind.STALL_CONTROL_LOOP, 1500)
+    with pytest.raises(cp.MalformedMessage, match="reserved"):
+        cp.decode(data[:9] + b"\x01" + data[10:])
+    with pytest.raises(cp.MalformedMessage, match="test hook"):
+        cp.decode(data[:8] + b"\x09" + data[9:])
+
+
 def test_sizes_documented_in_the_protocol_doc() -> None:
     # docs/control-protocol.md lists these totals; keep both in step
     totals = {t.name: cp.HEADER_SIZE + n for t, n in cp.BODY_SIZE.items()}
@@ -136,6 +148,7 @@ def test_sizes_documented_in_the_protocol_doc() -> None:
         "RECOVERY_REQUEST": 8,
         "SET_SPEED_LIMIT": 12,
         "PING": 16,
+        "TEST_HOOK": 16,
         "REPLY": 24,
         "TELEMETRY": 248,
     }
