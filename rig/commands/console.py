@@ -19,7 +19,13 @@ from rig.target import AttachedEmulator, BoardTarget, SpawnedEmulator, Target, p
 
 def target_factory(spec: str | None) -> tuple[Callable[[], Target], str]:
     """A callable that opens the target (run on the backend thread) and a name for the screen."""
-    if spec is None or spec == "emu":
+    if spec is None or spec == "auto":
+        from rig.target import resolve_auto
+
+        choice = resolve_auto()
+        print(choice.reason, file=sys.stderr)  # before the screen opens: why this target
+        spec = choice.spec
+    if spec == "emu":
         # the emulator's stderr would draw over the screen
         return (lambda: SpawnedEmulator.start(clock="real", stderr=subprocess.DEVNULL)), "emu"
     kind, sep, rest = spec.partition(":")
@@ -35,8 +41,10 @@ def target_factory(spec: str | None) -> tuple[Callable[[], Target], str]:
 
 
 @click.command("console")
-@click.option("--target", "target_spec", metavar="emu|emu-attach:FILE|board:uart=..,host=..",
-              help="What to drive (default: start a loopback emulator in real time).")
+@click.option("--target", "target_spec",
+              metavar="auto|emu|emu-attach:FILE|board:uart=..,host=..",
+              help="What to drive (default auto: rig-bench.toml / $RIG_BENCH, else an ESP32-S3 "
+                   "on USB, else a loopback emulator in real time).")
 @click.option("--credentials", type=click.Path(dir_okay=False, path_type=Path),
               help="provision-keys credentials file (DTLS control); else provision from the "
                    "console (k).")
