@@ -80,3 +80,15 @@ def test_served_over_tcp(host: BenchHost) -> None:
                 client.call("advance", ms=10)
     finally:
         host.stop()
+
+
+def test_rig_bench_host_without_a_bus_is_a_one_line_error() -> None:
+    import subprocess
+    import sys
+
+    proc = subprocess.run([sys.executable, "-m", "rig", "bench-host", "--i2c", "i2c-250"],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 1
+    assert proc.stderr.strip().splitlines() == [
+        "error: cannot open /dev/i2c-250: No such file or directory (is the I2C interface "
+        "enabled and the user in the i2c group?)"]
