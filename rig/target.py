@@ -681,6 +681,7 @@ class BoardTarget(Target):
         self.credentials = credentials
         self._caller: BenchCaller | None = None
         self._hello: dict[str, Any] | None = None
+        self._listener: TelemetryListener | None = None
 
     @property
     def bench_configured(self) -> bool:
@@ -757,20 +758,30 @@ class BoardTarget(Target):
         time.sleep(ms / 1000)
 
     # -- the board's own channels --------------------------------------------------------------
+    def telemetry_listener(self) -> TelemetryListener:
+        """The one listener on the board's telemetry port (a second socket on the same UDP
+        port would get none, or half, of the datagrams): shared by the suites and this
+        target's own state waits, opened again if someone closed it."""
+        if self._listener is None or self._listener.closed:
+            self._listener = super().telemetry_listener()
+        return self._listener
+
     def telemetry_state(self, timeout_s: float = 2.0) -> str | None:
         """The safety state in the board's next UDP telemetry datagram (None: none came)."""
-        with self.telemetry_listener() as listener:
-            message = listener.receive(timeout_s)
+        listener = self.telemetry_listener()
+        listener.drain()
+        message = listener.receive(timeout_s)
         return None if message is None else message.state.name
 
     def wait_telemetry_state(self, state: str, timeout_s: float) -> str | None:
         """Listen to telemetry until it reports ``state``; None if it did not in time."""
         deadline = time.monotonic() + timeout_s
-        with self.telemetry_listener() as listener:
-            while (left := deadline - time.monotonic()) > 0:
-                message = listener.receive(min(left, 1.0))
-                if message is not None and message.state.name == state:
-                    return state
+        listener = self.telemetry_listener()
+        listener.drain()
+        while (left := deadline - time.monotonic()) > 0:
+            message = listener.receive(min(left, 1.0))
+            if message is not None and message.state.name == state:
+                return state
         return None
 
     def test_hook_stall(self, ms: float) -> str:
@@ -794,6 +805,9 @@ class BoardTarget(Target):
         if self._caller is not None:
             self._caller.close()
             self._caller = None
+        if self._listener is not None:
+            self._listener.close()
+            self._listener = None
         super().close()
 
 
@@ -880,9 +894,10 @@ def find_usb_board(ports: Iterable[PortLike],
     says ESP32-S3: (device, why) or (None, why not)."""
     seen: list[str] = []
     for port in ports:
+        if port.vid is None or port.pid is None:
+            continue  # not a USB port
         ids = (port.vid, port.pid)
-        name = "Espressif USB-Serial/JTAG" if ids == ESPRESSIF_USB_JTAG else USB_BRIDGES.get(
-            ids)  # type: ignore[arg-type]
+        name = "Espressif USB-Serial/JTAG" if ids == ESPRESSIF_USB_JTAG else USB_BRIDGES.get(ids)
         if name is None:
             continue
         chip = probe(port.device)

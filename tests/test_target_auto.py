@@ -120,3 +120,16 @@ def test_auto_falls_back_to_the_emulator_saying_why(tmp_path: Path) -> None:
     assert "ROM loader says nothing" in choice.reason and "\n" not in choice.reason
     empty = resolve_auto(cwd=tmp_path, env={}, ports=list, probe=no_probe)
     assert empty.spec == "emu" and "no port with its USB ids" in empty.reason
+
+
+def test_a_board_shares_one_telemetry_listener_and_reopens_a_closed_one() -> None:
+    target = BoardTarget(parse_board_spec("uart=/dev/null,host=127.0.0.1,telemetry_port=0"))
+    try:
+        first = target.telemetry_listener()
+        assert target.telemetry_listener() is first
+        first.close()  # as the plugin does at the end of its session
+        again = target.telemetry_listener()
+        assert again is not first and not again.closed
+    finally:
+        target.close()
+    assert again.closed

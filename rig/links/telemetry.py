@@ -126,6 +126,10 @@ class TelemetryListener:
             undecodable=self.undecodable - undecodable_before,
         )
 
+    @property
+    def closed(self) -> bool:
+        return self._sock.fileno() < 0
+
     def close(self) -> None:
         self._sock.close()
 
