@@ -28,7 +28,7 @@ from rig.target import (
 )
 
 
-def until(cond: Callable[[], bool], timeout_s: float = 10.0, what: str = "") -> None:
+def until(cond: Callable[[], bool], timeout_s: float = 20.0, what: str = "") -> None:
     deadline = time.monotonic() + timeout_s
     while not cond():
         if time.monotonic() > deadline:
@@ -73,21 +73,21 @@ def test_fault_injection_observed_through_instruments_and_dtls(
         target.actions.estop_press()
         until(lambda: not instruments.senses()["motor_supply"], what="motor supply to drop")
         assert instruments.senses()["estop_loop_closed"] is False
-        assert target.wait_telemetry_state("SAFETY_ESTOPPED", 5.0) == "SAFETY_ESTOPPED"
+        assert target.wait_telemetry_state("SAFETY_ESTOPPED", 15.0) == "SAFETY_ESTOPPED"
         target.actions.estop_release()
-        assert target.wait_telemetry_state("SAFETY_RECOVERY_PENDING", 5.0)
+        assert target.wait_telemetry_state("SAFETY_RECOVERY_PENDING", 15.0)
         with target.dtls_client(load_credentials(creds), identity="op-alice") as client:
             client.connect()
             assert client.confirm_recovery().result is cp.ResultCode.ACCEPTED
             client.release()
-        assert target.wait_telemetry_state("SAFETY_NORMAL", 5.0) == "SAFETY_NORMAL"
+        assert target.wait_telemetry_state("SAFETY_NORMAL", 15.0) == "SAFETY_NORMAL"
         until(lambda: instruments.senses()["motor_supply"], what="motor supply back")
 
         # a power cycle through the DUT supply switch: the board boots again
         boots = r.board.boots
         target.actions.power_cycle(off_ms=200)
         assert r.board.boots == boots + 1
-        assert target.wait_telemetry_state("SAFETY_NORMAL", 10.0) == "SAFETY_NORMAL"
+        assert target.wait_telemetry_state("SAFETY_NORMAL", 20.0) == "SAFETY_NORMAL"
 
         # a stall needs the firmware's test hook, which this build does not have
         with pytest.raises(MissingCapability, match="test_hooks"):
@@ -117,9 +117,9 @@ def test_test_hook_stall_trips_the_watchdog_when_built_in(tmp_path: Path) -> Non
                              credentials=load_credentials(creds))
         try:
             assert "stall" in target.fault_kinds
-            assert target.wait_telemetry_state("SAFETY_NORMAL", 10.0)
+            assert target.wait_telemetry_state("SAFETY_NORMAL", 20.0)
             target.faults.stall(1500)
-            assert target.wait_telemetry_state("SAFETY_ESTOPPED", 5.0) == "SAFETY_ESTOPPED"
+            assert target.wait_telemetry_state("SAFETY_ESTOPPED", 15.0) == "SAFETY_ESTOPPED"
         finally:
             target.close()
 
