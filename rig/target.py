@@ -873,16 +873,20 @@ def board_spec_from_file(path: Path) -> str:
 def esptool_chip_name(port: str) -> str | None:
     """The chip the ROM loader on ``port`` reports (esptool's detect_chip), then a reset back
     into the firmware; None if no ROM loader answered."""
+    import io
+
     import esptool
 
     try:
-        chip = esptool.detect_chip(port, connect_attempts=2)
+        # esptool narrates on stdout; a caller's stdout may be a ready line or a screen
+        with contextlib.redirect_stdout(io.StringIO()):
+            chip = esptool.detect_chip(port, connect_attempts=2)
     except Exception:  # esptool raises FatalError, OSError, SerialException... on a silent port
         return None
     try:
         return str(chip.CHIP_NAME)
     finally:
-        with contextlib.suppress(Exception):
+        with contextlib.suppress(Exception), contextlib.redirect_stdout(io.StringIO()):
             chip.hard_reset()
         with contextlib.suppress(Exception):
             chip._port.close()

@@ -92,3 +92,12 @@ def test_rig_bench_host_without_a_bus_is_a_one_line_error() -> None:
     assert proc.stderr.strip().splitlines() == [
         "error: cannot open /dev/i2c-250: No such file or directory (is the I2C interface "
         "enabled and the user in the i2c group?)"]
+
+
+def test_a_bench_without_senses_offers_no_instruments() -> None:
+    runner = SimRunner()
+    bench = SimBenchBoard(runner.board)
+    host = BenchHost(FaultBoard(bench.smbus(), sense_address=None))
+    hello = call(host, "hello")["result"]
+    assert isinstance(hello, dict) and "instruments" not in hello["capabilities"]
+    assert "no sense inputs" in str(call(host, "senses")["error"])

@@ -121,6 +121,13 @@ class BenchHostOps:
         return run
 
     @property
+    def capabilities(self) -> list[str]:
+        """What this bench offers; no instruments without the sense chip and the monitor."""
+        board = self.board
+        has_instruments = board.sense_address is not None and board.monitor_address is not None
+        return [c for c in CAPABILITIES if c != "instruments" or has_instruments]
+
+    @property
     def served_ops(self) -> list[str]:
         return sorted(set(self.handlers()) - set(REFUSED_OPS))
 
@@ -134,7 +141,7 @@ class BenchHostOps:
             "ops": self.served_ops,
             "refused_ops": sorted(REFUSED_OPS),
             "fault_kinds": list(FAULT_KINDS),
-            "capabilities": list(CAPABILITIES),
+            "capabilities": self.capabilities,
             "load_steps": {s.name: {"ohms": s.ohms, "nominal_a": round(s.nominal_a(), 3)}
                            for s in LOAD_STEPS.values()},
             "senses": board.sense_address is not None,
