@@ -10,11 +10,13 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
+from test_bench_host import SERVED
 
 from firmware_ref.net import control_proto as cp
 from provisioning.flasher import EsptoolBoard
 from provisioning.flow import ProvisionRequest, provision_board
 from rig.bench_host.rehearsal import BoardRehearsal
+from rig.emulator.bench_api import BenchApiError, BenchClient
 from rig.emulator.board import EmulatorError, EmulatorOptions, PortPlan
 from rig.links.dtls_client import load_credentials
 from rig.target import (
@@ -139,6 +141,14 @@ def test_rig_emulate_as_board_ready_line(tmp_path: Path) -> None:
         board = parse_board_spec(str(info.extra["board_target"]).removeprefix("board:"))
         assert (board.uart, board.rom, board.dtls_port) == (info.uart, info.rom, info.dtls_port)
         assert board.extra["bench"] == info.extra["bench_host"]
+        # exactly a real bench host's ops, even with every emulator service running
+        with BenchClient(str(info.extra["bench_host"]), timeout_s=30) as client:
+            assert client.call("hello")["ops"] == SERVED
+            for op, capability in (("status", "ground_truth"), ("advance", "stepped_clock"),
+                                   ("wifi_status", "simulated_radio"),
+                                   ("counters", "firmware_internals")):
+                with pytest.raises(BenchApiError, match=f"lacks the capability '{capability}'"):
+                    client.call(op)
     finally:
         emu.close()
     proc = subprocess.run([sys.executable, "-m", "rig", "emulate", "--state-dir",
