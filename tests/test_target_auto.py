@@ -133,3 +133,28 @@ def test_a_board_shares_one_telemetry_listener_and_reopens_a_closed_one() -> Non
     finally:
         target.close()
     assert again.closed
+
+
+def test_emulator_instruments_read_like_the_benchs(tmp_path: Path) -> None:
+    from rig.emulator.board import EmulatorOptions, PortPlan
+    from rig.emulator.process import InProcessEmulator
+
+    options = EmulatorOptions(state_dir=tmp_path, clock="stepped", ports=PortPlan.from_base(0),
+                              pace=False)
+    with InProcessEmulator(options, services=[]) as emu:
+        target = emu.target()
+        try:
+            target.wait(300)
+            instruments = target.instruments()
+            senses = instruments.senses()
+            assert senses["motor_supply"] and senses["estop_loop_closed"]
+            assert set(senses["motors"].values()) == {"stopped"}
+            assert instruments.supply()["bus_v"] == pytest.approx(7.4, abs=0.1)
+            target.actions.estop_press()
+            target.wait(100)
+            senses = target.instruments().senses()
+            assert not senses["motor_supply"] and not senses["estop_loop_closed"]
+            assert target.strategy().to_normal()["state"] == "SAFETY_NORMAL"
+            assert target.instruments().senses()["motor_supply"]
+        finally:
+            target.close()
