@@ -10,6 +10,7 @@ from __future__ import annotations
 import os
 import sys
 from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -26,7 +27,7 @@ from provisioning.flow import (
     dry_run,
     provision_board,
 )
-from provisioning.identity import MacAddress
+from provisioning.identity import MacAddress, robot_identity
 from provisioning.inspect import (
     Source,
     inspect_bytes,
@@ -36,6 +37,8 @@ from provisioning.inspect import (
     render_text,
 )
 from provisioning.keys import DEFAULT_KEY_BYTES
+from provisioning.paths import HOME_ENV, default_credentials, default_image
+from provisioning.target import parse_target
 from provisioning.validate import (
     read_operators_file,
     validate_passphrase,
@@ -166,6 +169,9 @@ CONTEXT = {"help_option_names": ["-h", "--help"], "max_content_width": 100}
 
 @click.group(invoke_without_command=True, context_settings=CONTEXT)
 @click.option("--port", "-p", metavar="PORT", help="Serial device or pyserial URL (socket://HOST:N).")
+@click.option("--target", metavar="emu-attach:FILE|board:uart=..,host=..,rom=PORT",
+              help="The board as the rig commands name it: its ROM port, DTLS port, host and "
+                   "MAC come from it (instead of --port, --dtls-port, --host, --mac).")
 @click.option("--baud", "-b", type=click.IntRange(9600, 5_000_000), default=None,
               help="Switch to this baud rate after connecting (default: stay at 115200).")
 @click.option("--wifi-ssid", metavar="SSID", help="Station SSID (1-32 bytes UTF-8).")
@@ -184,15 +190,18 @@ CONTEXT = {"help_option_names": ["-h", "--help"], "max_content_width": 100}
 @click.option("--key-bytes", type=int, default=DEFAULT_KEY_BYTES, show_default=True,
               help="PSK length in bytes (16..64).")
 @click.option("--credentials-out", type=click.Path(dir_okay=False, path_type=Path),
-              help="Write the client credentials JSON here (mode 0600).")
+              help="Write the client credentials JSON here (mode 0600; default: "
+                   f"IDENTITY.json in ${HOME_ENV} or ~/.local/share/provision-keys, mode 0700).")
 @click.option("--force", is_flag=True, help="Overwrite an existing --credentials-out/--image-out.")
 @click.option("--host", metavar="HOST", help="Robot address to record in the credentials file.")
-@click.option("--dtls-port", type=click.IntRange(1, 65535), default=DTLS_PORT, show_default=True,
-              help="DTLS port to record in the credentials file.")
+@click.option("--dtls-port", type=click.IntRange(1, 65535), default=None,
+              help=f"DTLS port to record in the credentials file (default: the target's, "
+                   f"else {DTLS_PORT}).")
 @click.option("--dry-run", is_flag=True, help="Build the image offline (needs --mac, --image-out).")
 @click.option("--mac", metavar="MAC", help="Board MAC for --dry-run (AA:BB:CC:DD:EE:FF).")
 @click.option("--image-out", type=click.Path(dir_okay=False, path_type=Path),
-              help="Where --dry-run writes the NVS partition image (mode 0600).")
+              help="Where --dry-run writes the NVS partition image (mode 0600; default: "
+                   "IDENTITY-nvs.bin beside the default credentials).")
 @click.option("--nvs-size", type=SizeType(), default=DEFAULT_NVS_SIZE,
               show_default=True, help="NVS partition size for --dry-run (e.g. 0x6000).")
 @click.option("--no-stub", is_flag=True, help="Talk to the ROM loader only (no flasher stub).")
@@ -210,7 +219,7 @@ def cli(ctx: click.Context, /, **opts: Any) -> None:
     it. A failure leaves the board untouched or fully provisioned, and says which.
     """
     if ctx.invoked_subcommand is not None:
-        if opts["port"] is not None or opts["dry_run"]:
+        if opts["port"] is not None or opts["dry_run"] or opts["target"] is not None:
             raise UsageError(
                 f"`{ctx.invoked_subcommand}` takes its own arguments: put them after it"
             )
@@ -224,11 +233,26 @@ def run_provision(**opts: Any) -> None:
     port: str | None = opts["port"]
     mac_text: str | None = opts["mac"]
     image_out: Path | None = opts["image_out"]
+    if opts["target"] is not None:
+        target = parse_target(opts["target"])
+        if port is not None:
+            raise UsageError("give the board once: --port or --target")
+        if dry:
+            mac_text = mac_text or target.mac
+        elif target.rom is None:
+            raise UsageError(f"--target {opts['target']}: it names no ROM port (add rom=PORT)")
+        else:
+            port = target.rom
+        opts["host"] = opts["host"] or target.host
+        opts["dtls_port"] = opts["dtls_port"] or target.dtls_port
+    opts["dtls_port"] = opts["dtls_port"] or DTLS_PORT
     if dry:
         if port is not None:
             raise UsageError("--dry-run touches no port: drop --port (or drop --dry-run)")
-        if mac_text is None or image_out is None:
-            raise UsageError("--dry-run needs --mac MAC and --image-out FILE")
+        if mac_text is None:
+            raise UsageError("--dry-run needs --mac MAC (or --target with a MAC)")
+        if image_out is None:
+            image_out = default_image(robot_identity(MacAddress.parse(mac_text)))
     else:
         if port is None:
             raise UsageError(
@@ -268,7 +292,11 @@ def run_provision(**opts: Any) -> None:
     )
     if dry:
         assert mac_text is not None and image_out is not None
-        result = dry_run(request, MacAddress.parse(mac_text), image_out, opts["nvs_size"])
+        mac = MacAddress.parse(mac_text)
+        if request.credentials_out is None:
+            request = replace(request, credentials_out=default_credentials(robot_identity(mac)),
+                              force=True)
+        result = dry_run(request, mac, image_out, opts["nvs_size"])
         click.echo(_summary(result, dry=True))
         click.echo(f"image: {image_out} (mode 0600; it holds the keys)")
         return
@@ -289,12 +317,18 @@ def run_provision(**opts: Any) -> None:
             f"connected: {info.chip}, {info.flash_size // (1024 * 1024)} MB flash, "
             f"{'stub' if info.stub else 'ROM loader'}"
         )
+        if request.credentials_out is None:
+            # the default file is this robot's own: new keys supersede the old ones in it
+            path = default_credentials(robot_identity(board.mac))
+            request = replace(request, credentials_out=path, force=True)
         result = provision_board(board, request, reporter)
     click.echo(_summary(result, dry=False))
 
 
 @cli.command("inspect", context_settings=CONTEXT)
-@click.argument("target", metavar="IMAGE_OR_PORT")
+@click.argument("target", metavar="IMAGE_OR_PORT", required=False)
+@click.option("--target", "target_spec", metavar="emu-attach:FILE|board:...,rom=PORT",
+              help="Read the board's ROM port named by this target (instead of IMAGE_OR_PORT).")
 @click.option("--json", "as_json", is_flag=True,
               help="One JSON object {namespace: {key: {type, value}}}.")
 @click.option("--show-secrets", is_flag=True, help="Print PSKs and the Wi-Fi password in clear.")
@@ -303,16 +337,30 @@ def run_provision(**opts: Any) -> None:
 @click.option("--no-stub", is_flag=True, help="ROM loader only (a port only).")
 @click.option("--before", type=click.Choice(BEFORE_MODES), default="no-reset", show_default=True)
 def inspect_cmd(
-    target: str, as_json: bool, show_secrets: bool, baud: int | None, no_stub: bool, before: str
+    target: str | None, target_spec: str | None, as_json: bool, show_secrets: bool,
+    baud: int | None, no_stub: bool, before: str,
 ) -> None:
     """Dump every namespace and key of an NVS image, a flash dump or a board.
 
-    Secrets (PSKs, the Wi-Fi password) are redacted unless --show-secrets.
+    Secrets (PSKs, the Wi-Fi password) are redacted unless --show-secrets. Reading a real
+    board's ROM port puts it into the ROM loader: it stops running until it is reset (the
+    emulator's ROM port resets nothing; its firmware keeps running).
     """
+    resets: bool | None = None  # unknown for a bare port
+    if target_spec is not None:
+        if target is not None:
+            raise UsageError("give the board once: IMAGE_OR_PORT or --target")
+        chosen = parse_target(target_spec)
+        if chosen.rom is None:
+            raise UsageError(f"--target {target_spec}: it names no ROM port (add rom=PORT)")
+        target, resets = chosen.rom, chosen.rom_resets_board
+    if target is None:
+        raise UsageError("give an NVS image, a flash dump, a port or --target")
     path = Path(target)
     if path.is_file():
         source = load_file(path)
     elif looks_like_port(target):
+        click.echo(_reset_note(target, resets, before), err=True)
         source = _read_board(target, baud, not no_stub, before)
     else:
         raise ProvisioningError(
@@ -324,6 +372,18 @@ def inspect_cmd(
         click.echo(render_json(layout, show_secrets))
     else:
         click.echo(render_text(layout, source.description, show_secrets))
+
+
+def _reset_note(port: str, resets: bool | None, before: str) -> str:
+    """Said before touching the port: whether reading it stops the board."""
+    if resets is False:
+        return f"reading {port}: the emulator's ROM port; the firmware keeps running"
+    how = "resets it into" if before != "no-reset" else "needs it in"
+    tail = "it stays there until reset (esptool --after hard-reset, or the EN button)"
+    if resets is None and port.startswith("socket://"):
+        return (f"reading {port}: a network ROM port (the emulator's resets nothing); on a real "
+                f"board this {how} the ROM loader and {tail}")
+    return f"reading {port}: this {how} the board's ROM loader; {tail}"
 
 
 def _read_board(port: str, baud: int | None, stub: bool, before: str) -> Source:

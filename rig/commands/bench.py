@@ -14,6 +14,7 @@ import time
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
+from typing import Any
 
 import click
 from rich.console import Console
@@ -83,6 +84,14 @@ def run_bench(
     return BenchRun(run_dir, summary, wall, proc.returncode)
 
 
+def format_measurement(m: dict[str, Any]) -> str:
+    """``54.2 ms (spec 50 +- 10)``: the tolerance beside the spec, units spaced."""
+    unit = f" {m['unit']}" if m.get("unit") else ""
+    tol = m.get("tolerance")
+    window = f"{m['spec']:g}" if tol is None else f"{m['spec']:g} +- {tol:g}"
+    return f"{m['value']:.1f}{unit} (spec {window})"
+
+
 def print_summary(run: BenchRun, console: Console) -> None:
     table = Table(title=f"bench run {run.summary.run_id}")
     table.add_column("requirement")
@@ -92,8 +101,7 @@ def print_summary(run: BenchRun, console: Console) -> None:
     for row in run.summary.requirements:
         colour = {"PASS": "green", "FAIL": "red"}.get(row.verdict, "yellow")
         figures = "; ".join(
-            f"{m['value']:.1f}{m['unit']} (spec {m['spec']:g})"
-            for m in row.measurements if m.get("spec") is not None
+            format_measurement(m) for m in row.measurements if m.get("spec") is not None
         )
         passed = sum(t["outcome"] == "passed" for t in row.tests)
         table.add_row(row.id, f"[{colour}]{row.verdict}[/]", f"{passed}/{len(row.tests)}",

@@ -16,7 +16,9 @@ import click
 from firmware_ref.net import control_proto as cp
 from firmware_ref.net.dtls_server import DTLS_CIPHERS
 from firmware_ref.net.udp_plain import COMMAND_PORT
-from rig.errors import UsageError
+from rig.commands._target import resolve_target, target_option
+from rig.commands._wire import f32
+from rig.errors import UsageError, UserError
 from rig.links.dtls_client import DtlsControlClient, DtlsTimeout, load_credentials
 
 CIPHER_CHOICES = {"aes128": DTLS_CIPHERS[0], "aes256": DTLS_CIPHERS[1], "any": None}
@@ -76,7 +78,7 @@ def reply_json(reply: cp.Reply, rtt_ms: float) -> str:
             "holds_authority": bool(reply.flags & cp.ReplyFlag.HOLDS_AUTHORITY),
             "resumed": bool(reply.flags & cp.ReplyFlag.RESUMED),
             "state": reply.state.name,
-            "speed_limit_mps": reply.speed_limit_mps,
+            "speed_limit_mps": f32(reply.speed_limit_mps),
             "token": reply.token,
             "rtt_ms": round(rtt_ms, 3),
         }
@@ -119,6 +121,7 @@ class PlaintextLink:
 @click.command("send", context_settings={"ignore_unknown_options": True})
 @click.argument("request", type=click.Choice([*REQUESTS, *ALIASES]))
 @click.argument("values", nargs=-1, type=float)
+@target_option
 @click.option(
     "--credentials",
     "credentials_path",
@@ -167,6 +170,7 @@ class PlaintextLink:
 def send(
     request: str,
     values: tuple[float, ...],
+    target_spec: str | None,
     credentials_path: str | None,
     identity: str | None,
     role: str | None,
@@ -181,14 +185,20 @@ def send(
 ) -> None:
     """Send REQUEST (velocity VX [VY [WZ]], release, soft-stop, reset, confirm, speed-limit MPS,
     ping [TOKEN]; vel and stop are short for velocity and soft-stop) and print the robot's
-    reply."""
+    reply. Exits 1 when the robot refuses the request (saying who holds authority when that
+    is the reason)."""
     request = ALIASES.get(request, request)
     build_request(request, values, 1)  # argument errors before any network traffic
     show: Callable[[cp.Reply, float], str] = reply_json if as_json else describe_reply
+    if target_spec is not None:
+        # the target's addresses win over the credentials file's: it is the board in front of us
+        info = resolve_target(target_spec)
+        host = host or info.host
+        port = port or (info.command_port if plaintext else info.dtls_port)
     if plaintext:
         link = PlaintextLink(host or "127.0.0.1", port or COMMAND_PORT, timeout_s)
         try:
-            _run(link.request, request, values, repeat, interval_ms, show)
+            _run(link.request, request, values, repeat, interval_ms, show, None)
         finally:
             link.close()
         return
@@ -212,9 +222,43 @@ def send(
                 f"DTLS 1.2 {client.cipher} as {client.identity} to {client.host}:{client.port}, "
                 f"handshake {elapsed * 1000:.2f} ms"
             )
-        _run(client.request, request, values, repeat, interval_ms, show)
+        _run(client.request, request, values, repeat, interval_ms, show,
+             lambda: _authority_holder(client))
     finally:
         client.close()
+
+
+class CommandRefused(UserError):
+    """The robot answered, but refused the request."""
+
+
+OK_RESULTS = frozenset({cp.ResultCode.ACCEPTED, cp.ResultCode.CLAMPED})
+
+
+def refusal_message(request: str, reply: cp.Reply, holder: str | None) -> str:
+    """Why the robot refused ``request``, in words (the holder when authority is the reason)."""
+    text = f"the robot refused {request}: {reply.result.name}"
+    match reply.result:
+        case cp.ResultCode.NOT_AUTHORITY:
+            who = holder or "another session"
+            text += f"; authority is held by {who} (it frees after 30 s idle or a release)"
+        case cp.ResultCode.NOT_OPERATOR:
+            text += "; this identity is not on the robot's operator allow-list"
+        case cp.ResultCode.ESTOPPED | cp.ResultCode.NOT_NORMAL:
+            text += f"; the robot is in {reply.state.name} (rig send reset, then confirm)"
+        case cp.ResultCode.NOT_PENDING:
+            text += "; no recovery is pending (send reset first)"
+    return text
+
+
+def _authority_holder(client: DtlsControlClient) -> str | None:
+    """The holder named by the robot's telemetry on this session (waits briefly for one)."""
+    try:
+        if not client.telemetry:
+            client.pump(0.5)
+    except UserError:
+        return None
+    return client.telemetry[-1].authority_holder if client.telemetry else None
 
 
 def _run(
@@ -224,6 +268,7 @@ def _run(
     repeat: int,
     interval_ms: float,
     show: Callable[[cp.Reply, float], str],
+    holder: Callable[[], str | None] | None,
 ) -> None:
     # request ids from the wall clock in ms: they keep growing across separate `rig send`
     # runs, which the plaintext port's per-peer replay window needs
@@ -233,5 +278,9 @@ def _run(
         t0 = time.perf_counter()
         reply = do(message)
         click.echo(show(reply, (time.perf_counter() - t0) * 1000.0))
+        if reply.result not in OK_RESULTS:
+            who = holder() if holder is not None and \
+                reply.result is cp.ResultCode.NOT_AUTHORITY else None
+            raise CommandRefused(refusal_message(request, reply, who))
         if n + 1 < repeat:
             time.sleep(interval_ms / 1000.0)

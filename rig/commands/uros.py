@@ -8,29 +8,86 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Mapping
-from typing import Any
+from collections.abc import Callable, Mapping
+from typing import Any, TypeVar
 
 import click
 import yaml
 
-from rig.errors import UsageError
-from rig.uros.agent import DEFAULT_BAUD, DEFAULT_WAIT_S, SerialAgent, json_safe
-
-_port = click.option(
-    "--port",
-    "-p",
-    required=True,
-    help="The board's micro-ROS UART: /dev/ttyUSB0, or the emulator's \"uart\" pty.",
+from firmware_ref.xrce.types import (
+    SERVICE_TYPES,
+    Array,
+    FieldType,
+    MessageType,
+    Sequence,
+    message_type_by_dds_name,
 )
+from rig.commands._target import resolve_target, target_option
+from rig.commands._wire import f32
+from rig.errors import UsageError
+from rig.uros.agent import DEFAULT_BAUD, DEFAULT_WAIT_S, SerialAgent, ServiceEntry, json_safe
+
+F = TypeVar("F", bound=Callable[..., Any])
+
+
+
+def _port(fn: F) -> F:
+    fn = target_option(fn)
+    return click.option(
+        "--port",
+        "-p",
+        help="The board's micro-ROS UART: /dev/ttyUSB0, or the emulator's \"uart\" pty "
+        "(default: the --target's uart).",
+    )(fn)
+
+
 _baud = click.option("--baud", type=int, default=DEFAULT_BAUD, show_default=True)
 _wait = click.option(
     "--wait",
     type=float,
     default=DEFAULT_WAIT_S,
     show_default=True,
-    help="Seconds to wait for the client to log in and create its entities.",
+    help="At most this many seconds for the client to log in and create its entities; the "
+    "command goes on as soon as the graph has settled.",
 )
+
+
+def uart_of(port: str | None, target_spec: str | None) -> str:
+    """The UART to serve: --port, else the target's ``uart``; exactly one of them."""
+    if (port is None) == (target_spec is None):
+        raise UsageError("give the UART: --port /dev/ttyUSB0 or --target emu-attach:FILE")
+    if port is not None:
+        return port
+    assert target_spec is not None
+    return resolve_target(target_spec).uart
+
+
+def ros_service_type(dds_type: str) -> str:
+    """``std_srvs::srv::dds_::Trigger_Request_`` -> ``std_srvs/srv/Trigger`` (ROS 2 names)."""
+    for st in SERVICE_TYPES.values():
+        if dds_type in (st.request.dds_type_name, st.response.dds_type_name):
+            return st.ros_name
+    # a type the rig has no layout for: undo the DDS mangling by rule
+    name = dds_type.replace("::dds_::", "::").removesuffix("_")
+    for suffix in ("_Request", "_Response"):
+        name = name.removesuffix(suffix)
+    return name.replace("::", "/")
+
+
+def round_to_wire(value: Any, ftype: FieldType) -> Any:
+    """A decoded value with float32 fields at float32 precision (0.8, not 0.800000011920929)."""
+    if isinstance(ftype, MessageType):
+        if not isinstance(value, Mapping):
+            return value
+        types = {f.name: f.type for f in ftype.fields}
+        return {k: round_to_wire(v, types[k]) if k in types else v for k, v in value.items()}
+    if isinstance(ftype, Array | Sequence):
+        if not isinstance(value, list | tuple):
+            return value
+        return [round_to_wire(v, ftype.element) for v in value]
+    if ftype == "float32" and isinstance(value, float):
+        return f32(value)
+    return value
 
 
 def parse_args(text: str) -> dict[str, Any]:
@@ -68,9 +125,10 @@ def uros() -> None:
 @_baud
 @_wait
 @click.option("--json", "as_json", is_flag=True, help="One JSON object with topics and services.")
-def topics(port: str, baud: int, wait: float, as_json: bool) -> None:
+def topics(port: str | None, target_spec: str | None, baud: int, wait: float,
+           as_json: bool) -> None:
     """List the topics (and services) the board's node created."""
-    with SerialAgent(port, baud) as agent:
+    with SerialAgent(uart_of(port, target_spec), baud) as agent:
         agent.wait_for_graph(wait)
         entries = agent.topics()
         services = agent.services()
@@ -79,7 +137,7 @@ def topics(port: str, baud: int, wait: float, as_json: bool) -> None:
             json.dumps(
                 {
                     "topics": [e.to_json() for e in entries],
-                    "services": [s.to_json() for s in services],
+                    "services": [_service_json(s) for s in services],
                 }
             )
         )
@@ -87,7 +145,11 @@ def topics(port: str, baud: int, wait: float, as_json: bool) -> None:
     for e in entries:
         click.echo(f"{e.name} [{e.type}] publishers: {e.publishers} subscribers: {e.subscribers}")
     for s in services:
-        click.echo(f"{s.name} (service) [{s.request_type} -> {s.response_type}]")
+        click.echo(f"{s.name} (service) [{ros_service_type(s.request_type)}]")
+
+
+def _service_json(s: ServiceEntry) -> dict[str, Any]:
+    return {**s.to_json(), "type": ros_service_type(s.request_type)}
 
 
 @uros.command()
@@ -100,7 +162,8 @@ def topics(port: str, baud: int, wait: float, as_json: bool) -> None:
 @click.option("--timeout", type=float, help="Fail if the samples have not come in this long.")
 def echo(
     topic: str,
-    port: str,
+    port: str | None,
+    target_spec: str | None,
     baud: int,
     wait: float,
     count: int | None,
@@ -110,10 +173,13 @@ def echo(
     """Print the samples the board publishes on TOPIC (e.g. /ultrasonic/front)."""
     if timeout is None and count is not None:
         timeout = wait + 2.0 + count * 1.0  # the slowest topic here runs at 1 Hz
-    with SerialAgent(port, baud) as agent:
+    with SerialAgent(uart_of(port, target_spec), baud) as agent:
         agent.wait_for_graph(wait)
+        entry = next((e for e in agent.topics() if e.name == topic), None)
+        mt = None if entry is None else message_type_by_dds_name(entry.dds_type)
         for sample in agent.echo(topic, count, timeout):
-            click.echo(_format_sample(sample, as_json))
+            shown = sample if mt is None else round_to_wire(sample, mt)
+            click.echo(_format_sample(shown, as_json))
 
 
 @uros.command()
@@ -127,7 +193,8 @@ def echo(
 def pub(
     topic: str,
     message: str,
-    port: str,
+    port: str | None,
+    target_spec: str | None,
     baud: int,
     wait: float,
     rate: float | None,
@@ -139,7 +206,7 @@ def pub(
         raise UsageError(f"--rate must be between 0 and 1000 Hz, got {rate:g}")
     total = count if count is not None else (1 if rate is None else None)
     period = 1.0 / rate if rate else 0.0
-    with SerialAgent(port, baud) as agent:
+    with SerialAgent(uart_of(port, target_spec), baud) as agent:
         agent.wait_for_graph(wait)
         sent = 0
         next_at = time.monotonic()
@@ -164,11 +231,12 @@ def pub(
 @click.option("--timeout", type=float, default=3.0, show_default=True)
 @click.option("--json", "as_json", is_flag=True, help="Print the response as JSON.")
 def call(
-    service: str, args: str, port: str, baud: int, wait: float, timeout: float, as_json: bool
+    service: str, args: str, port: str | None, target_spec: str | None, baud: int, wait: float,
+    timeout: float, as_json: bool,
 ) -> None:
     """Call SERVICE with ARGS (YAML or JSON), e.g. /safety/set_speed_limit '{limit_mps: 0.8}'."""
     request = parse_args(args)
-    with SerialAgent(port, baud) as agent:
+    with SerialAgent(uart_of(port, target_spec), baud) as agent:
         agent.wait_for_graph(wait)
         response = agent.call(service, request, timeout)
     if as_json:
@@ -183,10 +251,11 @@ def call(
 @_wait
 @click.option("--duration", type=float, default=3.0, show_default=True, help="Seconds to listen.")
 @click.option("--json", "as_json", is_flag=True)
-def stats(port: str, baud: int, wait: float, duration: float, as_json: bool) -> None:
+def stats(port: str | None, target_spec: str | None, baud: int, wait: float, duration: float,
+          as_json: bool) -> None:
     """Serve the link for DURATION seconds and report frames, bytes, CRC errors,
     retransmissions and link utilisation."""
-    with SerialAgent(port, baud) as agent:
+    with SerialAgent(uart_of(port, target_spec), baud) as agent:
         agent.wait_for_graph(wait)
         agent.run_for(duration)
         figures = agent.link_stats()

@@ -1,0 +1,94 @@
+"""``provision-keys --target``: the board's ROM port, DTLS port, host and MAC from the same
+target string the ``rig`` commands take, so nobody copies a port out of a ready line.
+
+``emu-attach:FILE`` (FILE holds ``rig emulate``'s JSON ready line) or
+``board:uart=/dev/ttyUSB0,host=IP,rom=PORT[,dtls_port=N][,mac=MAC]...``. provisioning
+stands alone (it must not import ``rig``), so this reads only the keys it needs; the rig's
+parser (rig.target) is checked against it by tests/test_prov_target.py.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+from provisioning.errors import ValidationError
+
+BOARD_KEYS = frozenset(
+    {"uart", "host", "rom", "faults", "mac", "dtls_port", "command_port", "telemetry_port"}
+)
+DEFAULT_DTLS_PORT = 5684
+
+
+@dataclass(frozen=True)
+class ProvisionTarget:
+    """What provisioning needs to know of a board."""
+
+    rom: str | None  # the ROM loader port (serial device or socket:// URL)
+    host: str
+    dtls_port: int
+    mac: str | None
+    emulator: bool
+
+    @property
+    def rom_resets_board(self) -> bool:
+        """Reading the ROM port of a real board enters the loader (the board stops running);
+        the emulator's ROM server sits beside the running firmware and resets nothing."""
+        return not self.emulator
+
+
+def parse_target(spec: str) -> ProvisionTarget:
+    kind, sep, rest = spec.partition(":")
+    if kind == "emu-attach" and sep and rest:
+        return _from_ready_file(Path(rest))
+    if kind == "board" and sep and rest:
+        return _from_board(rest)
+    raise ValidationError(
+        f"--target {spec!r}: use emu-attach:READY_FILE or board:uart=...,host=...,rom=PORT"
+    )
+
+
+def _from_ready_file(path: Path) -> ProvisionTarget:
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ValidationError(f"cannot read the ready line from {path}: {exc.strerror}") from None
+    lines = [line for line in text.splitlines() if line.strip().startswith("{")]
+    if not lines:
+        raise ValidationError(f"{path} holds no emulator ready line (a JSON object)")
+    try:
+        data = json.loads(lines[-1])
+        rom = data["rom"]
+        return ProvisionTarget(
+            rom=None if rom is None else str(rom),
+            host=str(data.get("host", "127.0.0.1")),
+            dtls_port=int(data["dtls_port"]),
+            mac=None if data.get("mac") is None else str(data["mac"]),
+            emulator=data.get("control") is not None,
+        )
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
+        raise ValidationError(f"{path}: not an emulator ready line ({exc})") from None
+
+
+def _from_board(spec: str) -> ProvisionTarget:
+    fields: dict[str, str] = {}
+    for part in spec.split(","):
+        key, sep, value = part.partition("=")
+        if not sep or not key.strip() or not value.strip():
+            raise ValidationError(f"board target part {part!r} is not KEY=VALUE")
+        fields[key.strip()] = value.strip()
+    unknown = set(fields) - BOARD_KEYS
+    if unknown:
+        raise ValidationError(
+            f"board target has unknown keys {sorted(unknown)}; known: {sorted(BOARD_KEYS)}"
+        )
+    for required in ("uart", "host"):  # as the rig's parser: one string serves both tools
+        if required not in fields:
+            raise ValidationError(f"board target needs {required}=...: got {spec!r}")
+    try:
+        dtls_port = int(fields.get("dtls_port", DEFAULT_DTLS_PORT))
+    except ValueError:
+        raise ValidationError(f"board target dtls_port is not a number: {spec!r}") from None
+    return ProvisionTarget(rom=fields.get("rom"), host=fields["host"], dtls_port=dtls_port,
+                           mac=fields.get("mac"), emulator=False)

@@ -1,0 +1,45 @@
+"""The one ``--target`` option of every command that talks to a board.
+
+``emu-attach:READY_FILE`` (a running emulator by its saved JSON ready line) or
+``board:uart=/dev/ttyUSB0,host=IP[,rom=PORT]...`` (a real board, parsed by
+:func:`rig.target.parse_board_spec`). Commands read ports from the resolved
+:class:`~rig.target.ReadyInfo`, so nobody copies a port out of the ready line by hand.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any, TypeVar
+
+import click
+
+from rig.errors import UsageError
+from rig.target import AttachedEmulator, ReadyInfo, parse_board_spec
+
+F = TypeVar("F", bound=Callable[..., Any])
+
+TARGET_METAVAR = "emu-attach:FILE|board:uart=..,host=.."
+TARGET_HELP = (
+    "The board to talk to: emu-attach:FILE (FILE holds `rig emulate`'s ready line) or "
+    "board:uart=/dev/ttyUSB0,host=IP[,rom=PORT] (docs/bench-wiring.md)."
+)
+
+
+def target_option(fn: F) -> F:
+    """``--target`` (stored as ``target_spec``) with the shared metavar and help."""
+    return click.option("--target", "target_spec", metavar=TARGET_METAVAR, help=TARGET_HELP)(fn)
+
+
+def resolve_target(spec: str) -> ReadyInfo:
+    """A target string -> the board's addresses; a bad string raises a one-line UsageError."""
+    kind, sep, rest = spec.partition(":")
+    if kind == "emu-attach" and sep and rest:
+        return AttachedEmulator.from_file(rest).info
+    if kind == "board" and sep and rest:
+        return parse_board_spec(rest)
+    raise UsageError(f"--target {spec!r}: use emu-attach:READY_FILE or board:uart=...,host=...")
+
+
+def is_emulator(info: ReadyInfo) -> bool:
+    """An emulator's ready line names its bench API; a real board's target has none."""
+    return info.control is not None
