@@ -292,11 +292,7 @@ def run_provision(**opts: Any) -> None:
     )
     if dry:
         assert mac_text is not None and image_out is not None
-        mac = MacAddress.parse(mac_text)
-        if request.credentials_out is None:
-            request = replace(request, credentials_out=default_credentials(robot_identity(mac)),
-                              force=True)
-        result = dry_run(request, mac, image_out, opts["nvs_size"])
+        result = dry_run(request, MacAddress.parse(mac_text), image_out, opts["nvs_size"])
         click.echo(_summary(result, dry=True))
         click.echo(f"image: {image_out} (mode 0600; it holds the keys)")
         return

@@ -61,8 +61,9 @@ def served(tmp_path: Path) -> Iterator[Served]:
 
 
 def run(*args: str) -> tuple[int, str]:
+    """Exit code and stdout (summaries go to stderr, so --json output stays pure JSON)."""
     result = CliRunner().invoke(cli, list(args))
-    return result.exit_code, result.output
+    return result.exit_code, result.stdout
 
 
 def test_send_velocity_over_dtls(served: Served) -> None:

@@ -185,7 +185,7 @@ def test_ssid_without_password_off_a_terminal_is_refused(
     [
         ([], 2, "give --port PORT"),
         (["--bogus"], 2, "No such option '--bogus'"),
-        (["--dry-run"], 2, "--dry-run needs --mac MAC and --image-out FILE"),
+        (["--dry-run"], 2, "--dry-run needs --mac MAC (or --target with a MAC)"),
         (["--port", "socket://127.0.0.1:1", "--dry-run", "--mac", MAC, "--image-out", "x"],
          2, "--dry-run touches no port"),
         (["--port", "socket://127.0.0.1:1", "--mac", MAC], 2, "belong to --dry-run"),

@@ -63,10 +63,16 @@ def emulate(
     wifi_aps: Path | None,
     verbose: bool,
 ) -> None:
-    """Run the reference firmware on the simulated board until SIGINT/SIGTERM.
+    """Run the reference firmware on the simulated board until stopped.
 
     Prints one JSON ready line on stdout (mac, uart, rom, dtls_port, command_port,
-    telemetry_port, control, ...); everything else goes to stderr.
+    telemetry_port, control, ...); everything else goes to stderr. Save the line to a file
+    and name it with --target emu-attach:FILE in the other commands.
+
+    \b
+    To stop it: Ctrl-C in its terminal, or `kill PID` (SIGTERM) when it runs in the
+    background (`kill %1`, or `kill $!` right after starting it). Either flushes the flash to
+    --state-dir and exits 0; the same --state-dir boots the same board again.
     """
     logging.basicConfig(
         level=logging.INFO if verbose else logging.WARNING,

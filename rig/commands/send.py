@@ -252,10 +252,11 @@ def refusal_message(request: str, reply: cp.Reply, holder: str | None) -> str:
 
 
 def _authority_holder(client: DtlsControlClient) -> str | None:
-    """The holder named by the robot's telemetry on this session (waits briefly for one)."""
+    """The holder named by the robot's telemetry on this session (waits up to 2 s for one)."""
+    deadline = time.perf_counter() + 2.0
     try:
-        if not client.telemetry:
-            client.pump(0.5)
+        while not client.telemetry and time.perf_counter() < deadline:
+            client.pump(0.1)
     except UserError:
         return None
     return client.telemetry[-1].authority_holder if client.telemetry else None
