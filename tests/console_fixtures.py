@@ -19,7 +19,7 @@ from firmware_ref.net import control_proto as cp
 from provisioning.flasher import EsptoolBoard
 from provisioning.flow import ProvisionRequest, provision_board
 from rig.console.backend import LiveBackend
-from rig.console.model import EventLog, LogEntry, Twist, View, ViewBuilder
+from rig.console.model import EventLog, LogEntry, ProvisionProgress, Twist, View, ViewBuilder
 from rig.emulator.bench_api import BenchClient
 from rig.emulator.board import EmulatorOptions, PortPlan
 from rig.emulator.faults import BenchActions
@@ -168,6 +168,7 @@ class FixedBackend:
             self._fresh.append(self.log.add(t, kind, text))
         self.started = False
         self.stopped = False
+        self.provision = ProvisionProgress()
 
     def start(self) -> None:
         self.started = True
@@ -184,3 +185,6 @@ class FixedBackend:
     def new_log_entries(self) -> list[LogEntry]:
         fresh, self._fresh = self._fresh, []
         return fresh
+
+    def provision_status(self) -> ProvisionProgress:
+        return self.provision

@@ -166,3 +166,38 @@ def test_ground_truth_carries_nfault_lines_and_the_last_command(tmp_path: Path) 
         safety = act.ground_truth()["safety"]
         assert safety["state"] == "SAFETY_DRIVER_FAULT"
         act.client.close()
+
+
+def _at(seq: int, uptime_s: float) -> cp.Telemetry:
+    return cp.Telemetry(**{**vars(_telemetry(seq, 0)), "uptime_us": int(uptime_s * 1e6)})
+
+
+def test_a_reboot_is_no_telemetry_gap() -> None:
+    """After a reboot seq starts again at 0: unsigned (0 - 207) & MAX_SEQ would count
+    4294967088 lost datagrams (the links panel showed `telemetry gaps 4294967089`)."""
+    b = ViewBuilder("emu")
+    b.on_telemetry(_at(205, 10.25), 1.0, "udp")
+    b.on_telemetry(_at(207, 10.35), 1.1, "udp")  # one lost
+    b.on_telemetry(_at(0, 0.05), 1.2, "udp")  # rebooted (provisioning, power cycle)
+    b.on_telemetry(_at(1, 0.10), 1.3, "udp")
+    b.on_telemetry(_at(3, 0.20), 1.4, "udp")  # one lost after the reboot
+    assert b.build(1.4).links.telemetry_gaps == 2
+    assert b.reboots == 1
+
+
+def test_a_late_or_repeated_datagram_is_no_gap() -> None:
+    b = ViewBuilder("emu")
+    for seq, up in ((10, 1.0), (12, 1.1), (11, 1.05), (12, 1.1), (13, 1.15)):
+        b.on_telemetry(_at(seq, up + 5), 1.0, "udp")
+    assert b.build(1.0).links.telemetry_gaps == 1 and b.reboots == 0
+
+
+def test_events_and_fault_results_read_as_words() -> None:
+    from rig.console.model import words
+
+    _, text = describe_bench_event({"from": "SAFETY_NORMAL", "to": "SAFETY_ESTOPPED",
+                                    "reason": "E-stop pressed", "source": "button"})
+    assert text == "SAFETY_NORMAL -> SAFETY_ESTOPPED: E-stop pressed (by button)"
+    said = words({"kind": "relay", "channel": "K1", "mode": "stuck_open", "ms": None})
+    assert said == "relay channel K1 mode stuck open"
+    assert "{" not in words({"kind": "nfault", "driver": 0, "lines": [True, False]})

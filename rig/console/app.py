@@ -41,13 +41,15 @@ KEYS: list[tuple[str, str, str, bool]] = [
     ("q", "rotate_left", "rot L", False),
     ("e", "rotate_right", "rot R", False),
     ("space", "stop", "STOP", True),
-    ("x", "soft_stop", "soft stop", True),
+    ("x", "soft_stop", "soft stop", False),
     ("b", "estop_press", "E-stop", True),
-    ("n", "estop_release", "release", True),
+    ("n", "estop_release", "release", False),
     ("r", "reset", "reset", True),
     ("c", "confirm", "confirm", True),
     ("g", "claim", "claim", False),
     ("u", "release", "unclaim", False),
+    ("v", "service_relay", "service relay", False),
+    ("p", "power_cycle", "power cycle", False),
 ]
 DIALOGS: list[tuple[str, str, str]] = [
     ("l", "speed_limit", "set the speed limit (dialog, validated)"),
@@ -64,14 +66,16 @@ class ConsoleApp(App[None]):
 
     CSS_PATH = "console.tcss"
     TITLE = "rig console"
+    # 80 columns hold about seven footer entries: help first, so it is never cut off; the
+    # help screen and the command palette (ctrl+p) list every binding
     BINDINGS: ClassVar[list[BindingType]] = [
+        Binding("question_mark", "help", "help"),
         *(Binding(key, f"send('{action}')", label, show=shown) for key, action, label, shown
           in KEYS),
-        Binding("l", "speed_limit", "limit"),
+        Binding("l", "speed_limit", "limit", show=False),
         Binding("f", "faults", "faults"),
         Binding("k", "provision", "keys", show=False),
         Binding("ctrl+s", "save_log", "save log", show=False),
-        Binding("question_mark", "help", "help"),
         Binding("ctrl+q", "quit", "quit", show=False, priority=True),
     ]
 
@@ -132,10 +136,10 @@ class ConsoleApp(App[None]):
         self.push_screen(SpeedLimitScreen(), done)
 
     def action_faults(self) -> None:
-        self.push_screen(FaultScreen())
+        self.push_screen(FaultScreen(self.backend))
 
     def action_provision(self) -> None:
-        self.push_screen(ProvisionScreen())
+        self.push_screen(ProvisionScreen(self.backend))
 
     def action_help(self) -> None:
         self.push_screen(HelpScreen(help_rows()))
@@ -163,7 +167,8 @@ class ConsoleApp(App[None]):
                 lambda a=action: self.backend.submit(a),
             )
         for label, op, args in FAULTS.values():
-            yield SystemCommand(f"fault: {label}", f"bench API {op} {args}",
+            how = "clears it through" if op == "fault_clear" else "injects it through"
+            yield SystemCommand(f"fault: {label}", f"{how} the bench API (or the fault board)",
                                 lambda o=op, a=args: self.backend.submit(o, **a))
         for key, method, what in DIALOGS:
             if method == "quit":

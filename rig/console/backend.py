@@ -14,19 +14,20 @@ import tempfile
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 from firmware_ref.net import control_proto as cp
 from rig.console.model import (
     EventLog,
     LogEntry,
+    ProvisionProgress,
     Twist,
     View,
     ViewBuilder,
     describe_bench_event,
     step_twist,
+    words,
 )
 from rig.emulator.bench_api import BenchApiError
 from rig.errors import UserError
@@ -34,6 +35,10 @@ from rig.faultboard import FaultBoard
 from rig.links.dtls_client import Credentials, DtlsControlClient, load_credentials
 from rig.links.telemetry import TelemetryListener
 from rig.target import Target
+from rig.uros.agent import BackgroundAgent, SerialAgent, UrosError
+
+if TYPE_CHECKING:
+    from provisioning.flow import ProvisionRequest
 
 log = logging.getLogger("rig.console")
 
@@ -60,7 +65,11 @@ ACTIONS: dict[str, str] = {
     "confirm": "RECOVERY_CONFIRM over DTLS (RECOVERY_PENDING -> NORMAL)",
     "claim": "claim authority (a zero VELOCITY, authority-bearing)",
     "release": "RELEASE authority",
+    "service_relay": "bench service action: clear a latched relay fault (then reset)",
+    "power_cycle": "bench power cycle: power off, boot again from flash",
 }
+# the bench actions that need the emulator's bench API (a real bench has no such line)
+BENCH_ONLY = {"service_relay": "the relay service action", "power_cycle": "a power cycle"}
 
 
 class ActionError(UserError):
@@ -82,15 +91,7 @@ class Backend(Protocol):
 
     def new_log_entries(self) -> list[LogEntry]: ...
 
-
-@dataclass
-class ProvisionProgress:
-    phase: str = ""
-    done: int = 0
-    total: int = 0
-    lines: list[str] = field(default_factory=list)
-    finished: bool = False
-    error: str = ""
+    def provision_status(self) -> ProvisionProgress: ...
 
 
 class ProvisionReporter:
@@ -143,6 +144,7 @@ class LiveBackend:
         self._provision_thread: threading.Thread | None = None
         self._temp: tempfile.TemporaryDirectory[str] | None = None
         self._fault_board: FaultBoard | None = None
+        self._uros: BackgroundAgent | None = None
         self.error: str = ""
         self.ready = threading.Event()
 
@@ -219,6 +221,9 @@ class LiveBackend:
         if target is None or not target.is_emulator:
             with self._lock:
                 self._builder.bench = "none (real board)"
+            if now - self._last_counters >= COUNTERS_EVERY_S:
+                self._last_counters = now
+                self._poll_uart_agent(target)
             return
         try:
             bench = target.bench()
@@ -260,6 +265,22 @@ class LiveBackend:
             if session == "established":
                 session = "session up" if uros.get("ready") else "creating"
             line = f"{session}, {state} {from_host}/{to_host} B"
+        with self._lock:
+            self._builder.uart = line
+
+    def _poll_uart_agent(self, target: Target | None) -> None:
+        """Without a bench API the console serves the UART itself and shows its agent's own
+        view of the micro-ROS session (the line never says "no agent" for ever)."""
+        if target is None:
+            return
+        if self._uros is None:
+            try:
+                self._uros = BackgroundAgent(SerialAgent(target.info.uart)).start()
+            except UrosError as exc:
+                with self._lock:
+                    self._builder.uart = f"cannot open: {exc}"[:120]
+                return
+        line = uart_agent_line(self._uros)
         with self._lock:
             self._builder.uart = line
 
@@ -389,16 +410,29 @@ class LiveBackend:
             self._stop.wait(ESTOP_PULSE_S)
             bench.estop_release()
             self.note("action", "reset request: bench E-stop pulsed (release -> safety_reset)")
+            self._stop.wait(ESTOP_PULSE_S)  # the release's debounce, then the firmware's answer
+            causes = self._active_causes()
+            if causes:
+                self.note("error", f"reset refused: still active: {causes}")
         elif action == "fault":
             result = self._inject(dict(args))
-            self.note("fault", f"injected {result}")
+            self.note("fault", f"injected {words(result) if isinstance(result, dict) else result}")
         elif action == "fault_clear":
             if self.target is not None and self.target.is_emulator:
                 result = self._bench().client.call("fault_clear", **args)
             else:
                 fields = dict(args)
                 result = self._board_faults().clear(str(fields.pop("kind")), **fields)
-            self.note("fault", f"cleared {result}")
+            self.note("fault", f"cleared {words(result) if isinstance(result, dict) else result}")
+        elif action == "service_relay":
+            outcome = self._bench_only(action).service_relay()
+            self.note("action", f"relay service action: {outcome}"
+                      + ("; the robot stays E-stopped until a reset passes the relay self-test"
+                         if outcome == "accepted" else ""))
+        elif action == "power_cycle":
+            boots = self._bench_only(action).power_cycle()
+            self._drop_dtls(f"DTLS closed by the power cycle (boot {boots})")
+            self.note("action", f"power cycled: the board booted again (boot {boots})")
         elif action == "provision":
             self._start_provisioning(args)
         else:
@@ -415,6 +449,29 @@ class LiveBackend:
             return False
         self._reply("reset request", reply, authority=True)
         return True
+
+    def _bench_only(self, action: str) -> Any:
+        if self.target is None or not self.target.is_emulator:
+            raise ActionError(f"{BENCH_ONLY[action]} needs the emulator's bench API; a real "
+                              "bench has no line for it (docs/bench-wiring.md)")
+        return self.target.actions
+
+    def _active_causes(self) -> str:
+        """Why a reset is refused, in words: the bench API's ``reset_blockers``, else what the
+        robot's telemetry says (a real board names only its state and reason)."""
+        target = self.target
+        if target is not None and target.is_emulator:
+            try:
+                safety = target.bench().call("status").get("safety") or {}
+            except (BenchApiError, OSError):
+                safety = {}
+            blockers = safety.get("reset_blockers")
+            if isinstance(blockers, list):
+                return "; ".join(str(b) for b in blockers)
+        t = self._builder.telemetry
+        if t is not None and t.state is not cp.WireSafetyState.SAFETY_NORMAL:
+            return f"the robot does not say which; it reports {t.state.name} ({t.reason})"
+        return ""
 
     def _client(self) -> DtlsControlClient:
         if self._dtls is None or not self._dtls.connected:
@@ -466,6 +523,13 @@ class LiveBackend:
         if authority and ok:
             with self._lock:
                 self._builder.last_authority_request_s = self.now_s()
+        if reply.result in (cp.ResultCode.NOT_NORMAL, cp.ResultCode.ESTOPPED) and what in (
+            "reset request", "confirm"
+        ):
+            causes = self._active_causes()
+            if causes:
+                self.note("error", f"{what}: {reply.result.name}: still active: {causes}")
+                return
         self.note("reply", f"{what}: {reply.result.name}")
 
     def _send_drive(self, twist: Twist, force: bool = False) -> None:
@@ -520,18 +584,27 @@ class LiveBackend:
         with self._lock:
             self.provision = ProvisionProgress(lines=[f"provisioning through {target.info.rom}"])
             self._builder.busy = "provisioning"
-        operators = tuple(args.get("operators") or ())
+        from provisioning.flow import ProvisionRequest
+
+        request = ProvisionRequest(
+            operator_names=tuple(args.get("operators") or ()),
+            speed_lim_mm_s=args.get("speed_limit_mm_s"),
+            wifi_ssid=args.get("wifi_ssid") or None,
+            wifi_password=args.get("wifi_password") or None,
+            credentials_out=path, force=True, host=target.info.host,
+            dtls_port=target.info.dtls_port,
+        )
         self._provision_thread = threading.Thread(
-            target=self._provision, args=(target, path, operators), name="console-provision",
+            target=self._provision, args=(target, path, request), name="console-provision",
             daemon=True,
         )
         self._provision_thread.start()
         self.note("provision", f"provision-keys started on {target.info.rom}")
 
-    def _provision(self, target: Target, path: Path, operators: tuple[str, ...]) -> None:
+    def _provision(self, target: Target, path: Path, request: ProvisionRequest) -> None:
         from provisioning.errors import ProvisioningError
         from provisioning.flasher import EsptoolBoard
-        from provisioning.flow import ProvisionRequest, provision_board
+        from provisioning.flow import provision_board
 
         def line(text: str) -> None:
             with self._lock:
@@ -543,10 +616,6 @@ class LiveBackend:
                 p.phase, p.done, p.total = phase, done, total
 
         assert target.info.rom is not None
-        request = ProvisionRequest(
-            operator_names=operators, credentials_out=path, force=True,
-            host=target.info.host, dtls_port=target.info.dtls_port,
-        )
         try:
             with EsptoolBoard(target.info.rom, log=None) as board:
                 result = provision_board(board, request, ProvisionReporter(line, bar))
@@ -580,6 +649,9 @@ class LiveBackend:
             self._dtls = None
         if self._listener is not None:
             self._listener.close()
+        if self._uros is not None:
+            with contextlib.suppress(Exception):
+                self._uros.stop()
         if self._provision_thread is not None:
             self._provision_thread.join(10)
         if self._fault_board is not None:
@@ -590,6 +662,18 @@ class LiveBackend:
         if self._temp is not None:
             with contextlib.suppress(OSError):
                 self._temp.cleanup()
+
+
+def uart_agent_line(agent: BackgroundAgent) -> str:
+    """The console's own agent on the UART, in 36 columns: session, topics, bytes."""
+    if agent.error is not None:
+        return f"agent stopped: {agent.error}"[:120]
+    stats = agent.link_stats()
+    sessions = int(stats.get("sessions", 0)) - int(stats.get("sessions_lost", 0))
+    state = "session up" if sessions > 0 else "waiting for the node"
+    topics = len(agent.topics()) if sessions > 0 else 0
+    return (f"{state}, {topics} topics, {stats.get('bytes_in', 0)}/"
+            f"{stats.get('bytes_out', 0)} B")
 
 
 def short_cipher(name: str) -> str:

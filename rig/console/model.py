@@ -29,6 +29,8 @@ MAX_ANGULAR_RADPS = 3.0
 RANGE_HISTORY = 120
 LOG_LIMIT = 2000
 MOTOR_NAMES = ("FL", "FR", "RL", "RR")
+# uptime stepping back this far is a reboot, not a late datagram
+REBOOT_STEP_BACK_US = 1_000_000
 
 
 class SpeedLimitInputError(ValueError):
@@ -141,13 +143,56 @@ def describe_bench_event(event: dict[str, Any]) -> tuple[str, str]:
     kind = "fault" if to in FAULT_STATES else "state"
     src = event.get("source") or "?"
     detail = f" ({event['detail']})" if event.get("detail") else ""
-    text = f"{event.get('from', '?')} -> {to}: {event.get('reason', '?')} [{src}]{detail}"
+    text = f"{event.get('from', '?')} -> {to}: {event.get('reason', '?')} (by {src}){detail}"
     return kind, text
 
 
 FAULT_STATES = frozenset(
     {"SAFETY_DRIVER_FAULT", "SAFETY_THERMAL_SHUTDOWN", "SAFETY_RELAY_FAULT"}
 )
+
+
+def seq_gap(last: int, seq: int) -> int:
+    """Datagrams missing between ``last`` and ``seq`` (modulo the seq space); a duplicate or
+    a late, reordered datagram (a step back) is no gap."""
+    step = (seq - last) & cp.MAX_SEQ
+    return step - 1 if 0 < step <= cp.MAX_SEQ // 2 else 0
+
+
+def words(fields: dict[str, Any]) -> str:
+    """``{"kind": "relay", "channel": "K1", "mode": "welded"}`` -> ``relay channel K1 mode
+    welded``: bench API arguments and results as the log and palette show them."""
+    parts: list[str] = []
+    for key, value in fields.items():
+        if value is None:
+            continue
+        text = _word(value)
+        parts.append(text if key == "kind" else f"{key.replace('_', ' ')} {text}")
+    return " ".join(parts)
+
+
+def _word(value: object) -> str:
+    if isinstance(value, dict):
+        return words(value)
+    if isinstance(value, list | tuple):
+        return ", ".join(_word(v) for v in value)
+    if isinstance(value, float):
+        return f"{value:g}"
+    if isinstance(value, bool):
+        return "yes" if value else "no"
+    return str(value).replace("_", " ")
+
+
+@dataclass
+class ProvisionProgress:
+    """What the provisioning dialog shows (never a key or password)."""
+
+    phase: str = ""
+    done: int = 0
+    total: int = 0
+    lines: list[str] = field(default_factory=list)
+    finished: bool = False
+    error: str = ""
 
 
 # -- the view -------------------------------------------------------------------------------
@@ -222,6 +267,7 @@ class ViewBuilder:
         self._arrivals: deque[float] = deque(maxlen=64)
         self._last_seq: int | None = None
         self.telemetry_gaps = 0
+        self.reboots = 0
         self.ranges: deque[float] = deque(maxlen=RANGE_HISTORY)
         self.dtls = "no credentials"
         self.identity = ""
@@ -237,8 +283,14 @@ class ViewBuilder:
         self.gt_t_s = now_s
 
     def on_telemetry(self, t: cp.Telemetry, now_s: float, source: str) -> None:
+        prev = self.telemetry
+        if prev is not None and t.uptime_us + REBOOT_STEP_BACK_US < prev.uptime_us:
+            # the board rebooted: its seq starts again, which is no gap (the difference
+            # would wrap to ~2**32 in unsigned arithmetic)
+            self.reboots += 1
+            self._last_seq = None
         if self._last_seq is not None and source == self.telemetry_source:
-            self.telemetry_gaps += max(0, ((t.seq - self._last_seq) & cp.MAX_SEQ) - 1)
+            self.telemetry_gaps += seq_gap(self._last_seq, t.seq)
         self._last_seq = t.seq
         self.telemetry_source = source
         self.telemetry = t

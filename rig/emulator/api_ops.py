@@ -212,6 +212,8 @@ class BenchOps:
                 "cmd_vel_timed_out": s.cmd_vel_timed_out,
                 "control_ticks": s.counters.ticks,
                 "counters": dict(vars(s.counters)),
+                # what still forbids a reset (empty: allowed), so a refusal can say which cause
+                "reset_blockers": firmware.core.reset_blockers(),
             }
         return body
 

@@ -1,12 +1,13 @@
 """The console's dialogs: help, speed limit, fault injection and provisioning.
 
-Each screen posts actions through the app's backend and never talks to a socket itself; it
+Each screen is handed the backend as a :class:`DialogBackend` (a typed interface, so the
+screens never import the app) and posts actions through it; it never talks to a socket and
 must not know which target kind is behind the backend.
 """
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any, ClassVar
+from typing import Any, ClassVar, Protocol
 
 from textual.app import ComposeResult
 from textual.binding import Binding, BindingType
@@ -15,10 +16,15 @@ from textual.screen import ModalScreen
 from textual.widgets import Input, Label, OptionList, ProgressBar, Static
 from textual.widgets.option_list import Option
 
-from rig.console.model import SpeedLimitInputError, parse_speed_limit
+from rig.console.model import ProvisionProgress, SpeedLimitInputError, parse_speed_limit
 
-if TYPE_CHECKING:
-    from rig.console.app import ConsoleApp
+
+class DialogBackend(Protocol):
+    """What the dialogs need of the console's backend."""
+
+    def submit(self, action: str, **args: Any) -> None: ...
+
+    def provision_status(self) -> ProvisionProgress: ...
 
 # id -> (label, bench API op, args)
 FAULTS: dict[str, tuple[str, str, dict[str, Any]]] = {
@@ -94,6 +100,10 @@ class SpeedLimitScreen(ModalScreen[float | None]):
 class FaultScreen(ModalScreen[None]):
     BINDINGS: ClassVar[list[BindingType]] = [Binding("escape", "dismiss", "close")]
 
+    def __init__(self, backend: DialogBackend) -> None:
+        super().__init__()
+        self.backend = backend
+
     def compose(self) -> ComposeResult:
         with Vertical(id="fault-box", classes="dialog"):
             yield Label("Fault injection (bench API): enter applies, escape closes")
@@ -105,18 +115,28 @@ class FaultScreen(ModalScreen[None]):
         if fid is None:
             return
         _, op, args = FAULTS[fid]
-        app: ConsoleApp = self.app  # type: ignore[assignment]
-        app.backend.submit(op, **args)
+        self.backend.submit(op, **args)
 
 
 class ProvisionScreen(ModalScreen[None]):
+    """provision-keys from the console: operators, Wi-Fi (password masked, never shown or
+    logged) and a speed limit; enter in any field starts."""
+
     BINDINGS: ClassVar[list[BindingType]] = [Binding("escape", "dismiss", "close")]
+
+    def __init__(self, backend: DialogBackend) -> None:
+        super().__init__()
+        self.backend = backend
 
     def compose(self) -> ComposeResult:
         with Vertical(id="prov-box", classes="dialog"):
-            yield Label("provision-keys via the ROM port; keys are never shown")
-            yield Label("operator names, comma separated (optional); enter starts:")
-            yield Input(placeholder="alice, bob", id="prov-operators")
+            yield Label("provision-keys via the ROM port (keys never shown); enter starts")
+            yield Input(placeholder="operators, comma separated: alice, bob", id="prov-operators")
+            yield Input(placeholder="Wi-Fi SSID (optional)", id="prov-ssid")
+            yield Input(placeholder="Wi-Fi password (8-63 characters)", password=True,
+                        id="prov-password")
+            yield Input(placeholder="speed limit m/s (optional, e.g. 0.8)", id="prov-limit")
+            yield Label("", id="prov-error")
             yield ProgressBar(total=100, show_eta=False, id="prov-bar")
             yield Static("", id="prov-log")
 
@@ -124,21 +144,27 @@ class ProvisionScreen(ModalScreen[None]):
         _steady_cursor(self)
         self.set_interval(0.1, self._refresh)
 
+    def _value(self, field_id: str) -> str:
+        return self.query_one(f"#{field_id}", Input).value
+
+    def on_input_changed(self, event: Input.Changed) -> None:
+        self.query_one("#prov-error", Label).update("")
+
     def on_input_submitted(self, event: Input.Submitted) -> None:
-        names = [n.strip() for n in event.value.split(",") if n.strip()]
-        app: ConsoleApp = self.app  # type: ignore[assignment]
-        app.backend.submit("provision", operators=names)
+        try:
+            args = provision_args(self._value("prov-operators"), self._value("prov-ssid"),
+                                  self._value("prov-password"), self._value("prov-limit"))
+        except ProvisionInputError as exc:
+            self.query_one("#prov-error", Label).update(str(exc))
+            return
+        self.backend.submit("provision", **args)
 
     def _refresh(self) -> None:
-        app: ConsoleApp = self.app  # type: ignore[assignment]
-        status_fn = getattr(app.backend, "provision_status", None)
-        if status_fn is None:
-            return
-        p = status_fn()
+        p = self.backend.provision_status()
         bar = self.query_one("#prov-bar", ProgressBar)
         if p.total:
             bar.update(total=p.total, progress=p.done)
-        lines = p.lines[-8:]
+        lines = p.lines[-4:]
         if p.phase:
             lines.append(f"{p.phase}: {p.done}/{p.total} bytes")
         if p.error:
@@ -146,3 +172,36 @@ class ProvisionScreen(ModalScreen[None]):
         elif p.finished:
             lines.append("done: the board reboots into the new settings")
         self.query_one("#prov-log", Static).update("\n".join(lines))
+
+
+def _dialog_words(message: str) -> str:
+    """provision-keys' messages name its options; the dialog has fields."""
+    message = message.split(" (or --wifi-password-file")[0]
+    return message.replace("--wifi-password", "the password").replace("--wifi-ssid", "the SSID")
+
+
+class ProvisionInputError(ValueError):
+    """What was typed into the provisioning dialog cannot be provisioned (never echoes the
+    password)."""
+
+
+def provision_args(operators: str, ssid: str, password: str, limit: str) -> dict[str, Any]:
+    """The dialog's fields -> the backend's ``provision`` arguments, checked as provision-keys
+    checks them; the message says what is wrong without repeating the password."""
+    from provisioning.errors import ValidationError
+    from provisioning.validate import validate_speed_limit, validate_wifi
+
+    args: dict[str, Any] = {"operators": [n.strip() for n in operators.split(",") if n.strip()]}
+    try:
+        wifi = validate_wifi(ssid or None, password or None)
+    except ValidationError as exc:
+        raise ProvisionInputError(_dialog_words(str(exc))) from None
+    if wifi is not None:
+        args["wifi_ssid"], args["wifi_password"] = wifi
+    if limit.strip():
+        try:
+            mps = parse_speed_limit(limit)
+            args["speed_limit_mm_s"] = validate_speed_limit(mps)
+        except (SpeedLimitInputError, ValidationError) as exc:
+            raise ProvisionInputError(str(exc)) from None
+    return args
