@@ -359,12 +359,20 @@ async def _provisioning(tmp_path: Path) -> None:
             assert backend.view().links.dtls == "no credentials"
             await pilot.press("k")
             await until(lambda: isinstance(app.screen, ProvisionScreen), 3, "provisioning")
-            await pilot.press(*"bob", "enter")
+            await pilot.press(*"bob", "tab", *"LabNet", "tab", *"correct horse", "tab",
+                              *"0.7")
+            password = app.screen.query_one("#prov-password")
+            assert "correct horse" not in screen_text(app.export_screenshot())
+            assert password.value == "correct horse"  # typed, masked on screen
+            await pilot.press("enter")
             await until(lambda: backend.provision_status().finished, 60, "provisioning")
             status = backend.provision_status()
             assert status.error == "" and status.total > 0 and status.done == status.total
             await until(lambda: bench.hello()["provisioned"], 10, "rebooted provisioned")
             assert bench.hello()["boots"] == 2
+            assert bench.ground_truth()["safety"]["speed_limit_mps"] == pytest.approx(0.7)
+            assert all("correct horse" not in e.text for e in backend.log.entries)
+            assert all("correct horse" not in line for line in backend.provision_status().lines)
             await until(lambda: backend.view().links.dtls.startswith("up"), 10, "DTLS up")
             assert backend.view().links.identity == "op-bob"
             assert backend.credentials_path is not None
@@ -426,3 +434,93 @@ def test_uart_link_shows_an_agent_only_when_the_host_side_talks(live: tuple[Any,
             os.close(fd)
 
     run(live, body)
+
+
+def test_power_cycle_and_relay_service_from_the_keyboard(live: tuple[Any, ...]) -> None:
+    """p power-cycles the emulator (boot count, no telemetry gap in the billions after the
+    reboot), v clears the relay-fault count a failed self-test left in NVS."""
+
+    async def body(rig: Rig) -> None:
+        boots = int(rig.bench.hello()["boots"])
+        await rig.press("f")  # relay K1 stuck open: the boot self-test fails
+        await until(lambda: isinstance(rig.app.screen, FaultScreen), 3, "FaultScreen shown")
+        await rig.press("enter", "escape")
+        await until(lambda: rig.gt()["relay"][0]["failure"] == "stuck_open", 3, "relay fault")
+        await rig.press("p")
+        await until(lambda: int(rig.bench.hello()["boots"]) == boots + 1, 5, "rebooted")
+        await until(lambda: int(rig.gt()["safety"]["relay_fault_count"]) >= 1, 5,
+                    "self-test failure counted")
+        await until(lambda: rig.backend.view().links.telemetry_source != "none", 8,
+                    "telemetry after the reboot")
+        await rig.pilot.pause(0.5)
+        assert rig.backend.view().links.telemetry_gaps < 100
+        assert any("power cycled" in e.text for e in rig.backend.log.entries)
+        await rig.press("v")
+        await until(lambda: int(rig.gt()["safety"]["relay_fault_count"]) == 0, 3, "serviced")
+        await until(lambda: any("relay service action: accepted" in e.text
+                                for e in rig.backend.log.entries), 3, "service logged")
+
+    run(live, body)
+
+
+def test_a_refused_reset_names_the_cause_still_active(live: tuple[Any, ...]) -> None:
+    async def body(rig: Rig) -> None:
+        await rig.press("f", "down", "down", "down", "enter", "escape")  # nFAULT front, held
+        await until(lambda: rig.state() == "SAFETY_DRIVER_FAULT", 3, "driver fault")
+        await rig.press("r")
+        await until(lambda: any("still active: DRV8833 nFAULT still asserted" in e.text
+                                for e in rig.backend.log.entries), 3, "cause named")
+        assert rig.state() == "SAFETY_DRIVER_FAULT"
+
+    run(live, body)
+
+
+def test_fault_events_read_as_words(live: tuple[Any, ...]) -> None:
+    async def body(rig: Rig) -> None:
+        await rig.press("f", "enter", "escape")
+        await until(lambda: any(e.kind == "fault" for e in rig.backend.log.entries), 3, "logged")
+        texts = [e.text for e in rig.backend.log.entries if e.kind == "fault"]
+        assert any("relay" in t and "stuck open" in t for t in texts), texts
+        assert not any("{" in t or "'" in t for t in texts), texts
+
+    run(live, body)
+
+
+def test_without_a_bench_api_the_uart_line_is_the_consoles_own_agent(
+    template: tuple[Path, Path], tmp_path: Path
+) -> None:
+    """A board target (no bench API): the console serves the UART itself, so the line shows
+    its agent's session instead of "connecting, no agent" for ever."""
+    from dataclasses import replace
+
+    from rig.target import BoardTarget
+
+    state, creds = template
+    with live_console_backend(state, tmp_path, creds) as (_backend, _bench, emu):
+        info = replace(emu.info, control=None)
+        backend = LiveBackend(lambda: BoardTarget(info), "board-test")
+
+        async def main() -> None:
+            app = ConsoleApp(backend, log_dir=tmp_path)
+            async with app.run_test(size=(80, 24)):
+                await until(lambda: backend.view().links.uart.startswith("session up"), 15,
+                            "the console's agent logged the node in")
+                await until(lambda: " 6 topics" in backend.view().links.uart, 10, "graph")
+                assert "no agent" not in screen_text(app.export_screenshot())
+
+        asyncio.run(main())
+
+
+def test_dialogs_do_not_import_the_app() -> None:
+    """The app <-> dialogs cycle is broken: the screens get the backend as a typed Protocol,
+    never through ``self.app.backend`` (not even under TYPE_CHECKING)."""
+    import ast
+
+    import rig.console.screens.dialogs as dialogs
+
+    tree = ast.parse(Path(dialogs.__file__).read_text())
+    imported = {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)}
+    imported |= {a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
+    assert not any(m and m.startswith("rig.console.app") for m in imported), imported
+    attrs = {ast.unparse(n) for n in ast.walk(tree) if isinstance(n, ast.Attribute)}
+    assert "self.app.backend" not in attrs and "app.backend" not in attrs

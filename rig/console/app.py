@@ -53,8 +53,8 @@ KEYS: list[tuple[str, str, str, bool]] = [
 ]
 DIALOGS: list[tuple[str, str, str]] = [
     ("l", "speed_limit", "set the speed limit (dialog, validated)"),
-    ("f", "faults", "fault-injection panel (relay, nFAULT, thermal, stalled loop)"),
-    ("k", "provision", "provisioning screen (provision-keys against the ROM port)"),
+    ("f", "faults", "fault injection (relay, nFAULT, thermal, stalled loop)"),
+    ("k", "provision", "provisioning (keys, operators, Wi-Fi, speed limit)"),
     ("ctrl+s", "save_log", "save the event log to a file"),
     ("question_mark", "help", "this help screen"),
     ("ctrl+q", "quit", "quit (stops an emulator the console started)"),

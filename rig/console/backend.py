@@ -60,12 +60,12 @@ ACTIONS: dict[str, str] = {
     "stop": "drive: zero the twist and send one stop command",
     "soft_stop": "SOFT_STOP over DTLS (-> SAFETY_ESTOPPED)",
     "estop_press": "bench E-stop: press the button",
-    "estop_release": "bench E-stop: release the button (releases request a reset)",
-    "reset": "reset request: RECOVERY_REQUEST, else pulse the bench E-stop (release resets)",
+    "estop_release": "bench E-stop: release the button (a release requests a reset)",
+    "reset": "reset request (RECOVERY_REQUEST, else a bench E-stop pulse)",
     "confirm": "RECOVERY_CONFIRM over DTLS (RECOVERY_PENDING -> NORMAL)",
     "claim": "claim authority (a zero VELOCITY, authority-bearing)",
     "release": "RELEASE authority",
-    "service_relay": "bench service action: clear a latched relay fault (then reset)",
+    "service_relay": "bench service action: clear a latched relay fault",
     "power_cycle": "bench power cycle: power off, boot again from flash",
 }
 # the bench actions that need the emulator's bench API (a real bench has no such line)

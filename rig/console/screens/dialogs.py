@@ -61,8 +61,8 @@ class HelpScreen(ModalScreen[None]):
         self.rows = rows
 
     def compose(self) -> ComposeResult:
-        lines = ["[b]rig console: keys[/b]", ""]
-        lines += [f"[b]{key:>9}[/b]  {what}" for key, what in self.rows]
+        lines = ["[b]rig console: every key[/b] (up/down scrolls, escape closes)", ""]
+        lines += [f"[b]{key:>6}[/b]  {what}" for key, what in self.rows]
         lines += ["", "Driving: each key press steps the twist (hold = the terminal's key "
                   "repeat keeps stepping); the twist is re-sent at 10 Hz until [b]space[/b]. "
                   "Terminals report no key release.", "", "escape closes this screen"]
