@@ -43,3 +43,14 @@ def test_fault_panel(snap_compare: Any) -> None:
 
 def test_provisioning_screen(snap_compare: Any) -> None:
     assert snap_compare(_app(), terminal_size=SMALL, press=["k"])
+
+
+def test_provisioning_screen_with_wifi_masked_and_a_bad_limit(snap_compare: Any) -> None:
+    """Every field filled at 80x24: the password shows as dots, a bad limit says why."""
+    keys = [*"alice", "tab", *"LabNet", "tab", *"hunter2hunter2", "tab", *"9", "enter"]
+    assert snap_compare(_app(), terminal_size=SMALL, press=["k", *keys])
+
+
+def test_footer_at_80x24_starts_with_help(snap_compare: Any) -> None:
+    """The footer keeps `? help` and ctrl+p in view at 80 columns (they list every key)."""
+    assert snap_compare(_app("SAFETY_NORMAL"), terminal_size=SMALL)
