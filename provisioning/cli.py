@@ -338,25 +338,25 @@ def inspect_cmd(
 ) -> None:
     """Dump every namespace and key of an NVS image, a flash dump or a board.
 
-    Secrets (PSKs, the Wi-Fi password) are redacted unless --show-secrets. Reading a real
-    board's ROM port puts it into the ROM loader: it stops running until it is reset (the
-    emulator's ROM port resets nothing; its firmware keeps running).
+    Secrets (PSKs, the Wi-Fi password) are redacted unless --show-secrets. Reading a board's
+    ROM port stops its firmware: a real board stays in the ROM loader until it is reset;
+    the emulator boots again by itself when the read is done.
     """
-    resets: bool | None = None  # unknown for a bare port
+    emulator: bool | None = None  # unknown for a bare port
     if target_spec is not None:
         if target is not None:
             raise UsageError("give the board once: IMAGE_OR_PORT or --target")
         chosen = parse_target(target_spec)
         if chosen.rom is None:
             raise UsageError(f"--target {target_spec}: it names no ROM port (add rom=PORT)")
-        target, resets = chosen.rom, chosen.rom_resets_board
+        target, emulator = chosen.rom, chosen.emulator
     if target is None:
         raise UsageError("give an NVS image, a flash dump, a port or --target")
     path = Path(target)
     if path.is_file():
         source = load_file(path)
     elif looks_like_port(target):
-        click.echo(_reset_note(target, resets, before), err=True)
+        click.echo(_reset_note(target, emulator, before), err=True)
         source = _read_board(target, baud, not no_stub, before)
     else:
         raise ProvisioningError(
@@ -370,16 +370,14 @@ def inspect_cmd(
         click.echo(render_text(layout, source.description, show_secrets))
 
 
-def _reset_note(port: str, resets: bool | None, before: str) -> str:
-    """Said before touching the port: whether reading it stops the board."""
-    if resets is False:
-        return f"reading {port}: the emulator's ROM port; the firmware keeps running"
+def _reset_note(port: str, emulator: bool | None, before: str) -> str:
+    """Said before touching the port: reading the ROM port stops the board's firmware."""
+    if emulator:
+        return (f"reading {port}: the emulated board is held in its ROM loader meanwhile "
+                "(firmware stopped, DTLS sessions lost) and boots again when this is done")
     how = "resets it into" if before != "no-reset" else "needs it in"
-    tail = "it stays there until reset (esptool --after hard-reset, or the EN button)"
-    if resets is None and port.startswith("socket://"):
-        return (f"reading {port}: a network ROM port (the emulator's resets nothing); on a real "
-                f"board this {how} the ROM loader and {tail}")
-    return f"reading {port}: this {how} the board's ROM loader; {tail}"
+    return (f"reading {port}: this {how} the board's ROM loader, so the firmware stops; it "
+            "stays there until reset (esptool --after hard-reset, or the EN button)")
 
 
 def _read_board(port: str, baud: int | None, stub: bool, before: str) -> Source:

@@ -16,14 +16,18 @@ from provisioning.errors import ValidationError
 HOME_ENV = "PROVISION_KEYS_HOME"
 
 
-def secrets_dir() -> Path:
-    """The private folder (made 0700 if missing); raises when it is open to other users."""
+def secrets_root() -> Path:
+    """Where the private folder is (nothing is created)."""
     override = os.environ.get(HOME_ENV)
     if override:
-        root = Path(override).expanduser()
-    else:
-        data = os.environ.get("XDG_DATA_HOME") or str(Path.home() / ".local" / "share")
-        root = Path(data).expanduser() / "provision-keys"
+        return Path(override).expanduser()
+    data = os.environ.get("XDG_DATA_HOME") or str(Path.home() / ".local" / "share")
+    return Path(data).expanduser() / "provision-keys"
+
+
+def secrets_dir() -> Path:
+    """The private folder (made 0700 if missing); raises when it is open to other users."""
+    root = secrets_root()
     try:
         root.mkdir(mode=0o700, parents=True, exist_ok=True)
         mode = root.stat().st_mode
@@ -39,6 +43,12 @@ def secrets_dir() -> Path:
 
 def default_credentials(identity: str) -> Path:
     return secrets_dir() / f"{identity}.json"
+
+
+def saved_credentials(identity: str) -> Path | None:
+    """The credentials provision-keys saved by default for ``identity``, if there are any."""
+    path = secrets_root() / f"{identity}.json"
+    return path if path.is_file() else None
 
 
 def default_image(identity: str) -> Path:

@@ -31,12 +31,6 @@ class ProvisionTarget:
     mac: str | None
     emulator: bool
 
-    @property
-    def rom_resets_board(self) -> bool:
-        """Reading the ROM port of a real board enters the loader (the board stops running);
-        the emulator's ROM server sits beside the running firmware and resets nothing."""
-        return not self.emulator
-
 
 def parse_target(spec: str) -> ProvisionTarget:
     kind, sep, rest = spec.partition(":")

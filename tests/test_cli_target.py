@@ -158,7 +158,7 @@ def test_provision_keys_reads_a_board_target_as_the_rig_does(spec: str) -> None:
     assert (prov.rom, prov.host, prov.dtls_port) == (rig_view.rom, rig_view.host,
                                                      rig_view.dtls_port)
     assert prov.mac == (rig_view.mac or None)
-    assert prov.rom_resets_board
+    assert not prov.emulator
 
 
 def test_provision_keys_reads_the_ready_line(tmp_path: Path) -> None:
@@ -166,7 +166,7 @@ def test_provision_keys_reads_the_ready_line(tmp_path: Path) -> None:
     try:
         prov = parse_target(f"emu-attach:{ready_file(tmp_path, s)}")
         assert prov.rom == "socket://127.0.0.1:9" and prov.dtls_port == s.host.dtls_port
-        assert prov.emulator and not prov.rom_resets_board
+        assert prov.emulator
     finally:
         s.close()
 
@@ -218,8 +218,8 @@ def test_a_secrets_folder_other_users_can_read_is_refused(
 def test_inspect_says_whether_reading_the_rom_port_stops_the_board() -> None:
     from provisioning.cli import _reset_note
 
-    assert "keeps running" in _reset_note("socket://127.0.0.1:5", False, "no-reset")
-    assert "stays there until reset" in _reset_note("/dev/ttyUSB0", True, "default-reset")
+    assert "boots again" in _reset_note("socket://127.0.0.1:5", True, "no-reset")
+    assert "stays there until reset" in _reset_note("/dev/ttyUSB0", False, "default-reset")
     assert "resets it into" in _reset_note("/dev/ttyUSB0", None, "default-reset")
 
 
@@ -232,3 +232,25 @@ def test_gitignore_covers_the_secret_defaults(tmp_path: Path) -> None:
     out = subprocess.run(["git", "-C", str(root), "check-ignore", *names],
                          capture_output=True, text=True, check=False).stdout.split()
     assert sorted(out) == sorted(names)
+
+
+def test_send_finds_the_credentials_provision_keys_saved_for_the_target(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    s = Served(tmp_path, allow_plaintext=False, telemetry_port=None)
+    try:
+        home = tmp_path / "keys"
+        home.mkdir(mode=0o700)
+        (home / "robot-7CDFA1001234.json").write_text(s.creds.read_text())  # the ready MAC's
+        monkeypatch.setenv("PROVISION_KEYS_HOME", str(home))
+        ready = ready_file(tmp_path, s)
+        result = CliRunner().invoke(cli, ["send", "velocity", "0.2", "--target",
+                                          f"emu-attach:{ready}"])
+        assert result.exit_code == 0, result.output
+        assert "ACCEPTED" in result.output
+        monkeypatch.setenv("PROVISION_KEYS_HOME", str(tmp_path / "none"))
+        result = CliRunner().invoke(cli, ["send", "velocity", "0.2", "--target",
+                                          f"emu-attach:{ready}"])
+        assert "--credentials FILE is required" in str(result.exception)
+    finally:
+        s.close()

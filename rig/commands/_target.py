@@ -9,6 +9,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any, TypeVar
 
 import click
@@ -38,6 +39,21 @@ def resolve_target(spec: str) -> ReadyInfo:
     if kind == "board" and sep and rest:
         return parse_board_spec(rest)
     raise UsageError(f"--target {spec!r}: use emu-attach:READY_FILE or board:uart=...,host=...")
+
+
+def default_credentials(info: ReadyInfo) -> Path | None:
+    """The credentials provision-keys saved for this board by default (named by its MAC), so
+    ``--credentials`` can be left out after ``provision-keys --target ...``."""
+    from provisioning.errors import ValidationError
+    from provisioning.identity import MacAddress, robot_identity
+    from provisioning.paths import saved_credentials
+
+    if not info.mac:
+        return None
+    try:
+        return saved_credentials(robot_identity(MacAddress.parse(info.mac)))
+    except ValidationError:
+        return None
 
 
 def is_emulator(info: ReadyInfo) -> bool:

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import click
 
+from rig.commands._target import default_credentials, resolve_target
 from rig.errors import UsageError
 from rig.target import AttachedEmulator, BoardTarget, SpawnedEmulator, Target, parse_board_spec
 
@@ -38,7 +39,8 @@ def target_factory(spec: str | None) -> tuple[Callable[[], Target], str]:
 @click.option("--target", "target_spec", metavar="emu|emu-attach:FILE|board:uart=..,host=..",
               help="What to drive (default: start a loopback emulator in real time).")
 @click.option("--credentials", type=click.Path(dir_okay=False, path_type=Path),
-              help="provision-keys credentials file (DTLS control); else provision from the "
+              help="provision-keys credentials file (DTLS control; default: the one "
+                   "provision-keys saved for the --target's MAC); else provision from the "
                    "console (k).")
 @click.option("--log-dir", type=click.Path(file_okay=False, path_type=Path), default=".",
               show_default=True, help="Where ctrl+s saves the event log.")
@@ -48,6 +50,9 @@ def console(target_spec: str | None, credentials: Path | None, log_dir: Path) ->
     from rig.console.backend import LiveBackend
     from rig.links.dtls_client import load_credentials
 
+    if credentials is None and target_spec not in (None, "emu"):
+        assert target_spec is not None
+        credentials = default_credentials(resolve_target(target_spec))
     creds = load_credentials(credentials) if credentials is not None else None
     factory, name = target_factory(target_spec)
     backend = LiveBackend(factory, name, creds, credentials)

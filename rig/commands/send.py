@@ -16,7 +16,7 @@ import click
 from firmware_ref.net import control_proto as cp
 from firmware_ref.net.dtls_server import DTLS_CIPHERS
 from firmware_ref.net.udp_plain import COMMAND_PORT
-from rig.commands._target import resolve_target, target_option
+from rig.commands._target import default_credentials, resolve_target, target_option
 from rig.commands._wire import f32
 from rig.errors import UsageError, UserError
 from rig.links.dtls_client import DtlsControlClient, DtlsTimeout, load_credentials
@@ -126,7 +126,8 @@ class PlaintextLink:
     "--credentials",
     "credentials_path",
     type=click.Path(dir_okay=False),
-    help="provision-keys credentials file (DTLS); not needed with --plaintext",
+    help="provision-keys credentials file (DTLS; default with --target: the one provision-keys "
+    "saved for that board); not needed with --plaintext",
 )
 @click.option("--identity", help="PSK identity from the credentials file to use")
 @click.option(
@@ -195,6 +196,9 @@ def send(
         info = resolve_target(target_spec)
         host = host or info.host
         port = port or (info.command_port if plaintext else info.dtls_port)
+        if credentials_path is None and not plaintext:
+            found = default_credentials(info)
+            credentials_path = None if found is None else str(found)
     if plaintext:
         link = PlaintextLink(host or "127.0.0.1", port or COMMAND_PORT, timeout_s)
         try:
@@ -203,7 +207,8 @@ def send(
             link.close()
         return
     if credentials_path is None:
-        raise UsageError("--credentials FILE is required for DTLS (or use --plaintext)")
+        raise UsageError("--credentials FILE is required for DTLS (or use --plaintext; with "
+                         "--target, provision-keys' saved credentials for that board are used)")
     creds = load_credentials(credentials_path)
     chosen = CIPHER_CHOICES[cipher]
     client = DtlsControlClient.from_credentials(
