@@ -7,6 +7,7 @@ so ``rig --help`` stays fast.
 from __future__ import annotations
 
 import importlib
+import sys
 from typing import Any
 
 import click
@@ -51,4 +52,17 @@ def cli() -> None:
 
 
 def main() -> None:
-    run_cli(lambda: cli.main(standalone_mode=True))
+    def entry() -> None:
+        try:
+            status = cli.main(standalone_mode=False)
+        except click.exceptions.Abort:
+            # Ctrl-C outside a command's own handling (while imports run, say): one line and
+            # 130 from run_cli, never click's "Aborted!"
+            raise KeyboardInterrupt from None
+        except click.ClickException as exc:
+            exc.show()
+            sys.exit(exc.exit_code)
+        if isinstance(status, int) and status:
+            sys.exit(status)
+
+    run_cli(entry)

@@ -254,3 +254,38 @@ def test_send_finds_the_credentials_provision_keys_saved_for_the_target(
         assert "--credentials FILE is required" in str(result.exception)
     finally:
         s.close()
+
+
+def test_ctrl_c_is_one_line_not_aborted(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import rig.cli as rig_cli
+    from rig.commands import emulate as emulate_cmd
+
+    def interrupted(*args: object, **kwargs: object) -> None:
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(emulate_cmd, "build_options", interrupted)  # Ctrl-C during start-up
+    monkeypatch.setattr("sys.argv", ["rig", "emulate", "--state-dir", "/nonexistent/x"])
+    with pytest.raises(SystemExit) as exc:
+        rig_cli.main()
+    assert exc.value.code == 130
+    err = capsys.readouterr().err
+    assert "Aborted!" not in err and "interrupted" in err and "Traceback" not in err
+
+
+def test_usage_errors_and_help_keep_their_status(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import rig.cli as rig_cli
+
+    monkeypatch.setattr("sys.argv", ["rig", "send"])
+    with pytest.raises(SystemExit) as exc:
+        rig_cli.main()
+    assert exc.value.code == 2 and "Missing argument" in capsys.readouterr().err
+    monkeypatch.setattr("sys.argv", ["rig", "--help"])
+    try:
+        rig_cli.main()
+    except SystemExit as done:
+        assert done.code in (0, None)
+    assert "Bench rig" in capsys.readouterr().out

@@ -85,12 +85,19 @@ def emulate(
          "rom": rom_port, "control": control_port},
         sdkconfig, baud, not no_pace, seed,
     )
-    from rig.emulator.process import run_emulator
-    from rig.emulator.uros_service import default_services
-    from rig.emulator.wifi_service import WifiService
+    try:
+        from rig.emulator.process import run_emulator
+        from rig.emulator.uros_service import default_services
+        from rig.emulator.wifi_service import WifiService
 
-    wifi = WifiService.from_files(wifi_aps, load_options(sdkconfig), seed)
-    sys.exit(run_emulator(options, services=[*default_services(), wifi]))
+        wifi = WifiService.from_files(wifi_aps, load_options(sdkconfig), seed)
+        status = run_emulator(options, services=[*default_services(), wifi])
+    except KeyboardInterrupt:
+        # Ctrl-C before the board was up (run_emulator handles it from then on): nothing
+        # ran, so nothing is lost; a clean stop, not click's "Aborted!"
+        print("interrupted before the emulated board was up; stopped", file=sys.stderr)
+        status = 0
+    sys.exit(status)
 
 
 def build_options(
