@@ -159,7 +159,7 @@ def test_rig_telemetry_and_plaintext_send_on_a_real_clock_emulator(tmp_path: Pat
         time.sleep(0.3)  # boot self-test on real time
         tele = _rig("telemetry", "--port", str(ready["telemetry_port"]), "--count", "3", "--json")
         assert tele.exit_code == 0, tele.output
-        frames = [json.loads(line) for line in tele.output.splitlines()]
+        frames = [json.loads(line) for line in tele.stdout.splitlines()]
         assert len(frames) == 3 and frames[-1]["state"] == "SAFETY_NORMAL"
         assert frames[-1]["plaintext_ctrl"] is True
         assert [f["seq"] for f in frames] == sorted(f["seq"] for f in frames)
