@@ -152,7 +152,8 @@ async def _test_soft_stop_then_reset_request_then_confirm(rig: Rig) -> None:
     await until(lambda: rig.backend.view().recovery_left_s is not None, 2, "countdown shown")
     left = rig.backend.view().recovery_left_s
     assert left is not None and 0 < left <= 10
-    assert "confirm within" in rig.screen_text()
+    # the screen redraws at 20 Hz after the view changed: wait for it, do not race it
+    await until(lambda: "confirm within" in rig.screen_text(), 2, "countdown on screen")
     await rig.press("c")
     await until(lambda: rig.state() == "SAFETY_NORMAL", 3, "confirmed")
     assert rig.gt()["relay"][0]["coil_commanded"] is True
