@@ -68,10 +68,16 @@ def emulate(
     as_board: bool,
     verbose: bool,
 ) -> None:
-    """Run the reference firmware on the simulated board until SIGINT/SIGTERM.
+    """Run the reference firmware on the simulated board until stopped.
 
     Prints one JSON ready line on stdout (mac, uart, rom, dtls_port, command_port,
-    telemetry_port, control, ...); everything else goes to stderr.
+    telemetry_port, control, ...); everything else goes to stderr. Save the line to a file
+    and name it with --target emu-attach:FILE in the other commands.
+
+    \b
+    To stop it: Ctrl-C in its terminal, or `kill PID` (SIGTERM) when it runs in the
+    background (`kill %1`, or `kill $!` right after starting it). Either flushes the flash to
+    --state-dir and exits 0; the same --state-dir boots the same board again.
     """
     logging.basicConfig(
         level=logging.INFO if verbose else logging.WARNING,
@@ -84,16 +90,24 @@ def emulate(
          "rom": rom_port, "control": control_port},
         sdkconfig, baud, not no_pace, seed,
     )
-    from rig.emulator.process import run_emulator
-    from rig.emulator.uros_service import default_services
-    from rig.emulator.wifi_service import WifiService
+    try:
+        from rig.emulator.process import run_emulator
+        from rig.emulator.uros_service import default_services
+        from rig.emulator.wifi_service import WifiService
 
-    wifi = WifiService.from_files(wifi_aps, load_options(sdkconfig), seed)
-    if as_board:
-        from rig.bench_host.rehearsal import run_as_board
+        wifi = WifiService.from_files(wifi_aps, load_options(sdkconfig), seed)
+        if as_board:
+            from rig.bench_host.rehearsal import run_as_board
 
-        sys.exit(run_as_board(options, services=[*default_services(), wifi]))
-    sys.exit(run_emulator(options, services=[*default_services(), wifi]))
+            status = run_as_board(options, services=[*default_services(), wifi])
+        else:
+            status = run_emulator(options, services=[*default_services(), wifi])
+    except KeyboardInterrupt:
+        # Ctrl-C before the board was up (run_emulator handles it from then on): nothing
+        # ran, so nothing is lost; a clean stop, not click's "Aborted!"
+        print("interrupted before the emulated board was up; stopped", file=sys.stderr)
+        status = 0
+    sys.exit(status)
 
 
 def build_options(
