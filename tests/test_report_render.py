@@ -56,3 +56,26 @@ def test_latest_points_at_the_newest_run(tmp_path: Path) -> None:
         (tmp_path / name).mkdir()
         link = update_latest(tmp_path, tmp_path / name)
     assert link.resolve() == (tmp_path / "r2").resolve()
+
+
+def test_a_requirement_with_passed_and_skipped_tests_is_partial_with_the_reasons(
+    tmp_path: Path,
+) -> None:
+    run = tmp_path / "run3"
+    RunPart("main", {}, [
+        TestRecord("suites/a.py::t_pass", ["SAFE-RELAY"], "passed"),
+        TestRecord("suites/a.py::t_skip", ["SAFE-RELAY"], "skipped",
+                   skip_reason="emulator only: injects faults through the emulated chips"),
+        TestRecord("suites/a.py::t_only_skip", ["SAFE-NFAULT"], "skipped", skip_reason="no board"),
+    ]).write(run / "parts")
+    s = render_run(run)
+    rows = {r.id: r for r in s.requirements}
+    assert rows["SAFE-RELAY"].verdict == "PARTIAL"
+    assert rows["SAFE-NFAULT"].verdict == "SKIPPED"
+    assert not s.ok  # a rule proven only in part is not a green run
+    doc = json.loads((run / "summary.json").read_text())
+    relay = next(r for r in doc["requirements"] if r["id"] == "SAFE-RELAY")
+    reason = "emulator only: injects faults through the emulated chips"
+    assert relay["skipped"] == [{"nodeid": "suites/a.py::t_skip", "reason": reason}]
+    html = (run / "report.html").read_text()
+    assert "PARTIAL" in html and "skipped t_skip: emulator only" in html

@@ -19,7 +19,7 @@ import jinja2
 
 from rig.pytest_plugin.requirements import REQUIREMENTS, TIMING_SPECS_MS
 
-VERDICT_ORDER = {"FAIL": 0, "PASS": 1, "SKIPPED": 2, "NOT RUN": 3}
+VERDICT_ORDER = {"FAIL": 0, "PARTIAL": 1, "PASS": 2, "SKIPPED": 3, "NOT RUN": 4}
 
 
 @dataclass
@@ -30,10 +30,16 @@ class RequirementRow:
     tests: list[dict[str, Any]] = field(default_factory=list)
     measurements: list[dict[str, Any]] = field(default_factory=list)
 
+    @property
+    def skipped(self) -> list[dict[str, str]]:
+        """The tests of this requirement that did not run, with pytest's reason for each."""
+        return [{"nodeid": t["nodeid"], "reason": t.get("skip_reason") or "no reason given"}
+                for t in self.tests if t["outcome"] == "skipped"]
+
     def to_json(self) -> dict[str, Any]:
         return {"id": self.id, "rule": self.rule, "verdict": self.verdict,
                 "tests": [{"nodeid": t["nodeid"], "outcome": t["outcome"]} for t in self.tests],
-                "measurements": self.measurements}
+                "skipped": self.skipped, "measurements": self.measurements}
 
 
 @dataclass
@@ -61,6 +67,7 @@ class RunSummary:
             "requirements": [r.to_json() for r in self.requirements],
             "tests": [
                 {"nodeid": r["nodeid"], "reqs": r["reqs"], "outcome": r["outcome"],
+                 "skip_reason": r.get("skip_reason", ""),
                  "duration_s": round(r["duration_s"], 4), "measurements": r["measurements"]}
                 for r in self.records
             ],
@@ -79,20 +86,24 @@ def load_parts(run_dir: Path) -> tuple[dict[str, Any], list[dict[str, Any]]]:
     return target, records
 
 
+def requirement_verdict(outcomes: set[str]) -> str:
+    """FAIL if any test failed; PASS only if every test of the requirement passed; PARTIAL
+    when some passed and others were skipped (the rule is not fully proven on this target)."""
+    if outcomes & {"failed", "error"}:
+        return "FAIL"
+    if outcomes == {"passed"}:
+        return "PASS"
+    if "passed" in outcomes:
+        return "PARTIAL"
+    return "SKIPPED" if outcomes else "NOT RUN"
+
+
 def build_summary(run_dir: Path) -> RunSummary:
     target, records = load_parts(run_dir)
     rows: list[RequirementRow] = []
     for rid, rule in REQUIREMENTS.items():
         tests = [r for r in records if rid in r["reqs"]]
-        outcomes = {t["outcome"] for t in tests}
-        if outcomes & {"failed", "error"}:
-            verdict = "FAIL"
-        elif "passed" in outcomes:
-            verdict = "PASS"
-        elif tests:
-            verdict = "SKIPPED"
-        else:
-            verdict = "NOT RUN"
+        verdict = requirement_verdict({t["outcome"] for t in tests})
         meas = [m for t in tests for m in t["measurements"] if m.get("req") in (rid, None)]
         rows.append(RequirementRow(rid, rule, verdict, tests, meas))
     counts: dict[str, int] = {}
