@@ -58,6 +58,59 @@ def duty_for(speed_mps: float) -> float:
     return speed_mps / FULL_DUTY_RIM_MPS
 
 
+CMD_COUNTERS = ("cmd_accepted", "cmd_clamped", "cmd_refused", "cmd_invalid")
+UART_DEADLINE_S = 30.0  # wall time a /cmd_vel sample may take over the pty on a busy host
+
+
+def uros_cmd_vel(target: Any, uros: Any, vx: float, vy: float = 0.0, wz: float = 0.0) -> int:
+    """Publish one /cmd_vel and step board time (5 ms at a time) until the firmware has
+    taken it (any of its command counters moved); returns the board time it was taken at.
+    The sample crosses a real pty, so how long that takes depends on the host's load."""
+    import time
+
+    def taken() -> int:
+        counters = safety(target)["counters"]
+        return sum(int(counters[k]) for k in CMD_COUNTERS)
+
+    before = taken()
+    uros.cmd_vel(vx, vy, wz)
+    deadline = time.monotonic() + UART_DEADLINE_S
+    while taken() == before:
+        if time.monotonic() > deadline:
+            raise AssertionError(f"the /cmd_vel sample never reached the firmware in "
+                                 f"{UART_DEADLINE_S:g} s")
+        target.wait(5)
+    return now_us(target)
+
+
+def to_mid_period(target: Any) -> None:
+    """Step a stepped target to half a control period after a control tick (read from the
+    board's own tick counter), so an injected pulse of N periods is read exactly N times and
+    a measured delay does not depend on where the test happened to start."""
+    ticks = int(safety(target)["counters"]["ticks"])
+    for _ in range(int(CONTROL_PERIOD_MS) + 1):
+        target.wait(1)
+        if int(safety(target)["counters"]["ticks"]) != ticks:
+            break
+    else:
+        raise AssertionError(f"the control loop did not tick within {CONTROL_PERIOD_MS:g} ms")
+    target.wait(CONTROL_PERIOD_MS / 2)
+
+
+def board_time_when(target: Any, done: Any, since_us: int, until_ms: float,
+                    step_ms: float = 1.0) -> float | None:
+    """Board time in ms since ``since_us`` at which ``done()`` first holds, checked now and
+    then every ``step_ms`` of board time up to ``until_ms``; None if it never did by then.
+    ``done`` must not change what it observes (a ping, a ground-truth read)."""
+    while True:
+        elapsed = (now_us(target) - since_us) / 1000
+        if done():
+            return elapsed
+        if elapsed >= until_ms:
+            return None
+        target.wait(min(step_ms, until_ms - elapsed))
+
+
 @pytest.fixture(scope="module")
 def plain_emulator(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory
                    ) -> Iterator[Any]:

@@ -8,7 +8,14 @@ from typing import Any
 import pytest
 
 from firmware_ref.net.control_proto import ResultCode
-from suites.conftest import DEFAULT_LIMIT_MPS, drive, duty_for, safety
+from suites.conftest import (
+    DEFAULT_LIMIT_MPS,
+    FULL_DUTY_RIM_MPS,
+    drive,
+    duty_for,
+    safety,
+    uros_cmd_vel,
+)
 
 pytestmark = pytest.mark.req("SAFE-CLAMP")
 TOL_DUTY = 0.005
@@ -26,7 +33,7 @@ def test_dtls_velocity_above_limit_is_clamped_to_it(target: Any, operator: Any,
     reply = operator.velocity(2.0)
     assert reply.result == ResultCode.CLAMPED
     target.wait(20)
-    rim = drive(target) * 1.35
+    rim = drive(target) * FULL_DUTY_RIM_MPS
     measure("DTLS rim speed for a 2.0 m/s command", rim, DEFAULT_LIMIT_MPS, "m/s", 0.005)
     assert rim == pytest.approx(DEFAULT_LIMIT_MPS, abs=0.005)
     assert rim <= DEFAULT_LIMIT_MPS + 1e-9
@@ -54,16 +61,16 @@ def test_dtls_non_finite_velocity_stops_at_once(target: Any, operator: Any) -> N
 
 @pytest.mark.needs_uart
 def test_uros_cmd_vel_above_limit_is_clamped(target: Any, uros: Any, measure: Any) -> None:
-    uros.cmd_vel(3.0)
+    uros_cmd_vel(target, uros, 3.0)
     target.wait(20)
-    rim = drive(target) * 1.35
+    rim = drive(target) * FULL_DUTY_RIM_MPS
     measure("micro-ROS rim speed for a 3.0 m/s /cmd_vel", rim, DEFAULT_LIMIT_MPS, "m/s", 0.005)
     assert rim == pytest.approx(DEFAULT_LIMIT_MPS, abs=0.005)
 
 
 @pytest.mark.needs_uart
 def test_uros_cmd_vel_within_limit_is_applied_unscaled(target: Any, uros: Any) -> None:
-    uros.cmd_vel(0.3)
+    uros_cmd_vel(target, uros, 0.3)
     target.wait(20)
     assert drive(target) == pytest.approx(duty_for(0.3), abs=TOL_DUTY)
 

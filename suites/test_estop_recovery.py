@@ -16,6 +16,7 @@ from suites.conftest import (
     last_seq,
     now_us,
     state,
+    uros_cmd_vel,
 )
 
 ESTOP_DEBOUNCE_MS = 50.0
@@ -76,7 +77,7 @@ def test_while_pressed_no_channel_reenables_motors(target: Any, operator: Any, u
     assert any(uros.next_sample("/emergency_stop_state")["data"] for _ in range(4))
     assert operator.velocity(0.5).result == ResultCode.ESTOPPED
     assert operator.confirm_recovery().result != ResultCode.ACCEPTED
-    uros.cmd_vel(0.5)
+    uros_cmd_vel(target, uros, 0.5)
     assert uros.call("/safety/reset")["success"] is False
     assert uros.call("/safety/confirm_reset")["success"] is False
     target.wait(100)

@@ -12,11 +12,13 @@ from firmware_ref.net.control_proto import ResultCode
 from suites.conftest import (
     CONTROL_PERIOD_MS,
     drive,
+    duty_for,
     first_transition,
     last_seq,
     now_us,
     safety,
     state,
+    to_mid_period,
 )
 
 pytestmark = pytest.mark.emulator_only("injects faults through the emulated chips")
@@ -87,7 +89,7 @@ def test_third_fault_latches_relay_fault_across_power_cycles_until_service(
     target.actions.estop_release()
     target.wait(300)
     assert state(target) == "SAFETY_RELAY_FAULT", "the button must not clear the latch"
-    assert target.actions.service_relay() == "accepted" or True
+    assert target.actions.service_relay() == "accepted"
     target.wait(20)
     s = safety(target)
     assert s["state"] == "SAFETY_ESTOPPED" and not s["relay_fault_latched"]
@@ -106,12 +108,15 @@ def test_nfault_glitches_shorter_than_3_cycles_are_ignored(
     target: Any, operator: Any, faults: Any, driver: str, cycles: int
 ) -> None:
     assert operator.velocity(0.4).result == ResultCode.ACCEPTED
+    # injected half a period after a tick, an N-cycle pulse is read exactly N times
+    to_mid_period(target)
+    before = safety(target)["counters"]["nfault_glitches_ignored"]
     faults.nfault(driver, cycles=cycles)
     target.wait(100)
     assert state(target) == "SAFETY_NORMAL"
     assert drive(target) > 0
-    if cycles == 2:  # a 1-cycle pulse may fall between two reads and never be seen
-        assert safety(target)["counters"]["nfault_glitches_ignored"] >= 1
+    assert safety(target)["counters"]["nfault_glitches_ignored"] == before + 1, (
+        "the firmware never saw the glitch, so ignoring it proves nothing")
 
 
 @pytest.mark.req("SAFE-NFAULT")
@@ -122,7 +127,7 @@ def test_nfault_for_3_cycles_stops_the_motors(target: Any, operator: Any, faults
     seq = last_seq(target)
     p = probe(f"nFAULT {driver} held 3 cycles")
     p.step_ms = 1.0
-    p.run(5)
+    to_mid_period(target)
     t0 = now_us(target)
     p.mark("nFAULT low")
     faults.nfault(driver, cycles=NFAULT_CYCLES)
@@ -134,7 +139,9 @@ def test_nfault_for_3_cycles_stops_the_motors(target: Any, operator: Any, faults
     delay = (int(event["t_us"]) - t0) / 1000
     spec = NFAULT_CYCLES * CONTROL_PERIOD_MS
     measure("nFAULT low -> SAFETY_DRIVER_FAULT", delay, spec, "ms", CONTROL_PERIOD_MS)
-    assert abs(delay - spec) <= CONTROL_PERIOD_MS
+    # injected mid-period, the 3rd read comes 2.5 periods later: a 2-cycle debounce would
+    # stop at 15 ms, a 4-cycle one at 35 ms
+    assert spec - CONTROL_PERIOD_MS <= delay <= spec, f"stopped {delay} ms after nFAULT"
     assert drive(target) == 0
 
 
@@ -174,7 +181,7 @@ def test_thermal_ramp_warning_then_critical_then_hysteresis_back(
     assert gt["safety"]["state"] == "SAFETY_NORMAL"
     assert operator.velocity(2.0).result == ResultCode.CLAMPED
     target.wait(20)
-    assert drive(target) == pytest.approx(0.5 / 1.35, abs=0.005)
+    assert drive(target) == pytest.approx(duty_for(0.5), abs=0.005)
     p.mark("warning")
     at, gt = p.until(lambda g: g["safety"]["state"] == "SAFETY_THERMAL_SHUTDOWN", 12000)
     assert at is not None, "no thermal shutdown within 24 s at 4.0 A"
@@ -184,12 +191,12 @@ def test_thermal_ramp_warning_then_critical_then_hysteresis_back(
     assert all(m["drive"] == 0 for m in gt["motors"])
     p.mark("shutdown; load removed")
     faults.clear("current")
-    # hysteresis: reset is refused until the estimate is below 75 C
-    refused = uros.call("/safety/reset")["success"] is False
-    # board time moves while the service call travels; the estimate must still be >= 75 C
-    # for the refusal to be the rule at work
-    if safety(target)["temperature_c"] >= CRITICAL_CLEAR_C:
-        assert refused, "reset accepted while the estimate was still >= 75 C"
+    # hysteresis: reset is refused until the estimate is below 75 C (it needs ~1.5 s of
+    # board time to cool there from 85 C; the service call takes far less)
+    assert uros.call("/safety/reset")["success"] is False, "reset accepted at >= 75 C"
+    still = safety(target)
+    assert still["temperature_c"] >= CRITICAL_CLEAR_C, still["temperature_c"]
+    assert still["state"] == "SAFETY_THERMAL_SHUTDOWN"
     at, gt = p.until(lambda g: g["safety"]["temperature_c"] < CRITICAL_CLEAR_C, 10000)
     assert at is not None, "never cooled below 75 C"
     p.mark("below 75 C")
@@ -199,9 +206,10 @@ def test_thermal_ramp_warning_then_critical_then_hysteresis_back(
     target.wait(20)
     s = safety(target)
     assert s["state"] == "SAFETY_NORMAL"
-    # between 60 and 75 C the warning (and the halved limit) stays on
-    if s["temperature_c"] >= WARNING_CLEAR_C:
-        assert s["thermal_warning"]
+    # just below 75 C is between 60 and 75 C: the warning (and the halved limit) stays on
+    assert WARNING_CLEAR_C <= s["temperature_c"] < CRITICAL_CLEAR_C, s["temperature_c"]
+    assert s["thermal_warning"]
+    assert s["effective_speed_limit_mps"] == pytest.approx(0.5)
     at, gt = p.until(lambda g: not g["safety"]["thermal_warning"], 15000)
     assert at is not None, "the warning never cleared"
     assert gt["safety"]["temperature_c"] < WARNING_CLEAR_C

@@ -11,7 +11,14 @@ import pytest
 
 from firmware_ref.net.control_proto import ReplyFlag, ResultCode
 from rig.links.dtls_client import Credential, DtlsControlClient, DtlsLinkError
-from suites.conftest import drive, state
+from suites.conftest import (
+    CONTROL_PERIOD_MS,
+    board_time_when,
+    drive,
+    now_us,
+    state,
+    uros_cmd_vel,
+)
 
 AUTHORITY_IDLE_MS = 30_000.0
 
@@ -45,10 +52,10 @@ def test_uros_sensor_samples_decode_and_state_reports_normal(uros: Any) -> None:
 @pytest.mark.req("NET-UROS")
 @pytest.mark.needs_uart
 def test_uros_cmd_vel_drives_and_a_non_finite_one_stops(target: Any, uros: Any) -> None:
-    uros.cmd_vel(0.3)
+    uros_cmd_vel(target, uros, 0.3)
     target.wait(20)
     assert drive(target) > 0
-    uros.cmd_vel(float("nan"))
+    uros_cmd_vel(target, uros, float("nan"))
     target.wait(20)
     assert drive(target) == 0
 
@@ -159,9 +166,10 @@ def test_first_sender_claims_others_get_not_authority_and_telemetry_only(
     target.wait(20)
     assert drive(target) == pytest.approx(held)
     seen = operator2.counters.telemetry
-    target.wait(300)
-    time.sleep(0.2)
-    target.wait(10)
+    # telemetry goes out at 20 Hz of board time; the plugin's wait drains the clients
+    deadline = time.monotonic() + 30.0
+    while operator2.counters.telemetry <= seen and time.monotonic() < deadline:
+        target.wait(50)
     assert operator2.counters.telemetry > seen, "the non-holder got no telemetry"
 
 
@@ -178,12 +186,26 @@ def test_explicit_release_lets_the_next_sender_claim(operator: Any, operator2: A
 @pytest.mark.req("NET-AUTH")
 def test_authority_is_released_after_30_s_idle(target: Any, operator: Any, operator2: Any,
                                                measure: Any) -> None:
-    operator.velocity(0.2)
-    target.wait(AUTHORITY_IDLE_MS - 100)
-    assert operator2.velocity(0.2).result == ResultCode.NOT_AUTHORITY
-    target.wait(110)
-    assert operator2.velocity(0.2).result == ResultCode.ACCEPTED
-    measure("authority idle release (bound)", AUTHORITY_IDLE_MS, AUTHORITY_IDLE_MS, "ms", 100)
+    assert operator.velocity(0.2).flags & ReplyFlag.HOLDS_AUTHORITY
+    t_cmd = now_us(target)  # board time stands still between the reply and this read
+
+    # the holder's pings do not count as commands, and each reply says whether it still
+    # holds authority: probe with them every 1 s, then every 1 ms around the spec
+    def released() -> bool:
+        return not operator.ping(1).flags & ReplyFlag.HOLDS_AUTHORITY
+
+    early = AUTHORITY_IDLE_MS - CONTROL_PERIOD_MS
+    idle = board_time_when(target, released, t_cmd, early, step_ms=1000.0)
+    if idle is None:
+        idle = board_time_when(target, released, t_cmd, AUTHORITY_IDLE_MS + 3 * CONTROL_PERIOD_MS)
+    if idle is None:
+        idle = board_time_when(target, released, t_cmd, 3 * AUTHORITY_IDLE_MS, step_ms=1000.0)
+    assert idle is not None, "authority still held 90 s after the last command"
+    measure("last command -> authority idle release", idle, AUTHORITY_IDLE_MS, "ms",
+            CONTROL_PERIOD_MS)
+    assert AUTHORITY_IDLE_MS - CONTROL_PERIOD_MS <= idle <= AUTHORITY_IDLE_MS + CONTROL_PERIOD_MS
+    reply = operator2.velocity(0.2)
+    assert reply.result == ResultCode.ACCEPTED and reply.flags & ReplyFlag.HOLDS_AUTHORITY
 
 
 @pytest.mark.req("NET-AUTH")

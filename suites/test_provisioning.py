@@ -15,7 +15,7 @@ from typing import Any
 
 import pytest
 
-from firmware_ref.net.control_proto import ResultCode
+from firmware_ref.net.control_proto import ReplyFlag, ResultCode
 from rig.links.dtls_client import DtlsControlClient, DtlsLinkError, load_credentials
 from rig.pytest_plugin import provision_emulator
 
@@ -29,21 +29,23 @@ def _inspect(emu: Any) -> dict[str, Any]:
     out = subprocess.run([TOOL, "inspect", "--json", emu.info.rom], capture_output=True,
                          text=True, timeout=120)
     assert out.returncode == 0, out.stderr
-    for _ in range(200):  # the board reboots once esptool lets go of the port
-        if not emu.actions.hello().get("download_mode", False):
-            break
-    emu.wait(300)
+    _wait_booted(emu)  # the board reboots once esptool lets go of the port
     doc: dict[str, Any] = json.loads(out.stdout)
     return doc
+
+
+BOOT_DEADLINE_S = 60.0  # wall time: the reboot after esptool runs on the emulator's threads
 
 
 def _wait_booted(emu: Any) -> None:
     import time
 
-    for _ in range(200):
+    deadline = time.monotonic() + BOOT_DEADLINE_S
+    while True:
         gt = emu.ground_truth()
         if not gt["download_mode"] and gt["safety"] is not None:
             break
+        assert time.monotonic() < deadline, f"the board did not boot within {BOOT_DEADLINE_S} s"
         time.sleep(0.02)
     emu.wait(300)
 
@@ -64,17 +66,24 @@ def test_provisioned_identity_key_and_allowlist(fresh_emulator: Any, tmp_path: P
     assert all(len(k) >= 16 for k in keys) and len(set(keys)) == len(keys)
     nvs = _inspect(emu)
     assert "dtls_psk" in nvs["security"]
-    assert "bob" in json.dumps(nvs.get("operators", {})) or "op-bob" in json.dumps(nvs)
-    _wait_booted(emu)
-    with DtlsControlClient.from_credentials(creds, identity="op-bob", host="127.0.0.1",
-                                            port=emu.info.dtls_port) as bob:
-        bob.connect()
-        assert bob.velocity(0.2).result == ResultCode.ACCEPTED
+    # PROV-OPS: the allow-list entry itself, naming exactly the provisioned operators (the
+    # operators' PSKs alone would let any authenticated identity claim)
+    allow = nvs.get("operators", {}).get("allowlist")
+    assert allow is not None, "operators/allowlist missing from NVS"
+    assert allow["type"] == "string"
+    assert sorted(str(allow["value"]).split("\n")) == ["op-alice", "op-bob"], allow
+    # the board enforces it: the robot's own identity authenticates but is not an operator,
+    # asked first while authority is free (so NOT_AUTHORITY cannot stand in for it) ...
     with DtlsControlClient.from_credentials(creds, role="robot", host="127.0.0.1",
                                             port=emu.info.dtls_port) as robot_client:
         robot_client.connect()
-        assert robot_client.velocity(0.2).result in (ResultCode.NOT_OPERATOR,
-                                                     ResultCode.NOT_AUTHORITY)
+        assert robot_client.velocity(0.2).result == ResultCode.NOT_OPERATOR
+    # ... while a listed operator claims authority
+    with DtlsControlClient.from_credentials(creds, identity="op-bob", host="127.0.0.1",
+                                            port=emu.info.dtls_port) as bob:
+        bob.connect()
+        reply = bob.velocity(0.2)
+        assert reply.result == ResultCode.ACCEPTED and reply.flags & ReplyFlag.HOLDS_AUTHORITY
 
 
 @pytest.mark.req("PROV-PSK")
@@ -107,12 +116,13 @@ def test_rotation_replaces_only_the_robot_key(fresh_emulator: Any, tmp_path: Pat
 @pytest.mark.req("PROV-PSK")
 def test_too_short_keys_are_refused_and_the_board_untouched(fresh_emulator: Any,
                                                            tmp_path: Path) -> None:
-    out = subprocess.run([TOOL, "--port", fresh_emulator.info.rom, "--key-bytes", "8",
-                          "--credentials-out", str(tmp_path / "c.json")],
-                         capture_output=True, text=True, timeout=60)
-    assert out.returncode != 0 and "16" in out.stderr
-    assert not (tmp_path / "c.json").exists()
-    assert fresh_emulator.actions.hello()["provisioned"] is False
+    for short in ("8", "15"):  # 15: one byte under the 16-byte minimum
+        out = subprocess.run([TOOL, "--port", fresh_emulator.info.rom, "--key-bytes", short,
+                              "--credentials-out", str(tmp_path / "c.json")],
+                             capture_output=True, text=True, timeout=60)
+        assert out.returncode != 0 and "16" in out.stderr, (short, out.stderr[-300:])
+        assert not (tmp_path / "c.json").exists()
+        assert fresh_emulator.actions.hello()["provisioned"] is False
 
 
 @pytest.mark.req("PROV-WIFI")

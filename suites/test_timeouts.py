@@ -10,11 +10,13 @@ import pytest
 from firmware_ref.net.control_proto import ResultCode
 from suites.conftest import (
     CONTROL_PERIOD_MS,
+    board_time_when,
     drive,
     first_transition,
     last_seq,
     now_us,
     state,
+    uros_cmd_vel,
 )
 
 CMD_VEL_TIMEOUT_MS = 500.0
@@ -59,17 +61,8 @@ def test_commands_every_400_ms_keep_the_motors_running(target: Any, operator: An
 @pytest.mark.needs_uart
 def test_uros_cmd_vel_stops_500_ms_after_the_last_one(target: Any, uros: Any, probe: Any,
                                                       measure: Any) -> None:
-    before = target.ground_truth()["safety"]["counters"]["cmd_accepted"]
-    uros.cmd_vel(0.4)
-    # the ticker moved time while the sample travelled: find when it was applied
-    t_cmd = None
-    for _ in range(20):
-        gt = target.ground_truth()
-        if gt["safety"]["counters"]["cmd_accepted"] > before:
-            t_cmd = int(gt["now_us"])
-            break
-        target.wait(5)
-    assert t_cmd is not None, "the /cmd_vel sample never reached the firmware"
+    # the ticker moves time while the sample travels: t_cmd is when the firmware took it
+    t_cmd = uros_cmd_vel(target, uros, 0.4)
     waited = _time_to_stop(target, t_cmd, probe, "cmd_vel timeout (micro-ROS)")
     measure("last /cmd_vel -> motors stopped", waited, CMD_VEL_TIMEOUT_MS, "ms",
             CONTROL_PERIOD_MS + 5)
@@ -83,13 +76,13 @@ def test_plaintext_commands_time_out_too(plain: tuple[Any, Any], measure: Any) -
     emu, sock = plain
     reply = sock.velocity(0.4)
     assert reply is not None and reply.result == ResultCode.ACCEPTED
+    # board time stands still between the reply and this read (stepped clock)
     t_cmd = now_us(emu)
-    emu.wait(CMD_VEL_TIMEOUT_MS - 20)
-    assert drive(emu) > 0
-    emu.wait(30)
-    assert drive(emu) == 0
-    measure("last plaintext command -> stopped (bound)", (now_us(emu) - t_cmd) / 1000,
-            CMD_VEL_TIMEOUT_MS, "ms", 10.0)
+    waited = board_time_when(emu, lambda: drive(emu) == 0, t_cmd, 2 * CMD_VEL_TIMEOUT_MS)
+    assert waited is not None, "plaintext command never timed out"
+    measure("last plaintext command -> motors stopped", waited, CMD_VEL_TIMEOUT_MS, "ms",
+            CONTROL_PERIOD_MS)
+    assert CMD_VEL_TIMEOUT_MS <= waited <= CMD_VEL_TIMEOUT_MS + CONTROL_PERIOD_MS
 
 
 @pytest.mark.req("SAFE-WATCHDOG")

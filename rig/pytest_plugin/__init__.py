@@ -24,6 +24,7 @@ from rig.pytest_plugin.requirements import REQUIREMENTS, unknown
 RECORD_KEY = pytest.StashKey[TestRecord]()
 PART_KEY = pytest.StashKey[RunPart]()
 DEFAULT_OPERATORS = ("alice", "bob")
+PROVISIONED_DEADLINE_S = 60.0
 FAULT_KINDS_TO_CLEAR = ("relay", "nfault", "current", "brownout", "i2c_nack", "obstacle", "jam")
 
 
@@ -38,6 +39,8 @@ def pytest_addoption(parser: pytest.Parser) -> None:
                     help="provision-keys credentials JSON for emu-attach/board targets")
     group.addoption("--rig-report-dir", dest="rig_report_dir", default=None,
                     help="write per-test records here and render the report at the end")
+    group.addoption("--rig-req", dest="rig_req", action="append", default=[], metavar="ID",
+                    help="run only the tests tagged @pytest.mark.req(ID) (repeatable)")
 
 
 def pytest_configure(config: pytest.Config) -> None:
@@ -65,10 +68,20 @@ def _xdist_worker(config: pytest.Config) -> str:
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     bad: list[str] = []
     on_hardware = str(config.getoption("rig_target", "emu")).startswith("board")
+    wanted = [str(w) for w in config.getoption("rig_req", [])]
+    for missing in unknown(wanted):
+        bad.append(f"--rig-req: {missing}")
+    keep: list[pytest.Item] = []
+    dropped: list[pytest.Item] = []
     for item in items:
         ids = [str(a) for m in item.iter_markers("req") for a in m.args]
         for missing in unknown(ids):
             bad.append(f"{item.nodeid}: {missing}")
+        # the ids go into the JUnit XML too, so a reader sees which rule a failure proves
+        for rid in ids:
+            if ("req", rid) not in item.user_properties:
+                item.user_properties.append(("req", rid))
+        (keep if not wanted or set(ids) & set(wanted) else dropped).append(item)
         if on_hardware:
             for mark in item.iter_markers("emulator_only"):
                 reason = mark.args[0] if mark.args else "needs the emulator's bench API"
@@ -78,6 +91,9 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
             "unknown requirement id(s) in @pytest.mark.req: " + "; ".join(bad)
             + f". Known ids: {', '.join(REQUIREMENTS)}"
         )
+    if dropped:
+        config.hook.pytest_deselected(items=dropped)
+        items[:] = keep
 
 
 @pytest.hookimpl(wrapper=True)
@@ -150,9 +166,15 @@ def provision_emulator(target: Any, credentials_out: Path,
         from rig.target import TargetError
 
         raise TargetError(f"provision-keys failed on the emulator: {proc.stderr.strip()[-300:]}")
-    for _ in range(200):
-        if target.actions.hello()["provisioned"]:
-            break
+    # the board reboots into the new settings on its own threads: on a loaded host that can
+    # take seconds, so wait for it with a generous deadline, and say so if it never happens
+    deadline = time.monotonic() + PROVISIONED_DEADLINE_S
+    while not target.actions.hello()["provisioned"]:
+        if time.monotonic() > deadline:
+            from rig.target import TargetError
+
+            raise TargetError(f"the emulator did not boot provisioned within "
+                              f"{PROVISIONED_DEADLINE_S:g} s of provision-keys")
         time.sleep(0.02)
     return time.monotonic() - start
 
