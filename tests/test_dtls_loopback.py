@@ -12,7 +12,7 @@ import socket
 import subprocess
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
 import pytest
@@ -29,6 +29,19 @@ from rig.links.telemetry import TelemetryListener
 from rig.net_host import NetHost
 
 OPENSSL = shutil.which("openssl")
+# Real-clock deadlines for conditions: generous, so a loaded CI runner still passes; a healthy
+# run meets each in milliseconds. Timing itself is asserted on stepped clocks elsewhere.
+LONG_S = 10.0
+
+
+def eventually(condition: Callable[[], bool], timeout_s: float = 3 * LONG_S) -> bool:
+    """Poll ``condition`` until it holds or ``timeout_s`` of wall time has passed."""
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.01)
+    return True
 
 
 @dataclass
@@ -44,7 +57,7 @@ class Bench:
         self, identity: str = ROBOT_ID, key: bytes | None = None, **kw: object
     ) -> DtlsControlClient:
         cred = Credential(identity, self.store[identity] if key is None else key)
-        c = DtlsControlClient("127.0.0.1", self.host.dtls_port, cred, timeout_s=2.0, **kw)  # type: ignore[arg-type]
+        c = DtlsControlClient("127.0.0.1", self.host.dtls_port, cred, timeout_s=LONG_S, **kw)  # type: ignore[arg-type]
         self._clients.append(c)
         return c
 
@@ -100,11 +113,11 @@ def test_rig_client_handshakes_with_each_allowed_cipher(bench: Bench, cipher: st
     c = bench.client(ciphers=(cipher,))
     elapsed = c.connect()
     assert c.cipher == cipher
-    assert 0 < elapsed < 2.0
+    assert 0 < elapsed < LONG_S
     reply = c.velocity(0.3)
     assert reply.result is cp.ResultCode.ACCEPTED
     assert reply.flags & cp.ReplyFlag.HOLDS_AUTHORITY
-    tele = c.receive_telemetry(timeout_s=1.0)  # every session gets telemetry
+    tele = c.receive_telemetry(timeout_s=LONG_S)  # every session gets telemetry
     assert tele.authority_holder == ROBOT_ID
     assert tele.sessions == 1
 
@@ -128,11 +141,17 @@ def test_rig_client_refused(
     assert "handshake" in str(info.value)
     for k in bench.store.values():
         assert k.hex() not in str(info.value)
-    time.sleep(0.05)
+    assert bench.stack.dtls is not None
+    dtls = bench.stack.dtls
+
+    def failed_and_forgotten() -> bool:
+        with bench.lock:
+            return dtls.counters.handshakes_failed >= 1 and dtls.per_client_state_count == 0
+
+    assert eventually(failed_and_forgotten)
     with bench.lock:
-        assert bench.stack.dtls is not None
-        assert bench.stack.dtls.per_client_state_count == 0
-        assert bench.stack.dtls.counters.handshakes_failed == 1
+        assert dtls.per_client_state_count == 0
+        assert dtls.counters.handshakes_failed == 1
 
 
 @pytest.mark.req("NET-DTLS")
@@ -145,7 +164,7 @@ def test_spoofed_client_hello_flood_leaves_no_state(bench: Bench) -> None:
         for s in flooders:
             s.sendto(hello, ("127.0.0.1", bench.host.dtls_port))
         # the kernel may drop part of a burst: wait until what arrived is all answered
-        deadline = time.monotonic() + 5.0
+        deadline = time.monotonic() + 3 * LONG_S
         seen = -1
         while time.monotonic() < deadline:
             time.sleep(0.1)
@@ -202,7 +221,7 @@ def test_allowlist_over_sockets() -> None:
         b.close()
 
 
-def _udp_exchange(port: int, payload: bytes, timeout_s: float = 0.3) -> bytes | None:
+def _udp_exchange(port: int, payload: bytes, timeout_s: float = LONG_S) -> bytes | None:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.settimeout(timeout_s)
         s.sendto(payload, ("127.0.0.1", port))
@@ -243,6 +262,7 @@ def test_bad_datagrams_on_every_port_crash_nothing_and_move_nothing(bench: Bench
     # capture a real encrypted request to replay it later
     c.send_raw(cp.encode(cp.Ping(c.next_seq(), 5)))
     c.pump(0.05)
+    dtls_in = bench.counters()["dtls.datagrams_in"]
     bad = [
         b"",
         b"\x00",
@@ -259,7 +279,9 @@ def test_bad_datagrams_on_every_port_crash_nothing_and_move_nothing(bench: Bench
                 s.sendto(d, ("127.0.0.1", port))
     # the client's own socket: garbage from the session's address
     c._sock.send(os.urandom(80))
-    time.sleep(0.2)
+    # every datagram sent above has been read and judged (loopback drops none of 17)
+    assert eventually(lambda: bench.counters()["plaintext.received"] == len(bad)
+                      and bench.counters()["dtls.datagrams_in"] >= dtls_in + len(bad) + 1)
     counters = bench.counters()
     assert bench.host.error is None
     assert bench.target.calls == []
@@ -283,7 +305,7 @@ def test_replayed_dtls_datagram_is_dropped(bench: Bench) -> None:
             super()._flush()
 
     cred = Credential(ROBOT_ID, bench.store[ROBOT_ID])
-    c = Recorder("127.0.0.1", bench.host.dtls_port, cred, timeout_s=2.0)
+    c = Recorder("127.0.0.1", bench.host.dtls_port, cred, timeout_s=LONG_S)
     try:
         c.connect()
         assert c.velocity(0.1).result is cp.ResultCode.ACCEPTED
@@ -291,7 +313,7 @@ def test_replayed_dtls_datagram_is_dropped(bench: Bench) -> None:
         before = bench.counters()["dtls.records_rejected"]
         for _ in range(3):
             c._sock.send(record)
-        time.sleep(0.1)
+        assert eventually(lambda: bench.counters()["dtls.records_rejected"] >= before + 3)
         assert bench.counters()["dtls.records_rejected"] == before + 3
         assert len(bench.target.calls) == 1
     finally:
@@ -306,7 +328,7 @@ def test_udp_telemetry_reaches_the_listener_decodable_and_in_sequence() -> None:
     with TelemetryListener("127.0.0.1", 0) as listener:
         b = make_bench(telemetry_port=listener.port)
         try:
-            first = listener.receive(1.0)
+            first = listener.receive(LONG_S)
             assert first is not None
             assert first.state is cp.WireSafetyState.SAFETY_NORMAL
             rate = listener.measure_rate(1.0)
@@ -406,7 +428,7 @@ def test_a_failing_target_does_not_take_the_host_down() -> None:
     stack = NetStack(MonotonicClock(), Exploding(), store)
     host = NetHost(stack, lock=threading.RLock()).start()
     client = DtlsControlClient(
-        "127.0.0.1", host.dtls_port, Credential(ROBOT_ID, store[ROBOT_ID]), timeout_s=0.5
+        "127.0.0.1", host.dtls_port, Credential(ROBOT_ID, store[ROBOT_ID]), timeout_s=3.0
     )
     try:
         client.connect()

@@ -19,6 +19,9 @@ from rig.cli import cli
 from rig.emulator.board import EmulatedBoard, EmulatorOptions, PortPlan
 from rig.emulator.process import InProcessEmulator
 
+# Real-clock deadlines for conditions: generous, so a loaded CI runner still passes.
+LONG_S = 30.0
+
 
 class PortalLike:
     """A stand-in for a later service (captive portal): a key and a boot counter."""
@@ -113,13 +116,13 @@ def test_uart_bytes_reach_the_firmware_hook_and_back(emu: InProcessEmulator) -> 
     fd = os.open(emu.ready["uart"], os.O_RDWR | os.O_NOCTTY)
     try:
         os.write(fd, b"\x7e\x00hello")
-        deadline = time.monotonic() + 3
+        deadline = time.monotonic() + LONG_S
         while b"".join(got) != b"\x7e\x00hello" and time.monotonic() < deadline:
             time.sleep(0.01)
         assert b"".join(got) == b"\x7e\x00hello"
         board.uart_write(b"from-firmware")
         data = b""
-        while len(data) < 13 and select.select([fd], [], [], 3)[0]:
+        while len(data) < 13 and select.select([fd], [], [], LONG_S)[0]:
             data += os.read(fd, 64)
         assert data == b"from-firmware"
     finally:
@@ -156,7 +159,15 @@ def test_rig_telemetry_and_plaintext_send_on_a_real_clock_emulator(tmp_path: Pat
     )
     with e:
         ready = e.ready
-        time.sleep(0.3)  # boot self-test on real time
+        # the boot self-test runs on real time: wait for its end, however loaded the host is
+        def booted() -> bool:
+            fw = e.board.firmware
+            return fw is not None and fw.core.state.value == "SAFETY_NORMAL"
+
+        deadline = time.monotonic() + LONG_S
+        while not e.board.executor.call(booted):
+            assert time.monotonic() < deadline, "the board never finished its boot self-test"
+            time.sleep(0.02)
         tele = _rig("telemetry", "--port", str(ready["telemetry_port"]), "--count", "3", "--json")
         assert tele.exit_code == 0, tele.output
         frames = [json.loads(line) for line in tele.output.splitlines()]

@@ -51,9 +51,15 @@ def test_a_post_body_waits_for_content_length_and_pipelined_requests_follow() ->
         + body
         + b"GET /generate_204 HTTP/1.0\r\n\r\n"
     )
+    tail = b"GET /generate_204 HTTP/1.0\r\n\r\n"
+    head_end = raw.index(b"\r\n\r\n") + 4
     parser = HttpRequestParser()
-    parser.receive_data(raw[:-40])
-    assert parser.next_event() is None or True  # head may be complete, body not yet
+    parser.receive_data(raw[: head_end + len(body) - 1])  # the head, the body less one byte
+    assert parser.next_event() is None  # a complete head is not a request without its body
+    parser.receive_data(raw[head_end + len(body) - 1 : -len(tail)])  # the body's last byte
+    post = parser.next_event()
+    assert post is not None and post.method == "POST" and post.body == body  # type: ignore[attr-defined]
+    assert parser.next_event() is None
     events = parse(raw)
     assert [e.method for e in events] == ["POST", "GET"]  # type: ignore[attr-defined]
     assert events[0].body == body  # type: ignore[attr-defined]
