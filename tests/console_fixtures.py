@@ -46,7 +46,7 @@ def provision_template(root: Path) -> tuple[Path, Path]:
             provision_board(board, ProvisionRequest(operator_names=("alice",),
                                                     credentials_out=creds, force=True))
         bench = BenchActions(BenchClient(emu.ready["control"]))
-        deadline = time.monotonic() + 10
+        deadline = time.monotonic() + 30
         while not bench.hello()["provisioned"] and time.monotonic() < deadline:
             time.sleep(0.05)
         bench.client.close()

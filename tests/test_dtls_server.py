@@ -374,7 +374,10 @@ def test_malformed_requests_inside_a_session_get_a_reply_and_no_call(payload: by
     c.send_payload(payload)
     replies = [m for m in map(cp.decode, c.inbox) if isinstance(m, cp.Reply)]
     if payload:
+        assert len(replies) == 1
         assert replies[0].result in (cp.ResultCode.MALFORMED, cp.ResultCode.UNSUPPORTED_VERSION)
+    else:  # an empty record carries no request at all: nothing to answer
+        assert replies == []
     assert rig.target.calls == []
 
 

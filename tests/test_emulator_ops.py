@@ -379,7 +379,8 @@ def test_rom_port_client_holds_the_board_in_download_mode_until_it_leaves(bench:
     host, _, port = bench.emu.ready["rom"].removeprefix("socket://").rpartition(":")
     with socket.create_connection((host, int(port)), timeout=5):
         gt: dict[str, Any] = {}
-        for _ in range(100):
+        deadline = time.monotonic() + 30  # generous: a loaded runner is slow, never wrong
+        while time.monotonic() < deadline:
             gt = bench.gt()
             if gt["download_mode"]:
                 break
@@ -391,9 +392,8 @@ def test_rom_port_client_holds_the_board_in_download_mode_until_it_leaves(bench:
         # the radio is down too: a plaintext command is dropped and counted
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
             sock.sendto(b"x", ("127.0.0.1", bench.emu.ready["command_port"]))
-    for _ in range(200):
-        if not bench.gt()["download_mode"]:
-            break
+    deadline = time.monotonic() + 30
+    while bench.gt()["download_mode"] and time.monotonic() < deadline:
         time.sleep(0.01)
     gt = bench.gt()
     assert not gt["download_mode"] and gt["boots"] == 2

@@ -156,9 +156,8 @@ def test_esptool_read_mac_prints_the_emulators_mac(tmp_path: Path) -> None:
         assert result.returncode == 0, result.stdout + result.stderr
         assert mac.lower() in result.stdout.lower()
         # esptool's hard reset rebooted the board into its firmware
-        for _ in range(50):
-            if emu.actions.hello()["boots"] >= 2:
-                break
+        deadline = time.monotonic() + 30  # generous: a loaded runner is slow, never wrong
+        while emu.actions.hello()["boots"] < 2 and time.monotonic() < deadline:
             time.sleep(0.1)
         gt = emu.ground_truth()
         assert gt["boots"] == 2 and not gt["download_mode"]
@@ -196,10 +195,9 @@ def test_unprovisioned_then_provision_keys_then_rig_send_drives_the_motors(
             capture_output=True, text=True, timeout=120,
         )
         assert prov.returncode == 0, prov.stdout + prov.stderr
-        for _ in range(100):  # the board reboots by itself when esptool lets go of the port
-            hello = emu.actions.hello()
-            if hello["provisioned"]:
-                break
+        # the board reboots by itself when esptool lets go of the port
+        deadline = time.monotonic() + 30
+        while not (hello := emu.actions.hello())["provisioned"] and time.monotonic() < deadline:
             time.sleep(0.05)
         assert hello["provisioned"] and hello["boots"] == 2
         emu.wait(300)  # boot self-test

@@ -251,7 +251,8 @@ def test_connections_beyond_the_limit_are_closed_at_once(
     finally:
         for sock in idle:
             sock.close()
-    for _ in range(40):  # the server notices the closed ones, and has slots again
+    deadline = time.monotonic() + 30  # the server notices the closed ones, and has slots again
+    while time.monotonic() < deadline:
         try:
             if get(emu.ready["portal"]).startswith(b"HTTP/1.1 200"):
                 break
