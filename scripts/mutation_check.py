@@ -171,7 +171,7 @@ MUTATIONS: tuple[Mutation, ...] = (
     # PROV-WIFI
     M("PROV-WIFI", "logic", "Wi-Fi password written without the SSID", PROV_IMAGE,
       '                "ssid": NvsValue("string", self.wifi_ssid),\n', ""),
-    M("PROV-WIFI", "value", "portal AP named without the MAC suffix prefix", WIFI_MANAGER,
+    M("PROV-WIFI", "value", "portal AP SSID prefix changed", WIFI_MANAGER,
       'AP_SSID_PREFIX = "RobotPlatform_"', 'AP_SSID_PREFIX = "Robot_"'),
     # PROV-OPS
     M("PROV-OPS", "logic", "allow-list not provisioned", PROV_IMAGE,
