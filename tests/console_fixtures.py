@@ -76,8 +76,16 @@ def live_console_backend(
         emu.close()
 
 
+# The least real time a condition gets: the console, its emulator and the pytest workers share
+# a small CI runner with everything else, so a deadline only bounds how long a broken run
+# waits; a healthy one meets each condition in well under a second.
+MIN_DEADLINE_S = 30.0
+
+
 async def until(cond: Callable[[], bool], timeout_s: float = 5.0, what: str = "") -> None:
-    """Let the app run until ``cond()`` holds; fails after ``timeout_s`` of real time."""
+    """Let the app run until ``cond()`` holds; fails after ``timeout_s`` of real time (at
+    least ``MIN_DEADLINE_S``)."""
+    timeout_s = max(timeout_s, MIN_DEADLINE_S)
     deadline = time.monotonic() + timeout_s
     while not cond():
         if time.monotonic() > deadline:

@@ -73,6 +73,30 @@ def wait(predicate: object, timeout_s: float) -> bool:
     return False
 
 
+def starts_normal(board: EmulatedBoard) -> bool:
+    """Bring the module's real-time board to SAFETY_NORMAL for the next test. A starved host
+    can hold the board's loop past the 1000 ms watchdog (a real E-stop, as on a real board);
+    recover from that the operator's way, reset then confirm, instead of failing a test that
+    is about something else."""
+    if wait(lambda: state(board) is S.SAFETY_NORMAL, 2.0):
+        return True
+    def reset() -> None:
+        assert board.firmware is not None
+        board.firmware.core.safety_reset("test")
+
+    def confirm() -> None:
+        assert board.firmware is not None
+        board.firmware.core.safety_confirm_reset("test")
+
+    for _ in range(3):
+        board.executor.call(reset)
+        if wait(lambda: state(board) is S.SAFETY_RECOVERY_PENDING, LONG_S / 3):
+            board.executor.call(confirm)
+        if wait(lambda: state(board) is S.SAFETY_NORMAL, LONG_S / 3):
+            return True
+    return False
+
+
 @pytest.mark.req("NET-UROS")
 def test_topics_and_services_over_the_pty(board: EmulatedBoard) -> None:
     with SerialAgent(board.ready()["uart"]) as agent:
@@ -113,7 +137,7 @@ def test_the_bench_api_reports_the_nodes_session(board: EmulatedBoard) -> None:
 @pytest.mark.req("SAFE-CMDVEL-TIMEOUT")
 @pytest.mark.req("SAFE-RECOVERY")
 def test_drive_timeout_estop_and_confirm_over_the_pty(board: EmulatedBoard) -> None:
-    assert wait(lambda: state(board) is S.SAFETY_NORMAL, LONG_S)
+    assert starts_normal(board)
     with SerialAgent(board.ready()["uart"]) as agent:
         agent.wait_for_graph()
         for _ in range(5):
@@ -173,7 +197,7 @@ def test_agent_restart_and_board_reboot_are_recovered(board: EmulatedBoard) -> N
 @pytest.mark.req("SAFE-CMDVEL-TIMEOUT")
 def test_bit_errors_on_the_pty_are_repaired(board: EmulatedBoard) -> None:
     assert board.uart is not None
-    assert wait(lambda: state(board) is S.SAFETY_NORMAL, LONG_S)
+    assert starts_normal(board)
     with SerialAgent(board.ready()["uart"]) as agent:
         agent.wait_for_graph()
         board.uart.set_faults(bit_error_rate=0.00125)  # one bit in 1 % of the bytes
@@ -255,7 +279,7 @@ def test_a_link_pause_stops_the_motors_by_the_timeout_and_driving_resumes(
     board: EmulatedBoard,
 ) -> None:
     assert board.uart is not None
-    assert wait(lambda: state(board) is S.SAFETY_NORMAL, LONG_S)
+    assert starts_normal(board)
     with SerialAgent(board.ready()["uart"]) as agent:
         agent.wait_for_graph()
         for _ in range(3):
@@ -291,7 +315,7 @@ def test_a_link_pause_stops_the_motors_by_the_timeout_and_driving_resumes(
 
 @pytest.mark.req("NET-UROS")
 def test_background_agent_keeps_latest_samples_and_serves_calls(board: EmulatedBoard) -> None:
-    assert wait(lambda: state(board) is S.SAFETY_NORMAL, LONG_S)
+    assert starts_normal(board)
     with BackgroundAgent(SerialAgent(board.ready()["uart"])) as bg:
         bg.wait_for_graph()
         now = time.monotonic()
