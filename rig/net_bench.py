@@ -83,11 +83,15 @@ def openssl_session(host: str, port: int, credential: Credential, cipher: str) -
         stdin=subprocess.PIPE,
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
-        text=True,
     )  # fmt: skip
     assert proc.stdout is not None and proc.stdin is not None
     try:
-        established = any("CONNECTION ESTABLISHED" in line for line in proc.stdout)
+        # Bytes, not text: s_client also echoes what the peer sends, and a binary datagram
+        # there is not UTF-8. Only the line searched for is decoded.
+        established = any(
+            "CONNECTION ESTABLISHED" in line.decode("utf-8", errors="replace")
+            for line in proc.stdout
+        )
         if not established:
             raise NetBenchError(f"openssl s_client could not handshake with {host}:{port}")
         yield time.perf_counter() - t0

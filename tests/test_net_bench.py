@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import shutil
+import sys
 import threading
+from pathlib import Path
 
 import pytest
 from net_fakes import OPERATOR_ID, ROBOT_ID, FakeTarget, make_store
@@ -14,6 +16,7 @@ from rig.emulator.clocks import MonotonicClock
 from rig.links.dtls_client import Credential, DtlsControlClient
 from rig.net_bench import (
     Latency,
+    NetBenchError,
     dtls_request_latency,
     openssl_handshake_s,
     openssl_session,
@@ -83,3 +86,45 @@ def test_benchmark_figures_on_loopback(capsys: pytest.CaptureFixture[str]) -> No
     ]
     with capsys.disabled():
         print("\n" + "\n".join(lines))
+
+
+def _fake_openssl(tmp_path: Path, before: bytes, after: bytes) -> Path:
+    """A stand-in for `openssl` that prints ``before``, the s_client success line, then
+    ``after`` (what s_client echoes from the peer), and waits for stdin to close."""
+    script = tmp_path / "openssl"
+    script.write_text(
+        f"#!{sys.executable}\n"
+        "import sys\n"
+        f"sys.stdout.buffer.write({before!r} + b'CONNECTION ESTABLISHED\\n' + {after!r})\n"
+        "sys.stdout.flush()\n"
+        "sys.stdin.read()\n"
+    )
+    script.chmod(0o700)
+    return script
+
+
+def test_openssl_session_survives_binary_output(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # A binary datagram from the peer on s_client's stdout is not UTF-8 (it once raised
+    # UnicodeDecodeError in text mode, under load in CI).
+    junk = b"\xff\xfe\x80 binary \xc3\x28 record\n"
+    fake = _fake_openssl(tmp_path, junk * 3, junk)
+    monkeypatch.setattr("rig.net_bench.shutil.which", lambda name: str(fake))
+    credential = Credential(ROBOT_ID, bytes(16))
+    with openssl_session("127.0.0.1", 9, credential, DTLS_CIPHERS[0]) as elapsed:
+        assert elapsed >= 0
+
+
+def test_openssl_session_without_success_line_is_a_clear_error(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    script = tmp_path / "openssl"
+    script.write_text(
+        f"#!{sys.executable}\nimport sys\nsys.stdout.buffer.write(b'\\xff\\x00 x\\n')\n"
+    )
+    script.chmod(0o700)
+    monkeypatch.setattr("rig.net_bench.shutil.which", lambda name: str(script))
+    with pytest.raises(NetBenchError, match="could not handshake"):
+        with openssl_session("127.0.0.1", 9, Credential(ROBOT_ID, bytes(16)), DTLS_CIPHERS[0]):
+            pass
