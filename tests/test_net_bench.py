@@ -120,11 +120,9 @@ def test_openssl_session_without_success_line_is_a_clear_error(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     script = tmp_path / "openssl"
-    script.write_text(
-        f"#!{sys.executable}\nimport sys\nsys.stdout.buffer.write(b'\\xff\\x00 x\\n')\n"
-    )
+    script.write_text(f"#!{sys.executable}\nimport sys\nsys.stdout.buffer.write(b'\\xff x\\n')\n")
     script.chmod(0o700)
     monkeypatch.setattr("rig.net_bench.shutil.which", lambda name: str(script))
-    with pytest.raises(NetBenchError, match="could not handshake"):
-        with openssl_session("127.0.0.1", 9, Credential(ROBOT_ID, bytes(16)), DTLS_CIPHERS[0]):
-            pass
+    session = openssl_session("127.0.0.1", 9, Credential(ROBOT_ID, bytes(16)), DTLS_CIPHERS[0])
+    with pytest.raises(NetBenchError, match="could not handshake"), session:
+        pass
