@@ -21,11 +21,25 @@ one below are interchangeable. NVS layout (namespace / key / type), see docs/nvs
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field, replace
 from typing import Protocol
 
 DEFAULT_SPEED_LIMIT_MPS = 1.0
 HARD_SPEED_CAP_MPS = 1.2
+# SET_SPEED_LIMIT carries an f32: 1.2 arrives as 1.2000000477. Half an f32 ulp at the cap
+# (2**-24 in [1, 2)) is what rounding to f32 can add, so a value within it *is* the cap.
+SPEED_CAP_F32_SLACK_MPS = 2.0**-24
+
+
+def speed_limit_mm_s(speed_limit_mps: float) -> int:
+    """A positive, finite limit in whole mm/s, rounded to the nearest (halves up).
+
+    NVS keeps mm/s; the nearest, not the floor, because a request arrives as an f32 and
+    0.35 as an f32 is 0.3499999940: flooring it stored 349 and read back 0.349 after a
+    reboot. The result is at most the cap's 1200 for any value within the f32 slack.
+    """
+    return min(math.floor(speed_limit_mps * 1000 + 0.5), round(HARD_SPEED_CAP_MPS * 1000))
 
 
 @dataclass(frozen=True)

@@ -16,7 +16,7 @@ import re
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 
-from firmware_ref.settings import HARD_SPEED_CAP_MPS
+from firmware_ref.settings import HARD_SPEED_CAP_MPS, SPEED_CAP_F32_SLACK_MPS, speed_limit_mm_s
 from firmware_ref.wifi.credentials import (
     PASSPHRASE_MAX_CHARS,
     PASSPHRASE_MIN_CHARS,
@@ -168,12 +168,13 @@ def validate_speed_limit(speed_limit_mps: float) -> int:
         raise ValidationError(
             f"--speed-limit {speed_limit_mps:g} m/s must be above 0 (the robot could not move)"
         )
-    if speed_limit_mps > HARD_SPEED_CAP_MPS:
+    if speed_limit_mps > HARD_SPEED_CAP_MPS + SPEED_CAP_F32_SLACK_MPS:
         raise ValidationError(
             f"--speed-limit {speed_limit_mps:g} m/s is above the {HARD_SPEED_CAP_MPS:g} m/s "
             "hard cap: give at most 1.2"
         )
-    speed_lim_mm_s = round(speed_limit_mps * 1000)
+    # the firmware's own rounding (nearest mm/s), so both paths store the same number
+    speed_lim_mm_s = speed_limit_mm_s(speed_limit_mps)
     if speed_lim_mm_s < 1:
         raise ValidationError(
             f"--speed-limit {speed_limit_mps:g} m/s rounds to 0 mm/s: NVS stores whole mm/s; "

@@ -67,10 +67,10 @@ def test_speed_limit_input_refused_with_a_reason(text: str) -> None:
     assert str(info.value)
 
 
-def test_speed_limit_input_accepted_and_floored_to_mm() -> None:
+def test_speed_limit_input_accepted_and_rounded_to_mm() -> None:
     assert parse_speed_limit(" 0.5 ") == 0.5
     assert parse_speed_limit("1.2") == 1.2
-    assert parse_speed_limit("0.1239") == 0.123
+    assert parse_speed_limit("0.1239") == 0.124
 
 
 def test_redaction_removes_key_shaped_text() -> None:

@@ -75,7 +75,7 @@ def test_speed_limit_round_trip_and_hard_cap() -> None:
     store.save_speed_limit(1.2)
     assert NvsSettingsStore(Nvs(flash)).load().speed_limit_mps == 1.2
     store.save_speed_limit(0.3333)
-    assert Nvs(flash).get_u32("safety", "speed_lim") == 333  # floored to whole mm/s
+    assert Nvs(flash).get_u32("safety", "speed_lim") == 333  # the nearest whole mm/s
     with pytest.raises(ValueError, match="outside"):
         store.save_speed_limit(1.21)
     with pytest.raises(ValueError):

@@ -97,9 +97,10 @@ def test_non_positive_tiny_or_non_finite_limit_is_refused(value: float) -> None:
         validate_speed_limit(value)
 
 
-def test_limit_is_floored_to_the_nvs_resolution() -> None:
+def test_limit_is_rounded_to_the_nearest_nvs_step() -> None:
     assert validate_speed_limit(1.2) == pytest.approx(1.2)
-    assert validate_speed_limit(0.5559) == pytest.approx(0.555)
+    assert validate_speed_limit(0.5559) == 0.556
+    assert validate_speed_limit(0.5554) == 0.555
 
 
 def test_core_refuses_cap_and_keeps_limit_and_nvs_unchanged() -> None:

@@ -19,8 +19,10 @@ from firmware_ref.nvs.storage import Nvs, NvsValue
 from firmware_ref.settings import (
     DEFAULT_SPEED_LIMIT_MPS,
     HARD_SPEED_CAP_MPS,
+    SPEED_CAP_F32_SLACK_MPS,
     PersistedSettings,
     PskIdentity,
+    speed_limit_mm_s,
 )
 from firmware_ref.wifi.credentials import passphrase_problem, ssid_problem
 
@@ -272,12 +274,12 @@ class NvsSettingsStore:
     def save_speed_limit(self, speed_limit_mps: float) -> None:
         if not isinstance(speed_limit_mps, int | float) or not math.isfinite(speed_limit_mps):
             raise ValueError("speed limit must be a finite number of m/s")
-        if not 0 < speed_limit_mps <= HARD_SPEED_CAP_MPS:
+        if not 0 < speed_limit_mps <= HARD_SPEED_CAP_MPS + SPEED_CAP_F32_SLACK_MPS:
             raise ValueError(
                 f"speed limit {speed_limit_mps:g} m/s is outside 0.001..{HARD_SPEED_CAP_MPS} m/s"
             )
-        # Floored so the stored limit never exceeds the requested one.
-        mm_s = max(1, math.floor(speed_limit_mps * 1000 + 1e-6))
+        # The nearest mm/s, as validate_speed_limit rounds: an f32 0.35 (0.3499999940) is 350.
+        mm_s = max(1, speed_limit_mm_s(speed_limit_mps))
         self._set(NS_SAFETY, KEY_SPEED_LIMIT, ItemType.U32, min(mm_s, MAX_SPEED_LIMIT_MM_S))
 
     def save_relay_faults(self, count: int, latched: bool) -> None:

@@ -10,7 +10,12 @@ import math
 from dataclasses import dataclass
 
 from firmware_ref.motion.mecanum import DEFAULT_GEOMETRY, MecanumGeometry, Twist2D
-from firmware_ref.settings import DEFAULT_SPEED_LIMIT_MPS, HARD_SPEED_CAP_MPS
+from firmware_ref.settings import (
+    DEFAULT_SPEED_LIMIT_MPS,
+    HARD_SPEED_CAP_MPS,
+    SPEED_CAP_F32_SLACK_MPS,
+    speed_limit_mm_s,
+)
 
 # NVS keeps the limit in whole mm/s (settings.py); the RAM copy uses the same resolution so a
 # reboot restores exactly the limit that was in force.
@@ -28,7 +33,8 @@ class SpeedLimitAboveCapError(SpeedLimitError):
 def validate_speed_limit(speed_limit_mps: float) -> float:
     """The limit that ``safety_set_speed_limit(speed_limit_mps)`` would install, or raise.
 
-    Values are floored to 1 mm/s so the stored limit never exceeds the requested one.
+    Values are rounded to the nearest mm/s (what NVS stores, so a reboot restores exactly
+    the limit in force); a value within f32 rounding of the 1.2 m/s cap is the cap.
     """
     if not isinstance(speed_limit_mps, int | float) or isinstance(speed_limit_mps, bool):
         raise SpeedLimitError(f"speed limit must be a number in m/s, got {speed_limit_mps!r}")
@@ -37,23 +43,19 @@ def validate_speed_limit(speed_limit_mps: float) -> float:
             f"speed limit {speed_limit_mps} is not a finite number; give a value in "
             f"0.001..{HARD_SPEED_CAP_MPS} m/s"
         )
-    if speed_limit_mps > HARD_SPEED_CAP_MPS:
+    if speed_limit_mps > HARD_SPEED_CAP_MPS + SPEED_CAP_F32_SLACK_MPS:
         raise SpeedLimitAboveCapError(
             f"speed limit {speed_limit_mps:g} m/s is above the {HARD_SPEED_CAP_MPS} m/s hard cap; "
             f"choose a value up to {HARD_SPEED_CAP_MPS} m/s"
         )
     # only a positive value is converted: -1e308 / 0.001 would overflow to -inf
-    floored = (
-        math.floor(round(speed_limit_mps / SPEED_LIMIT_RESOLUTION_MPS, 6))
-        if speed_limit_mps > 0
-        else 0
-    )
-    if floored <= 0:
+    mm_s = speed_limit_mm_s(speed_limit_mps) if speed_limit_mps > 0 else 0
+    if mm_s <= 0:
         raise SpeedLimitError(
             f"speed limit {speed_limit_mps:g} m/s must be at least {SPEED_LIMIT_RESOLUTION_MPS} m/s"
             " (use an E-stop or soft stop to halt the robot)"
         )
-    return floored / round(1 / SPEED_LIMIT_RESOLUTION_MPS)  # 700 / 1000 is exactly 0.7
+    return mm_s / round(1 / SPEED_LIMIT_RESOLUTION_MPS)  # 700 / 1000 is exactly 0.7
 
 
 def restore_speed_limit(persisted_mps: float) -> tuple[float, bool]:
