@@ -101,7 +101,9 @@ def test_the_bench_api_reports_the_nodes_session(board: EmulatedBoard) -> None:
         uros = counters({})["uros"]
         assert uros["session"] == "established" and uros["ready"] is True
         assert uros["logins"] >= 1 and uros["boots"] >= 1
-    assert set(uros) == {"session", "ready", "logins", "lost", "boots"}  # nothing secret
+    assert set(uros) == {
+        "session", "ready", "logins", "lost", "boots", "node_errors", "last_error"
+    }  # nothing secret
 
 
 @pytest.mark.req("SAFE-CMDVEL-TIMEOUT")

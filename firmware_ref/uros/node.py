@@ -135,6 +135,7 @@ class UrosNodeStats:
     service_calls: int = 0
     sensor_errors: int = 0
     tx_full_skips: int = 0  # best-effort samples skipped: the UART TX buffer was full
+    errors: int = 0  # steps abandoned on an exception (reported through on_error)
 
 
 @dataclass
@@ -172,8 +173,13 @@ class UrosNode:
         client_key: bytes,
         config: UrosConfig | None = None,
         geometry: MecanumGeometry = DEFAULT_GEOMETRY,
+        on_error: Callable[[str, Exception], None] | None = None,
     ) -> None:
         self.firmware = firmware
+        # Without on_error an exception in the node propagates (on the ESP32: a panic and a
+        # reboot); with it the step is abandoned, counted and reported, and the next spin goes
+        # on (the cmd_vel timeout stops the motors if commands stop arriving).
+        self.on_error = on_error
         self.scheduler = scheduler
         self.clock = scheduler.clock
         self.uart = uart
@@ -255,6 +261,23 @@ class UrosNode:
     def receive_data(self, data: bytes) -> None:
         """Bytes from the UART: handled at once, so a /cmd_vel reaches the motors without
         waiting for the next spin."""
+        self._guarded("receive_data", lambda: self._receive(data))
+
+    def spin(self) -> None:
+        """One spin of the micro-ROS task: session timers, entity creation, publishing."""
+        self._guarded("spin", self._spin)
+
+    def _guarded(self, where: str, step: Callable[[], None]) -> None:
+        if self.on_error is None:
+            step()
+            return
+        try:
+            step()
+        except Exception as exc:  # reported to the owner, who logs and counts it
+            self.stats.errors += 1
+            self.on_error(where, exc)
+
+    def _receive(self, data: bytes) -> None:
         if not self.running:
             return
         if not self._firmware_alive():
@@ -265,8 +288,7 @@ class UrosNode:
         self._handle_events(now)
         self._flush()
 
-    def spin(self) -> None:
-        """One spin of the micro-ROS task: session timers, entity creation, publishing."""
+    def _spin(self) -> None:
         if not self._firmware_alive():
             self.stop()
             return

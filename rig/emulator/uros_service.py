@@ -6,8 +6,10 @@ every boot and feeds it the pty's bytes on the board thread; the protocol is the
 
 from __future__ import annotations
 
+import logging
 import os
 import threading
+import traceback
 from collections.abc import Callable, Mapping
 from typing import TYPE_CHECKING, Any
 
@@ -17,6 +19,18 @@ from firmware_ref.uros.transport import CallbackUart
 
 if TYPE_CHECKING:
     from rig.emulator.board import BoardService, EmulatedBoard
+
+log = logging.getLogger("rig.emulator.uros")
+
+
+def describe_failure(exc: BaseException) -> str:
+    """Where the node failed and with what type of exception, never the message: a message
+    may quote a sample or a setting, the type and place say enough to find the bug."""
+    frames = traceback.extract_tb(exc.__traceback__)
+    if not frames:
+        return type(exc).__name__
+    last = frames[-1]
+    return f"{type(exc).__name__} at {os.path.basename(last.filename)}:{last.lineno} in {last.name}"
 
 
 def random_client_key() -> bytes:
@@ -42,6 +56,8 @@ class UrosService:
         self.node: UrosNode | None = None
         self.boots = 0
         self.tx_bytes = 0  # every byte any node of this board wrote to the pty
+        self.node_errors = 0  # node steps abandoned on an exception, every boot together
+        self.last_error: str | None = None
         self._board: EmulatedBoard | None = None
         self._lock = threading.Lock()
 
@@ -66,22 +82,43 @@ class UrosService:
                 CallbackUart(self._write, self._tx_pending),
                 self.key_source(),
                 self.config,
+                on_error=self._node_failed,
             )
             node.start()
             self.node = node
 
+    def _node_failed(self, where: str, exc: Exception) -> None:
+        # runs on the board thread, inside the node's guarded step
+        self.node_errors += 1
+        self.last_error = f"{where}: {describe_failure(exc)}"
+        log.error(
+            "micro-ROS node step failed (%d so far), the board goes on: %s",
+            self.node_errors,
+            self.last_error,
+        )
+
     def session_summary(self) -> dict[str, Any]:
         """The node's XRCE session as the bench sees it (no keys): login state, whether every
-        entity is created, and how often it logged in and lost the agent this boot."""
+        entity is created, and how often it logged in and lost the agent this boot; failed
+        node steps (every boot) and the last failure's type and place."""
         node = self.node
+        errors = {"node_errors": self.node_errors, "last_error": self.last_error}
         if node is None:
-            return {"session": "none", "ready": False, "logins": 0, "lost": 0, "boots": 0}
+            return {
+                "session": "none",
+                "ready": False,
+                "logins": 0,
+                "lost": 0,
+                "boots": 0,
+                **errors,
+            }
         return {
             "session": node.session.state.name.lower(),
             "ready": node.ready,
             "logins": node.stats.sessions,
             "lost": node.stats.sessions_lost,
             "boots": self.boots,
+            **errors,
         }
 
     def _received(self, data: bytes) -> None:
