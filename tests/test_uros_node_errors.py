@@ -60,7 +60,7 @@ def test_failing_node_steps_are_logged_counted_and_the_board_goes_on(
         node = _service(emu).node
         assert isinstance(node, UrosNode)
         node._spin = Flaky(node._spin, 3)  # type: ignore[method-assign]
-        node._receive = Flaky(node._receive, 2)  # type: ignore[method-assign]
+        node._receive = Flaky(node._receive, 2)  # type: ignore[method-assign,assignment]
         ticks = actions.ground_truth()["safety"]["counters"]["ticks"]
         with caplog.at_level(logging.ERROR, logger="rig.emulator.uros"):
             actions.advance_ms(100)  # 20 spins: 3 fail
