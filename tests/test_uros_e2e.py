@@ -102,7 +102,8 @@ def test_the_bench_api_reports_the_nodes_session(board: EmulatedBoard) -> None:
         assert uros["session"] == "established" and uros["ready"] is True
         assert uros["logins"] >= 1 and uros["boots"] >= 1
     assert set(uros) == {
-        "session", "ready", "logins", "lost", "boots", "node_errors", "last_error"
+        "session", "ready", "logins", "lost", "boots", "discarded_chains", "node_errors",
+        "last_error",
     }  # nothing secret
 
 

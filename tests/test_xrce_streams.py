@@ -29,6 +29,7 @@ from firmware_ref.xrce.streams import (
     ReliableInputStream,
     ReliableOutputStream,
     StreamFullError,
+    discarded_chains,
     seq_add,
     seq_cmp,
     seq_sub,
@@ -208,6 +209,58 @@ def test_broken_fragment_chain_is_dropped_not_stuck() -> None:
     # Reassembly starts afresh after the break: a one-piece chain is whole.
     got = inp.receive(3, bytes([13, 0x03, 2, 0]) + b"yz", 0)
     assert [(d.data, d.reassembled) for d in got] == [(b"yz", True)]
+
+
+def _pump(
+    out: ReliableOutputStream, inp: ReliableInputStream, rounds: int, lose: set[int] | None = None
+) -> list[bytes]:
+    """Both streams' protocol for ``rounds`` heartbeat periods; ``lose`` drops first sends."""
+    delivered: list[bytes] = []
+    lost = set(lose or ())
+    for now in range(rounds):
+        msgs = out.take_retransmissions() + out.take_new(now * 100_000)
+        for seq, body in msgs:
+            if seq in lost:
+                lost.discard(seq)
+                continue
+            got = inp.receive(seq, b"\x81\x80\x00\x00" + body, 4)
+            delivered.extend(d.data[d.start :] for d in got)
+        hb = out.heartbeat(now * 100_000 + 100_000)
+        if hb is not None:
+            inp.on_heartbeat(hb.first_unacked_seq_nr, hb.last_unacked_seq_nr)
+        ack = inp.acknack()
+        out.on_acknack(ack.first_unacked_seq_num, ack.nack_bitmap)
+    return delivered
+
+
+@pytest.mark.parametrize("pieces", [5, 6, 9, 16])
+@pytest.mark.parametrize("lose", [set(), {1, 4}])
+def test_a_chain_longer_than_the_window_is_dropped_acknowledged_and_counted(
+    pieces: int, lose: set[int]
+) -> None:
+    # A client's 4-slot input history and a writer whose history is deeper (any DDS writer
+    # through eProsima's agent): the 5th piece can never be stored. It used to be NACKed for
+    # ever, with every later message queued behind it.
+    out = ReliableOutputStream(0x80, history=16, capacity=40)
+    inp = ReliableInputStream(0x80, window=4)
+    out.write(bytes(range(36)) * pieces)  # exactly ``pieces`` fragments of 36 bytes
+    assert len(out._slots) == pieces
+    assert _pump(out, inp, 3 * pieces, lose) == []
+    assert inp.discarded_chains == 1 and discarded_chains([inp]) == 1
+    assert out.up_to_date and inp.up_to_date  # every piece acknowledged
+    # the stream goes on: what comes next is delivered, and a chain that fits still does
+    out.write(_sub(1))
+    out.write(bytes(70))  # two fragments
+    assert _pump(out, inp, 6) == [_sub(1), bytes(70)]
+    assert inp.discarded_chains == 1 and inp.reassembly_errors == 0
+
+
+def test_a_chain_that_fills_the_window_exactly_is_still_delivered() -> None:
+    out = ReliableOutputStream(0x80, history=16, capacity=40)
+    inp = ReliableInputStream(0x80, window=4)
+    out.write(bytes(36 * 4))
+    assert _pump(out, inp, 4) == [bytes(36 * 4)]
+    assert inp.discarded_chains == 0
 
 
 @settings(deadline=None)

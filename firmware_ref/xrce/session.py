@@ -80,6 +80,7 @@ from firmware_ref.xrce.streams import (
     ReliableInputStream,
     ReliableOutputStream,
     StreamFullError,
+    discarded_chains,
     is_best_effort_stream,
     is_reliable_stream,
     seq_cmp,
@@ -664,7 +665,9 @@ class ClientSession(_SansIoEnd):
         return self._ep.streams.retransmissions()
 
     def counters(self) -> dict[str, int]:
-        return link_counters(self.stats, self.decoder.stats, self.retransmissions())
+        chains = discarded_chains(self._ep.streams.in_rel.values())
+        counters = link_counters(self.stats, self.decoder.stats, self.retransmissions())
+        return {**counters, "discarded_chains": chains}
 
     # -- internals ---------------------------------------------------------------------------
 

@@ -7,6 +7,7 @@ sessions, framing or the serial port.
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 
 from firmware_ref.xrce.messages import (
@@ -245,7 +246,15 @@ def _first_submessage(data: bytes, start: int) -> tuple[int, int, int] | None:
 @dataclass
 class ReliableInputStream:
     """Reliable input with a window: stores out-of-order messages, delivers in order, answers
-    HEARTBEATs with ACKNACKs, reassembles FRAGMENT chains."""
+    HEARTBEATs with ACKNACKs, reassembles FRAGMENT chains.
+
+    A chain longer than the window can never be reassembled (its first ``window`` pieces
+    fill every slot and the next is out of window for ever: the peer resends it, this side
+    NACKs it, and nothing behind it is ever delivered). Once the window is all fragments of
+    one unfinished chain, the chain is dropped and counted (``discarded_chains``): the
+    stored pieces and every further piece up to the one marked last are handled without
+    delivery, so they are acknowledged and the stream goes on after them.
+    """
 
     stream_id: int
     window: int = 16
@@ -254,10 +263,13 @@ class ReliableInputStream:
     duplicates: int = 0
     out_of_window: int = 0
     reassembly_errors: int = 0
+    discarded_chains: int = 0
     _stored: dict[int, tuple[bytes, int]] = field(default_factory=dict, repr=False)
+    _discarding: bool = field(default=False, repr=False)
 
     def reset(self) -> None:
         self._stored.clear()
+        self._discarding = False
         self.last_handled = self.last_announced = SEQ_NUM_MAX
 
     def _fragment_info(self, seq: int) -> tuple[bytes, bool] | None:
@@ -287,6 +299,13 @@ class ReliableInputStream:
             if nxt not in self._stored:
                 return out
             info = self._fragment_info(nxt)
+            if info is not None and self._discarding:
+                # the rest of a chain too long for the window: handled (acknowledged), dropped
+                self._stored.pop(nxt)
+                self.last_handled = nxt
+                self._discarding = not info[1]
+                continue
+            self._discarding = False
             if info is None:
                 data, start = self._stored.pop(nxt)
                 self.last_handled = nxt
@@ -312,6 +331,14 @@ class ReliableInputStream:
                     for s in range(seq_sub(seq, nxt)):
                         self._stored.pop(seq_add(nxt, s), None)
                     self.last_handled = seq_sub(seq, 1)
+                    continue
+                if seq_sub(seq, nxt) >= self.window:
+                    # every slot holds this chain and its end is still to come: it cannot fit
+                    self.discarded_chains += 1
+                    for s in range(seq_sub(seq, nxt)):
+                        self._stored.pop(seq_add(nxt, s), None)
+                    self.last_handled = seq_sub(seq, 1)
+                    self._discarding = True
                     continue
                 return out
             for s in range(seq_sub(seq, nxt) + 1):
@@ -350,3 +377,8 @@ class ReliableInputStream:
     @property
     def up_to_date(self) -> bool:
         return self.last_announced == self.last_handled
+
+
+def discarded_chains(streams: Iterable[ReliableInputStream]) -> int:
+    """FRAGMENT chains too long for their stream's window, dropped (see ReliableInputStream)."""
+    return sum(stream.discarded_chains for stream in streams)

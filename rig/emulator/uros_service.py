@@ -99,8 +99,9 @@ class UrosService:
 
     def session_summary(self) -> dict[str, Any]:
         """The node's XRCE session as the bench sees it (no keys): login state, whether every
-        entity is created, and how often it logged in and lost the agent this boot; failed
-        node steps (every boot) and the last failure's type and place."""
+        entity is created, and how often it logged in and lost the agent this boot; sample
+        chains too long for its input history that it dropped; failed node steps (every
+        boot) and the last failure's type and place."""
         node = self.node
         errors = {"node_errors": self.node_errors, "last_error": self.last_error}
         if node is None:
@@ -110,6 +111,7 @@ class UrosService:
                 "logins": 0,
                 "lost": 0,
                 "boots": 0,
+                "discarded_chains": 0,
                 **errors,
             }
         return {
@@ -118,6 +120,8 @@ class UrosService:
             "logins": node.stats.sessions,
             "lost": node.stats.sessions_lost,
             "boots": self.boots,
+            # FRAGMENT chains too long for the node's input history, dropped since its login
+            "discarded_chains": node.session.counters()["discarded_chains"],
             **errors,
         }
 

@@ -19,6 +19,7 @@ import serial
 
 from firmware_ref.xrce.messages import OBJK_REPLIER, ObjectId, ServiceBinary
 from firmware_ref.xrce.session import (
+    CLIENT_INPUT_HISTORY,
     Agent,
     DataWritten,
     EntityCreated,
@@ -127,6 +128,8 @@ class AgentLinkStats:
     sessions_lost: int = 0
     entities_created: int = 0
     samples_in: dict[str, int] = field(default_factory=dict)
+    # samples sent in more fragments than a client's input history (client_fragment_limit)
+    oversize_samples_out: int = 0
 
 
 def _ros_type_name(dds_type: str) -> str:
@@ -151,6 +154,14 @@ class SerialAgent:
 
     ``port`` is a path or pyserial URL (opened raw 8N1 at ``baud``, no flow control, as
     eProsima's agent does) or an already open port-like object with read/write/in_waiting.
+
+    ``client_fragment_limit`` is **for hostile-input tests only**: how many fragments the
+    agent lets one sample to a client take. By default it is a micro-ROS client's reliable
+    input history (4), and a larger sample is refused with a message, because a client
+    cannot reassemble it (eProsima's client spins in check_last_fragment; this firmware
+    drops the chain and counts it in ``discarded_chains``). A higher limit sends such
+    samples anyway, as any DDS participant can through eProsima's agent; each one is counted
+    in :meth:`link_stats` as ``oversize_samples_out``.
     """
 
     def __init__(
@@ -160,10 +171,18 @@ class SerialAgent:
         *,
         agent: Agent | None = None,
         clock: Callable[[], int] = monotonic_us,
+        client_fragment_limit: int | None = None,
     ) -> None:
+        if client_fragment_limit is not None and (
+            agent is not None or not 1 <= client_fragment_limit <= 0xFF
+        ):
+            raise ValueError("client_fragment_limit is 1..255 and only for the agent built here")
         self.baud = baud
         self.clock = clock
-        self.agent = agent or Agent(epoch_offset_ns=time.time_ns() - clock() * 1000)
+        self.agent = agent or Agent(
+            epoch_offset_ns=time.time_ns() - clock() * 1000,
+            client_input_history=client_fragment_limit or CLIENT_INPUT_HISTORY,
+        )
         self._owns_port = isinstance(port, str)
         self.port: PortLike = self._open(port, baud) if isinstance(port, str) else port
         self.stats = AgentLinkStats(started_us=clock())
@@ -380,6 +399,26 @@ class SerialAgent:
             data = mt.encode(value)
         except (MessageValueError, ValueError) as exc:
             raise UrosError(f"bad {mt.ros_name} for {ros_topic}: {exc}") from None
+        return self._publish(dds, mt, data, ros_topic, timeout_s)
+
+    def publish_raw(self, ros_topic: str, data: bytes, timeout_s: float = 1.0) -> int:
+        """``data`` as one sample on ``ros_topic`` exactly as given (CDR, encapsulation
+        header included), not checked against the topic's type: what a foreign or hostile
+        DDS participant may publish. Returns how many readers took it."""
+        dds, mt = self._topic(ros_topic)
+        return self._publish(dds, mt, data, ros_topic, timeout_s)
+
+    def _largest_for_a_real_client(self, dds: str) -> int | None:
+        limit = self.agent.client_input_history
+        self.agent.client_input_history = CLIENT_INPUT_HISTORY
+        try:
+            return self.agent.largest_sample(dds)
+        finally:
+            self.agent.client_input_history = limit
+
+    def _publish(
+        self, dds: str, mt: MessageType, data: bytes, ros_topic: str, timeout_s: float
+    ) -> int:
         largest = self.agent.largest_sample(dds)
         if largest is not None and len(data) > largest:
             raise UrosError(
@@ -400,6 +439,9 @@ class SerialAgent:
                 f"no reader of {ros_topic} could take a sample within {timeout_s:g} s "
                 "(the link may be saturated or the reader's READ_DATA not yet arrived)"
             )
+        real_largest = self._largest_for_a_real_client(dds)
+        if real_largest is not None and len(data) > real_largest:
+            self.stats.oversize_samples_out += 1
         return delivered
 
     def flush(self, timeout_s: float = FLUSH_TIMEOUT_S) -> None:
@@ -496,6 +538,7 @@ class SerialAgent:
             "sessions": self.stats.sessions,
             "sessions_lost": self.stats.sessions_lost,
             "entities_created": self.stats.entities_created,
+            "oversize_samples_out": self.stats.oversize_samples_out,
             "utilisation_in": counters["bytes_in"] / elapsed_s / capacity_bytes_s,
             "utilisation_out": counters["bytes_out"] / elapsed_s / capacity_bytes_s,
             "samples_in": dict(sorted(self.stats.samples_in.items())),
