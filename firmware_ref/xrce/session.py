@@ -1164,7 +1164,10 @@ class Agent(_SansIoEnd):
         return sum(s.retransmissions() for s in self.sessions.values())
 
     def counters(self) -> dict[str, int]:
-        return link_counters(self.stats, self.decoder.stats, self.retransmissions())
+        streams = [s.endpoint.streams for s in self.sessions.values()]
+        chains = discarded_chains(rel for st in streams for rel in st.in_rel.values())
+        counters = link_counters(self.stats, self.decoder.stats, self.retransmissions())
+        return {**counters, "discarded_chains": chains}
 
     def output_acknowledged(self) -> bool:
         """True once every client has acknowledged everything the agent sent it on reliable
