@@ -138,6 +138,8 @@ def _http(url: str, data: bytes | None = None) -> tuple[int, str]:
     req = urllib.request.Request(url, data=data, method="POST" if data is not None else "GET")
     if data is not None:
         req.add_header("Content-Type", "application/x-www-form-urlencoded")
+        scheme, _, authority = url.split("/", 3)[:3]
+        req.add_header("Origin", f"{scheme}//{authority}")  # a browser names the form's page
     try:
         with urllib.request.urlopen(req, timeout=5) as rsp:
             return int(rsp.status), rsp.read().decode("utf-8")

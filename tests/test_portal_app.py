@@ -11,6 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from firmware_ref.wifi import AuthMode, ScanResult
+from firmware_ref.wifi.manager import portal_busy_reason
 from firmware_ref.wifi.portal import (
     PROBE_PATHS,
     CaptivePortal,
@@ -68,9 +69,9 @@ def get(path: str, method: str = "GET") -> HttpRequest:
 def post(
     body: bytes, path: str = "/connect", ctype: str = "application/x-www-form-urlencoded"
 ) -> HttpRequest:
-    return HttpRequest(
-        "POST", path, path, "", (1, 1), (("host", "192.168.4.1"), ("content-type", ctype)), body
-    )
+    # the form's own POST: a browser names the page's origin
+    headers = (("host", "192.168.4.1"), ("content-type", ctype), ("origin", "http://192.168.4.1"))
+    return HttpRequest("POST", path, path, "", (1, 1), headers, body)
 
 
 def form(ssid: str, password: str) -> bytes:
@@ -236,10 +237,72 @@ def test_a_post_from_another_sites_page_is_refused() -> None:
     body = form("HomeNet", "correct horse battery")
     foreign = post(body)
     foreign = HttpRequest(foreign.method, foreign.target, foreign.path, "", (1, 1),
-                          (*foreign.headers, ("origin", "http://evil.example")), body)  # fmt: skip
+                          (*foreign.headers[:-1], ("origin", "http://evil.example")),
+                          body)  # fmt: skip
     resp = p.handle(foreign)
     assert resp.status == 403 and "robot's own page" in text(resp)
     assert sink.saved == [] and sink.restarts == 0
     own = HttpRequest("POST", "/connect", "/connect", "", (1, 1),
                       (*foreign.headers[:-1], ("origin", "http://192.168.4.1")), body)  # fmt: skip
     assert p.handle(own).status == 200 and sink.saved == [("HomeNet", "correct horse battery")]
+
+
+@pytest.mark.parametrize(
+    "where",
+    [
+        (),  # says nothing about where the form came from (curl, a script): not the form
+        (("origin", "null"),),  # a sandboxed or privacy-stripped page
+        (("origin", "http://192.168.4.1.evil.example"),),
+        (("referer", "http://evil.example/?http://192.168.4.1/"),),
+        (("referer", "http://192.168.4.1.evil.example/"),),
+        (("origin", "http://evil.example"), ("referer", "http://192.168.4.1/")),
+    ],
+)
+def test_a_post_that_is_not_the_portals_own_form_is_refused(
+    where: tuple[tuple[str, str], ...],
+) -> None:
+    sink = Sink()
+    p = portal(sink)
+    body = form("HomeNet", "correct horse battery")
+    headers = (("host", "192.168.4.1"), ("content-type", "application/x-www-form-urlencoded"))
+    resp = p.handle(HttpRequest("POST", "/connect", "/connect", "", (1, 1), headers + where, body))
+    assert resp.status == 403 and "robot's own page" in text(resp)
+    assert sink.saved == [] and sink.restarts == 0 and p.refused_cross_site == 1
+
+
+def test_a_referer_from_the_portal_page_is_enough_without_origin() -> None:
+    sink = Sink()
+    p = portal(sink)
+    headers = (
+        ("host", "192.168.4.1"),
+        ("content-type", "application/x-www-form-urlencoded"),
+        ("referer", "http://192.168.4.1/?ssid=HomeNet"),
+    )
+    body = form("HomeNet", "correct horse battery")
+    request = HttpRequest("POST", "/connect", "/connect", "", (1, 1), headers, body)
+    assert p.handle(request).status == 200
+    assert sink.restarts == 1
+
+
+@pytest.mark.parametrize(
+    ("motors_stopped", "holder", "why"),
+    [(False, "", "the motors are being driven"),
+     (True, "op-alice", "an operator holds control of the robot"),
+     (False, "op-alice", "the motors are being driven")],
+)  # fmt: skip
+def test_a_submit_while_driving_or_under_authority_is_refused_with_a_page(
+    motors_stopped: bool, holder: str, why: str
+) -> None:
+    sink = Sink()
+    p = portal(sink)
+    state = {"busy": portal_busy_reason(motors_stopped, holder)}
+    p.busy = lambda: state["busy"]
+    resp = p.handle(post(form("HomeNet", "correct horse battery")))
+    page = text(resp)
+    assert resp.status == 409 and f"Not saved: {why}." in page and "Nothing was changed" in page
+    assert '<form method="post" action="/connect">' in page and 'value="HomeNet"' in page
+    assert "correct horse battery" not in page
+    assert sink.saved == [] and sink.restarts == 0 and p.refused_busy == 1
+    state["busy"] = portal_busy_reason(True, "")  # parked, authority released
+    assert p.handle(post(form("HomeNet", "correct horse battery"))).status == 200
+    assert sink.restarts == 1

@@ -60,6 +60,7 @@ def post_form(url: str, ssid: str, password: str) -> bytes:
     body = f"ssid={quote(ssid)}&password={quote(password)}".encode()
     head = (
         "POST /connect HTTP/1.1\r\nHost: portal\r\n"
+        f"Origin: {url.rstrip('/')}\r\n"  # the form's own POST, as a browser sends it
         "Content-Type: application/x-www-form-urlencoded\r\n"
         f"Content-Length: {len(body)}\r\n\r\n"
     )
@@ -137,7 +138,8 @@ def test_hostile_clients_get_errors_and_nothing_reaches_nvs(
     assert bad.startswith(b"HTTP/1.1 400") and b"at most 32" in bad
     non_utf8 = (
         b"POST /connect HTTP/1.1\r\nHost: x\r\nContent-Type: application/x-www-form-urlencoded"
-        b"\r\nContent-Length: 27\r\n\r\nssid=%ff%fe&password=123456"
+        b"\r\nOrigin: " + url.rstrip("/").encode() + b"\r\nContent-Length: 27\r\n\r\n"
+        b"ssid=%ff%fe&password=123456"
     )
     assert http(url, non_utf8).startswith(b"HTTP/1.1 400")
     assert bench.call("wifi_status")["state"] == "AP_MODE"
@@ -260,3 +262,54 @@ def test_connections_beyond_the_limit_are_closed_at_once(
         time.sleep(0.05)
     else:
         pytest.fail("the portal did not serve again after the idle connections closed")
+
+
+def _post_raw(url: str, body: bytes, extra: str) -> bytes:
+    head = (
+        "POST /connect HTTP/1.1\r\nHost: portal\r\n"
+        "Content-Type: application/x-www-form-urlencoded\r\n"
+        f"{extra}Content-Length: {len(body)}\r\n\r\n"
+    )
+    return http(url, head.encode() + body)
+
+
+@pytest.mark.req("PROV-WIFI")
+def test_foreign_posts_and_posts_while_driving_or_under_authority_do_not_restart(
+    emulator: tuple[InProcessEmulator, WifiService, BenchClient],
+) -> None:
+    """The campaign's portal flood: any client of the access point could post credentials
+    (no Origin was needed) and the robot restarted a second later, dropping the operator;
+    the failed join brought the portal back, so it repeated."""
+    emu, _, bench = emulator
+    url = emu.ready["portal"]
+    board = emu.board
+    body = f"ssid=HomeNet&password={quote(PASSWORD)}".encode()
+    bench.call("advance", ms=250)  # past the relay self-test
+    for extra in ["", "Origin: http://evil.example\r\n", "Origin: null\r\n",
+                  "Referer: http://evil.example/\r\n"] * 5:  # fmt: skip
+        assert _post_raw(url, body, extra).startswith(b"HTTP/1.1 403")
+    fw = board.firmware
+    assert fw is not None
+    own = f"Origin: {url.rstrip('/')}\r\n"
+    # driving: refused with the form and the reason, nothing saved
+    board.executor.call(lambda: fw.cmd_vel_callback("uros", 0.3, 0.0, 0.0))
+    bench.call("advance", ms=20)
+    answer = _post_raw(url, body, own)
+    assert answer.startswith(b"HTTP/1.1 409") and b"the motors are being driven" in answer
+    assert PASSWORD.encode() not in answer
+    bench.call("advance", ms=700)  # the cmd_vel timeout stops the motors
+    # an operator holds authority (a DTLS session's claim): refused too
+    stack = board.net.stack if board.net is not None else None
+    assert stack is not None
+    board.executor.call(lambda: stack.authority.request("dtls:op", "op-alice"))
+    answer = _post_raw(url, body, own)
+    assert answer.startswith(b"HTTP/1.1 409") and b"an operator holds control" in answer
+    bench.call("advance", ms=1500)
+    status = bench.call("wifi_status")
+    assert (status["boots"], status["state"]) == (1, "AP_MODE")
+    assert board.executor.call(lambda: board.store.load().wifi_ssid) is None
+    # parked and released: the form's own submit is taken
+    board.executor.call(lambda: stack.authority.release("dtls:op"))
+    assert _post_raw(url, body, own).startswith(b"HTTP/1.1 200")
+    bench.call("advance", ms=1000)
+    assert bench.call("wifi_status")["boots"] == 2

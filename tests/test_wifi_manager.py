@@ -66,7 +66,11 @@ def submit(wifi: WifiManager, ssid: str, password: str) -> int:
         "/connect",
         "",
         (1, 1),
-        (("host", "192.168.4.1"), ("content-type", "application/x-www-form-urlencoded")),
+        (
+            ("host", "192.168.4.1"),
+            ("content-type", "application/x-www-form-urlencoded"),
+            ("origin", "http://192.168.4.1"),  # the form's own POST
+        ),
         body,
     )
     resp = wifi.http_request(req)

@@ -50,6 +50,17 @@ _REASON_TEXT = {
 }
 
 
+def portal_busy_reason(motors_stopped: bool, authority_holder: str) -> str | None:
+    """Why the portal must not take new credentials now, or None. A submit restarts the
+    robot a second later: that would stop a driving robot and drop the DTLS session that
+    holds authority (and a failed join brings the portal back, so it could repeat)."""
+    if not motors_stopped:
+        return "the motors are being driven"
+    if authority_holder:
+        return "an operator holds control of the robot"
+    return None
+
+
 def ap_ssid_for(mac: bytes) -> str:
     """``RobotPlatform_XXXX``: XXXX = the last two bytes of the eFuse base MAC, upper-case hex
     (the same MAC as the PSK identity, so ``robot-7CDFA1A2B3C4`` opens ``RobotPlatform_B3C4``)."""
@@ -89,6 +100,7 @@ class WifiManager:
         restart: Callable[[], None] | None = None,
         portal_host: str = SOFTAP_ADDRESS,
         dns_address: str | None = None,
+        busy: Callable[[], str | None] | None = None,
     ) -> None:
         self.scheduler = scheduler
         self.clock = scheduler.clock
@@ -105,6 +117,7 @@ class WifiManager:
             networks=lambda: self.scan_results,
             save=self._save_credentials,
             restart=self._request_restart,
+            busy=busy or (lambda: None),
         )
         self.source: CredentialSource | None = None
         self.scan_results: list[ScanResult] = []

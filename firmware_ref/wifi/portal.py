@@ -200,6 +200,7 @@ _REASONS = {
     404: "Not Found",
     405: "Method Not Allowed",
     408: "Request Timeout",
+    409: "Conflict",
     411: "Length Required",
     413: "Content Too Large",
     415: "Unsupported Media Type",
@@ -365,8 +366,13 @@ class CaptivePortal:
     save: Callable[[str, str], None] = field(repr=False)
     restart: Callable[[], None] = field(repr=False)
     notice: PortalNotice = field(default_factory=PortalNotice)
+    # Why a submit must not restart the robot now (it is driving, or an operator holds
+    # authority), or None; see docs/wifi.md "Who may submit".
+    busy: Callable[[], str | None] = field(default=lambda: None, repr=False)
     restarting: bool = False
     saves: int = 0
+    refused_cross_site: int = 0
+    refused_busy: int = 0
 
     def handle(self, request: HttpRequest) -> HttpResponse:
         path = request.path
@@ -394,11 +400,22 @@ class CaptivePortal:
     def _submit(self, request: HttpRequest) -> HttpResponse:
         if self.restarting:
             return error_response(503, "the robot is restarting with the saved network")
-        origin = request.header("origin")
-        if origin is not None and origin != f"http://{self.portal_host}":
-            # another site's page (or a DNS-rebinding one) posting into the robot: refused
+        if not self._same_origin(request):
+            # another site's page (or a DNS-rebinding one), or a client that does not say where
+            # the form came from, posting into the robot: refused
+            self.refused_cross_site += 1
             return error_response(
                 403, f"submit the form from the robot's own page, http://{self.portal_host}/"
+            )
+        busy = self.busy()
+        if busy is not None:
+            # a restart would stop the robot and drop the operator's session: not now
+            self.refused_busy += 1
+            return self._form_page(
+                prefill=_lenient_ssid(request.body),
+                error=f"Not saved: {busy}. Nothing was changed; submit again once the robot "
+                "stands still and no operator holds control.",
+                status=409,
             )
         try:
             ssid, passphrase = parse_form(request)
@@ -424,6 +441,18 @@ class CaptivePortal:
             "within a minute: join it again to correct the details.</p>"
         )
         return HttpResponse(200, _page("Restarting", body))
+
+    def _same_origin(self, request: HttpRequest) -> bool:
+        """The form's own POST: its Origin (every current browser sends one on a form POST),
+        or without one its Referer (sent too: Referrer-Policy same-origin), names the
+        portal. A request naming neither is refused as well, so a client cannot post into
+        the robot just by leaving the header out."""
+        own = f"http://{self.portal_host}"
+        origin = request.header("origin")
+        if origin is not None:
+            return origin == own
+        referer = request.header("referer")
+        return referer is not None and (referer == own or referer.startswith(own + "/"))
 
     def _form_page(
         self, prefill: str = "", error: str | None = None, status: int = 200

@@ -20,6 +20,7 @@ from typing import TYPE_CHECKING, Any
 
 from firmware_ref.firmware import Firmware
 from firmware_ref.wifi import BuildTimeWifi, WifiManager
+from firmware_ref.wifi.manager import portal_busy_reason
 from firmware_ref.wifi.portal import (
     HttpParseError,
     HttpRequest,
@@ -128,10 +129,18 @@ class WifiService:
             restart=self._restart,
             portal_host=self._portal_host,
             dns_address=board.options.host,
+            busy=lambda: self._busy(firmware),
         )
         firmware.attach_wifi(manager)
         manager.boot(board.settings)
         self.manager = manager
+
+    def _busy(self, firmware: Firmware) -> str | None:
+        # runs on the board thread (portal requests are posted there)
+        board = self._board
+        stack = None if board is None or board.net is None else board.net.stack
+        holder = "" if stack is None else stack.authority.holder_identity()
+        return portal_busy_reason(firmware.core.status().motors_stopped, holder)
 
     def stop(self) -> None:
         self._stop.set()
