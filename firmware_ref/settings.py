@@ -17,6 +17,8 @@ one below are interchangeable. NVS layout (namespace / key / type), see docs/nvs
     safety/relay_latch    u8      1 = permanent SAFETY_RELAY_FAULT, cleared only by service
     wifi/ssid             string  station SSID
     wifi/password         string  station passphrase
+    security/commit       string  "v1:<sha256>" over security/* and operators/* (nvs/commit.py);
+                                  keys that do not match it are not trusted
 """
 
 from __future__ import annotations
@@ -58,6 +60,9 @@ class PersistedSettings:
     relay_fault_latched: bool = False
     wifi_ssid: str | None = None
     wifi_password: str | None = field(default=None, repr=False)
+    # keys of a cut provisioning write were found (security/commit does not match them): the
+    # board runs unprovisioned and says why
+    provisioning_interrupted: bool = False
 
     @property
     def provisioned(self) -> bool:

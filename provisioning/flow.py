@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Protocol
 
+from firmware_ref.nvs.commit import COMMIT_KEY, commit_value
 from firmware_ref.partitions import (
     DEFAULT_NVS_SIZE,
     PARTITION_TABLE_MAX_LEN,
@@ -45,9 +46,11 @@ from provisioning.image import (
     build_image,
     check_partition_size,
     read_layout,
+    with_commit,
 )
 from provisioning.keys import DEFAULT_KEY_BYTES, RandomSource, check_key_bytes, generate_psk
 from provisioning.validate import validate_operators
+from provisioning.write_order import write_plan
 
 DTLS_PORT = 5684
 WRITE_ATTEMPTS = 2  # one retry of write + verify on the same link before giving up
@@ -170,13 +173,20 @@ def plan_rotation(
             f"the board's NVS names identity {current_id.value!r} but its MAC gives "
             f"{identity}: provision it without --rotate"
         )
+    record = security.get(COMMIT_KEY)
+    entries = [(ns, k, v.type, v.value) for ns, keys in existing.items() for k, v in keys.items()]
+    if record is None or record.value != commit_value(entries):
+        raise ValidationError(
+            "--rotate found a key store from an interrupted provisioning (security/commit "
+            "does not match its keys): provision it without --rotate"
+        )
     key = generate_psk(request.key_bytes, source) if source else generate_psk(request.key_bytes)
     layout: Layout = {ns: dict(keys) for ns, keys in existing.items() if ns != NS_SECURITY}
     new_security = {k: v for k, v in security.items() if k not in ("dtls_id", "dtls_psk")}
     new_security["dtls_id"] = NvsValue("string", identity)
     new_security["dtls_psk"] = NvsValue("blob", key)
     layout[NS_SECURITY] = new_security
-    return layout
+    return with_commit(layout)
 
 
 def credentials_from_layout(
@@ -346,7 +356,7 @@ def provision_board(
             f"{ns}/{key}"
             for ns, keys in layout.items()
             for key in keys
-            if (ns, key) != (NS_SECURITY, "dtls_psk")
+            if (ns, key) not in ((NS_SECURITY, "dtls_psk"), (NS_SECURITY, COMMIT_KEY))
         )
     else:
         layout = plan_fresh(request, mac, existing, source).layout()
@@ -362,7 +372,7 @@ def provision_board(
     )
     seconds["build"] = time.perf_counter() - t
     try:
-        seconds.update(_flash_and_verify(board, part, image, rep))
+        seconds.update(_flash_and_verify(board, part, current, image, rep))
     except BaseException:
         if staged is not None:
             staged.discard()
@@ -387,14 +397,17 @@ def provision_board(
 
 
 def _flash_and_verify(
-    board: Board, part: Partition, image: bytes, rep: Reporter
+    board: Board, part: Partition, current: bytes, image: bytes, rep: Reporter
 ) -> dict[str, float]:
     seconds = {"write": 0.0, "verify": 0.0}
     problem = ""
     for attempt in range(1, WRITE_ATTEMPTS + 1):
         t = time.perf_counter()
         try:
-            board.write_flash(part.offset, image, _progress(rep, "flashing"))
+            # old commit erased first, the store next, its commit record last: a power cut
+            # anywhere leaves the old store, the new one, or "provisioning interrupted"
+            for offset, data in write_plan(current, image):
+                board.write_flash(part.offset + offset, data, _progress(rep, "flashing"))
         except BOARD_ERRORS as exc:
             raise BoardError(
                 f"writing the nvs partition failed: {exc}", BoardState.PARTIAL
@@ -416,6 +429,7 @@ def _flash_and_verify(
         want = md5_hex(image)
         if back == image and device_md5 == want:
             return seconds
+        current = back
         bad = next((i for i, (a, b) in enumerate(zip(back, image, strict=True)) if a != b), None)
         problem = (
             f"first differing byte at {part.offset + bad:#x}"

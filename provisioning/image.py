@@ -17,6 +17,7 @@ from typing import Literal
 
 from esp_idf_nvs_partition_gen import nvs_partition_gen as nvs_gen
 
+from firmware_ref.nvs.commit import COMMIT_KEY, commit_value
 from firmware_ref.settings import PskIdentity
 from provisioning.errors import ImageBuildError
 
@@ -97,8 +98,8 @@ class ProvisioningPlan:
         return tuple(op.identity for op in self.operators) or None
 
     def layout(self) -> Layout:
-        # Written in this order on purpose: the robot key goes last, so an image cut short
-        # while flashing never looks like a complete, provisioned store.
+        # Written in this order on purpose: the robot key and then the commit record go
+        # last, so an image cut short while flashing never looks like a complete store.
         out: Layout = {}
         safety: dict[str, NvsValue] = {}
         if self.speed_lim_mm_s is not None:
@@ -127,7 +128,22 @@ class ProvisioningPlan:
             "dtls_id": NvsValue("string", self.robot.identity),
             "dtls_psk": NvsValue("blob", self.robot.key),
         }
-        return out
+        return with_commit(out)
+
+
+def with_commit(layout: Layout) -> Layout:
+    """``layout`` with its ``security/commit`` record (re)computed and placed last: the
+    last item of the image, after every key it covers (firmware_ref/nvs/commit.py)."""
+    out: Layout = {ns: dict(keys) for ns, keys in layout.items() if ns != NS_SECURITY}
+    security = {k: v for k, v in layout.get(NS_SECURITY, {}).items() if k != COMMIT_KEY}
+    entries = [
+        (ns, key, item.type, item.value)
+        for ns, keys in {**out, NS_SECURITY: security}.items()
+        for key, item in keys.items()
+    ]
+    security[COMMIT_KEY] = NvsValue("string", commit_value(entries))
+    out[NS_SECURITY] = security
+    return out
 
 
 def _csv_rows(layout: Mapping[str, Mapping[str, NvsValue]]) -> Iterator[tuple[str, str, str, str]]:

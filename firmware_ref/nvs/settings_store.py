@@ -13,6 +13,13 @@ import re
 import string
 from collections.abc import Callable
 
+from firmware_ref.nvs.commit import (
+    COMMIT_KEY,
+    COMMITTED_NAMESPACES,
+    CommitEntry,
+    commit_value,
+    is_committed_key,
+)
 from firmware_ref.nvs.errors import NvsError, NvsNotFound
 from firmware_ref.nvs.format import ItemType
 from firmware_ref.nvs.storage import Nvs, NvsValue
@@ -126,6 +133,23 @@ class NvsSettingsStore:
 
     def load(self) -> PersistedSettings:
         self.problems = []
+        wifi = self._load_wifi()
+        if not self._commit_matches():
+            # Part of one provisioning and part of another (a cut write), or keys without
+            # their commit record: no key of it is trusted. Unprovisioned, so DTLS stays off.
+            self.problems.append(
+                f"{NS_SECURITY}/{COMMIT_KEY} does not match the stored keys: provisioning was "
+                "interrupted; the board counts as unprovisioned until provision-keys runs again"
+            )
+            return PersistedSettings(
+                allowlist=(),
+                speed_limit_mps=self._load_speed_limit(),
+                relay_fault_count=self._load_relay_fault_count(),
+                relay_fault_latched=self._load_relay_latch(),
+                provisioning_interrupted=True,
+                wifi_ssid=wifi["wifi_ssid"],
+                wifi_password=wifi["wifi_password"],
+            )
         return PersistedSettings(
             robot_psk=self._load_robot_psk(),
             operator_psks=self._load_operators(),
@@ -133,8 +157,25 @@ class NvsSettingsStore:
             speed_limit_mps=self._load_speed_limit(),
             relay_fault_count=self._load_relay_fault_count(),
             relay_fault_latched=self._load_relay_latch(),
-            **self._load_wifi(),
+            wifi_ssid=wifi["wifi_ssid"],
+            wifi_password=wifi["wifi_password"],
         )
+
+    def _commit_matches(self) -> bool:
+        """True for a store without any provisioning key (never provisioned) and for one whose
+        keys are exactly what its ``security/commit`` record names (docs/nvs-layout.md)."""
+        entries: list[CommitEntry] = []
+        for namespace in COMMITTED_NAMESPACES:
+            if namespace not in self.nvs.namespaces():
+                continue
+            for info in self.nvs.entries(namespace):
+                found = self._get(namespace, info.key)
+                if found is not None and is_committed_key(namespace, info.key):
+                    entries.append((namespace, info.key, info.type, found[1]))
+        record = self._get(NS_SECURITY, COMMIT_KEY)
+        if record is None:
+            return not entries
+        return record[0] == ItemType.SZ and record[1] == commit_value(entries)
 
     def _load_robot_psk(self) -> PskIdentity | None:
         identity = self._typed(
