@@ -6,6 +6,7 @@ from __future__ import annotations
 import pytest
 
 from firmware_ref.nvs import Nvs, NvsNoSpace
+from firmware_ref.nvs.commit import commit_value, is_committed_key
 from firmware_ref.nvs.image import BufferFlash, build_image
 from firmware_ref.nvs.settings_store import NvsSettingsStore, SettingsPersistError
 from firmware_ref.partitions import DEFAULT_NVS_SIZE
@@ -22,9 +23,22 @@ PSK = bytes(range(32))
 OP_KEY = bytes(range(100, 116))
 
 
+Values = dict[str, dict[str, tuple[str, int | str | bytes]]]
+
+
+def committed(values: Values) -> Values:
+    """``values`` with the security/commit record provision-keys writes over them."""
+    entries = [(ns, k, t, v) for ns, keys in values.items() for k, (t, v) in keys.items()]
+    if not any(is_committed_key(ns, k) for ns, k, _, _ in entries):
+        return values
+    out = {ns: dict(keys) for ns, keys in values.items()}
+    out.setdefault("security", {})["commit"] = ("string", commit_value(entries))
+    return out
+
+
 def provisioned_image() -> bytes:
     return build_image(
-        {
+        committed({
             "security": {"dtls_id": ("string", ROBOT), "dtls_psk": ("blob", PSK)},
             "operators": {
                 "count": ("u8", 2),
@@ -40,13 +54,13 @@ def provisioned_image() -> bytes:
                 "relay_latch": ("u8", 0),
             },
             "wifi": {"ssid": ("string", "bench-ap"), "password": ("string", "correct horse")},
-        },
+        }),
         DEFAULT_NVS_SIZE,
     )
 
 
-def store_for(values: dict[str, dict[str, tuple[str, int | str | bytes]]]) -> NvsSettingsStore:
-    return NvsSettingsStore(Nvs(BufferFlash(build_image(values, 0x3000))))
+def store_for(values: Values) -> NvsSettingsStore:
+    return NvsSettingsStore(Nvs(BufferFlash(build_image(committed(values), 0x3000))))
 
 
 def test_is_a_settings_store() -> None:
@@ -219,3 +233,29 @@ def test_a_full_partition_is_an_oserror_for_the_safety_core() -> None:
     with pytest.raises(SettingsPersistError) as exc:
         NvsSettingsStore(nvs).save_speed_limit(1.0)
     assert isinstance(exc.value, OSError)
+
+
+def test_keys_that_do_not_match_their_commit_record_are_not_trusted() -> None:
+    good = committed(
+        {
+            "security": {"dtls_id": ("string", ROBOT), "dtls_psk": ("blob", PSK)},
+            "operators": {"count": ("u8", 1), "id0": ("string", "alice"), "key0": ("blob", OP_KEY)},
+            "safety": {"speed_lim": ("u32", 700)},
+        }
+    )
+    assert store_for(good).load().provisioned
+    for tampered in (
+        {**good, "operators": {**good["operators"], "key0": ("blob", OP_KEY[::-1])}},
+        {**good, "operators": {**good["operators"], "allowlist": ("string", "alice")}},
+        {**good, "security": {k: v for k, v in good["security"].items() if k != "commit"}},
+        {**good, "operators": {"count": ("u8", 1)}},
+    ):
+        store = NvsSettingsStore(Nvs(BufferFlash(build_image(tampered, 0x3000))))
+        s = store.load()
+        assert not s.provisioned and s.provisioning_interrupted
+        assert s.psk_store() == {} and s.allowlist == ()  # DTLS off, nobody may claim
+        assert s.speed_limit_mps == 0.7  # the safety settings still load
+        assert any("provisioning was interrupted" in p for p in store.problems)
+    # a never-provisioned store is just that, not "interrupted"
+    blank = NvsSettingsStore(Nvs(BufferFlash(0x3000))).load()
+    assert not blank.provisioned and not blank.provisioning_interrupted

@@ -62,6 +62,7 @@ def test_dry_run_then_inspect_shows_every_value_as_given(
     code, out, _ = run(capsys, "inspect", str(tmp_path / "nvs.bin"), "--json", "--show-secrets")
     assert code == 0
     doc = json.loads(out)
+    assert doc["security"].pop("commit")["value"].startswith("v1:")  # docs/nvs-layout.md
     assert doc["security"] == {
         "dtls_id": {"type": "string", "value": "robot-AABBCCDDEEFE"},
         "dtls_psk": {"type": "blob", "value": keys["robot-AABBCCDDEEFE"].hex()},

@@ -112,6 +112,8 @@ def test_provision_read_back_with_esptool_and_inspect(
     assert_no_secret(proc.stdout + proc.stderr, [*keys.values(), PASSWORD])
 
     doc = inspect_json(esptool_read_nvs(rom, tmp_path / "nvs.bin", *no_stub))
+    assert inspect_json(rom.flash) == doc  # the server's flash file says the same
+    assert doc["security"].pop("commit")["value"].startswith("v1:")  # the commit record
     assert doc == {
         "safety": {"speed_lim": {"type": "u32", "value": 600}},
         "wifi": {
@@ -131,7 +133,6 @@ def test_provision_read_back_with_esptool_and_inspect(
             "dtls_psk": {"type": "blob", "value": keys[IDENTITY].hex()},
         },
     }
-    assert inspect_json(rom.flash) == doc  # the server's flash file says the same
 
 
 @pytest.mark.req("PROV-PSK")
@@ -156,6 +157,8 @@ def test_rotate_changes_only_the_robot_key(rom: RomServer, tmp_path: Path) -> No
     assert new_key != old_key and len(bytes.fromhex(new_key)) == 32
     before["security"].pop("dtls_psk")
     after["security"].pop("dtls_psk")
+    # the commit record covers the new key, so it changes with it
+    assert after["security"].pop("commit") != before["security"].pop("commit")
     assert after == before
     new_creds = load_credentials(tmp_path / "b.json").psk_store()
     old_creds = load_credentials(tmp_path / "a.json").psk_store()

@@ -24,6 +24,8 @@ from provisioning.flasher import ProgressFn
 from provisioning.flow import ProvisionRequest, dry_run, provision_board
 from provisioning.identity import MacAddress
 from provisioning.image import NvsValue, read_layout
+from firmware_ref.nvs import Nvs
+from firmware_ref.nvs.settings_store import NvsSettingsStore
 from rig.sim.flash import MemoryFlash
 
 MAC = MacAddress.parse("AA:BB:CC:DD:EE:FE")
@@ -171,13 +173,15 @@ def test_rotate_changes_only_the_robot_key(tmp_path: Path) -> None:
     )
     after = read_layout(board.nvs())
     assert after["security"]["dtls_psk"].value != before["security"]["dtls_psk"].value
+    changed = ("dtls_psk", "commit")  # the key, and the commit record over the keys
     after_rest = {
-        ns: {k: v for k, v in keys.items() if k != "dtls_psk"} for ns, keys in after.items()
+        ns: {k: v for k, v in keys.items() if k not in changed} for ns, keys in after.items()
     }
     before_rest = {
-        ns: {k: v for k, v in keys.items() if k != "dtls_psk"} for ns, keys in before.items()
+        ns: {k: v for k, v in keys.items() if k not in changed} for ns, keys in before.items()
     }
     assert after_rest == before_rest
+    assert after["security"]["commit"] != before["security"]["commit"]
     creds = load_credentials(tmp_path / "rotated.json").psk_store()
     assert creds[IDENTITY] == after["security"]["dtls_psk"].value
     assert creds["op-alice"] == before["operators"]["key0"].value  # operators keep their keys
@@ -284,21 +288,23 @@ def test_a_cut_short_image_never_looks_provisioned(tmp_path: Path) -> None:
         with pytest.raises(OSError):
             board.write_flash(DEFAULT_NVS_OFFSET, result.image)
         partial = read_layout(board.nvs())
+        booted = NvsSettingsStore(Nvs(MemoryFlash(DEFAULT_NVS_SIZE, board.nvs()))).load()
         tried += 1
-        if "dtls_psk" in partial.get("security", {}):
+        if booted.provisioned:
             assert partial == full, f"cut at {cut} bytes left a provisioned-looking store"
         else:
-            with pytest.raises(ValidationError, match="found no robot key"):
+            with pytest.raises(ValidationError, match="found no robot key|interrupted"):
                 provision_board(board, ProvisionRequest(rotate=True))
     assert tried == 130
 
 
 def test_one_bad_write_is_retried_and_verified(tmp_path: Path) -> None:
     board = FakeBoard()
-    board.corrupt_writes = 1
+    board.corrupt_writes = 2  # the store, then its commit record's sector (written last)
     rec = Recorder()
     provision_board(board, full_request(tmp_path), rec)
-    assert board.writes == 2
+    # 2 writes; then the retry also erases the bad store's commit sector first: 3 more
+    assert board.writes == 5
     assert any("verify failed" in s and "writing again" in s for s in rec.steps)
     assert (tmp_path / "robot.json").exists()
 
