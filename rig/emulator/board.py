@@ -462,6 +462,13 @@ class EmulatedBoard:
                 "off" if self.settings.allowlist is None else len(self.settings.allowlist),
                 self.settings.speed_limit_mps,
             )
+        elif self.settings.provisioning_interrupted:
+            log.error(
+                "boot %d: provisioning was interrupted (the NVS keys do not match their "
+                "commit record): not provisioned, no DTLS; run provision-keys --port <rom> "
+                "again",
+                boot,
+            )
         else:
             log.warning(
                 "boot %d: this board was never provisioned: no PSK in NVS, so it serves no "
