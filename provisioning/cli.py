@@ -10,6 +10,7 @@ from __future__ import annotations
 import os
 import sys
 from collections.abc import Sequence
+from dataclasses import replace as dataclass_replace
 from pathlib import Path
 from typing import Any
 
@@ -22,6 +23,7 @@ from provisioning.flow import (
     DTLS_PORT,
     ProvisionRequest,
     ProvisionResult,
+    Reporter,
     check_rotate_alone,
     dry_run,
     provision_board,
@@ -36,6 +38,7 @@ from provisioning.inspect import (
     render_text,
 )
 from provisioning.keys import DEFAULT_KEY_BYTES
+from provisioning.resume import InterruptedRunFound
 from provisioning.validate import (
     read_operators_file,
     validate_passphrase,
@@ -181,6 +184,8 @@ CONTEXT = {"help_option_names": ["-h", "--help"], "max_content_width": 100}
 @click.option("--speed-limit", type=float, metavar="MPS",
               help="Speed limit in m/s, > 0 and <= 1.2 (stored as mm/s).")
 @click.option("--rotate", is_flag=True, help="New robot key; keep every other NVS key as it is.")
+@click.option("--resume", is_flag=True,
+              help="Finish a run killed after flashing: put its leftover credentials in place.")
 @click.option("--key-bytes", type=int, default=DEFAULT_KEY_BYTES, show_default=True,
               help="PSK length in bytes (16..64).")
 @click.option("--credentials-out", type=click.Path(dir_okay=False, path_type=Path),
@@ -260,6 +265,7 @@ def run_provision(**opts: Any) -> None:
         wifi_ssid=wifi[0] if wifi else None,
         wifi_password=wifi[1] if wifi else None,
         rotate=bool(opts["rotate"]),
+        resume=bool(opts["resume"]),
         key_bytes=int(opts["key_bytes"]),
         credentials_out=opts["credentials_out"],
         force=bool(opts["force"]),
@@ -289,8 +295,30 @@ def run_provision(**opts: Any) -> None:
             f"connected: {info.chip}, {info.flash_size // (1024 * 1024)} MB flash, "
             f"{'stub' if info.stub else 'ROM loader'}"
         )
-        result = provision_board(board, request, reporter)
+        try:
+            result = provision_board(board, request, reporter)
+        except InterruptedRunFound as found:
+            result = _finish_interrupted(found, board, request, reporter, port)
     click.echo(_summary(result, dry=False))
+
+
+def _finish_interrupted(
+    found: InterruptedRunFound,
+    board: EsptoolBoard,
+    request: ProvisionRequest,
+    reporter: Reporter,
+    port: str,
+) -> ProvisionResult:
+    """Ask on a terminal; otherwise say, in the one error line, the command that finishes it."""
+    target = request.credentials_out or found.leftover.target
+    if sys.stdin.isatty() and click.confirm(
+        f"{found}. Put it in place as {target} now (the board is not written)?", default=True
+    ):
+        return provision_board(board, dataclass_replace(request, resume=True), reporter)
+    raise ProvisioningError(
+        f"{found}; finish it with: provision-keys --port {port} --credentials-out {target} "
+        "--resume (or delete that file to provision the board afresh)"
+    )
 
 
 @cli.command("inspect", context_settings=CONTEXT)

@@ -49,6 +49,14 @@ from provisioning.image import (
     with_commit,
 )
 from provisioning.keys import DEFAULT_KEY_BYTES, RandomSource, check_key_bytes, generate_psk
+from provisioning.resume import (
+    InterruptedRunFound,
+    Leftover,
+    board_holds,
+    find_leftovers,
+    install,
+    remove_stale,
+)
 from provisioning.validate import validate_operators
 from provisioning.write_order import write_plan
 
@@ -70,10 +78,17 @@ class ProvisionRequest:
     force: bool = False
     host: str | None = None
     dtls_port: int | None = DTLS_PORT
+    resume: bool = False  # finish an interrupted run (provisioning/resume.py); no flash write
 
     def check(self) -> None:
         check_key_bytes(self.key_bytes)
         validate_operators(self.operator_names)
+        if self.resume and (
+            self.rotate or self.operator_names or self.speed_lim_mm_s is not None or self.wifi_ssid
+        ):
+            raise ValidationError(
+                "--resume finishes an interrupted run as it was: drop the other options"
+            )
         if (self.wifi_ssid is None) != (self.wifi_password is None):
             raise ValidationError("give both --wifi-ssid and a Wi-Fi password, or neither")
         others = (self.operator_names, self.speed_lim_mm_s, self.wifi_ssid)
@@ -348,6 +363,22 @@ def provision_board(
 
     t = time.perf_counter()
     existing = _existing_layout(current, rep, request.rotate)
+    leftover = _interrupted_run(request, mac, existing, rep)
+    if leftover is not None:
+        target = request.credentials_out or leftover.target
+        installed = install(leftover, target, request.force)
+        rep.step(f"finished the interrupted run: {installed} holds the board's credentials")
+        return ProvisionResult(
+            mac=mac,
+            identity=leftover.identity,
+            partition=part,
+            image=current,
+            credentials=leftover.credentials,
+            credentials_path=installed,
+            rotated=False,
+            kept_keys=(),
+            seconds=seconds,
+        )
     kept: tuple[str, ...] = ()
     if request.rotate:
         assert existing is not None
@@ -394,6 +425,36 @@ def provision_board(
         kept_keys=kept,
         seconds=seconds,
     )
+
+
+def _interrupted_run(
+    request: ProvisionRequest, mac: MacAddress, existing: Layout | None, rep: Reporter
+) -> Leftover | None:
+    """The leftover to finish (``--resume``), after removing leftovers whose keys never
+    reached the board; raises :class:`InterruptedRunFound` when one is found without
+    ``--resume``, so that nothing overwrites the only copy of the board's keys."""
+    out = request.credentials_out
+    folder = out.parent if out is not None and str(out.parent) else Path(".")
+    held = None
+    for leftover in find_leftovers(folder, mac):
+        if board_holds(leftover, existing):
+            held = held or leftover
+        elif remove_stale(leftover):
+            rep.step(
+                f"removed {leftover.path}: the credentials of an interrupted run whose keys "
+                "never reached the board"
+            )
+    if held is not None:
+        if request.resume:
+            return held
+        raise InterruptedRunFound(held)
+    if request.resume:
+        raise ProvisioningError(
+            f"--resume: no interrupted run of this board to finish in {folder} (its hidden "
+            f".NAME.xxxxxxxx.tmp file is gone, or its keys are not on the board); nothing "
+            "was written"
+        )
+    return None
 
 
 def _flash_and_verify(
