@@ -93,3 +93,28 @@ def test_a_run_killed_before_flashing_leaves_nothing_to_resume(
     assert fresh.returncode == 0, fresh.stderr
     robot = load_credentials(tmp_path / "robot.json").robot
     assert robot is not None and read_layout(nvs(rom))["security"]["dtls_psk"].value == robot.key
+
+
+def test_on_a_terminal_it_asks_and_finishes(rom: RomServer, tmp_path: Path) -> None:
+    out = str(tmp_path / "robot.json")
+    args = ["--port", rom.url, "--credentials-out", out]
+    assert run([*killed_at("commit"), *args], stdin=subprocess.DEVNULL).returncode == -9
+    (left,) = leftovers(tmp_path)
+    board = nvs(rom)
+    on_a_tty = [
+        sys.executable,
+        "-c",
+        "import sys; sys.stdin.isatty = lambda: True\nfrom provisioning.cli import main; main()",
+    ]
+    answered = run([*on_a_tty, *args], input="y\n")
+    assert answered.returncode == 0, answered.stderr
+    assert "Put it in place as" in answered.stdout + answered.stderr
+    assert load_credentials(out).psk_store() == load_credentials_of(board)
+    assert leftovers(tmp_path) == [] and nvs(rom) == board and not left.exists()
+
+
+def load_credentials_of(partition: bytes) -> dict[str, bytes]:
+    security = read_layout(partition)["security"]
+    key = security["dtls_psk"].value
+    assert isinstance(key, bytes)
+    return {str(security["dtls_id"].value): key}
