@@ -10,6 +10,8 @@ from pathlib import Path
 
 import pytest
 
+from firmware_ref.nvs import Nvs
+from firmware_ref.nvs.settings_store import NvsSettingsStore
 from firmware_ref.partitions import (
     DEFAULT_NVS_OFFSET,
     DEFAULT_NVS_SIZE,
@@ -24,8 +26,6 @@ from provisioning.flasher import ProgressFn
 from provisioning.flow import ProvisionRequest, dry_run, provision_board
 from provisioning.identity import MacAddress
 from provisioning.image import NvsValue, read_layout
-from firmware_ref.nvs import Nvs
-from firmware_ref.nvs.settings_store import NvsSettingsStore
 from rig.sim.flash import MemoryFlash
 
 MAC = MacAddress.parse("AA:BB:CC:DD:EE:FE")
@@ -293,7 +293,7 @@ def test_a_cut_short_image_never_looks_provisioned(tmp_path: Path) -> None:
         if booted.provisioned:
             assert partial == full, f"cut at {cut} bytes left a provisioned-looking store"
         else:
-            with pytest.raises(ValidationError, match="found no robot key|interrupted"):
+            with pytest.raises(ValidationError, match=r"found no robot key|interrupted"):
                 provision_board(board, ProvisionRequest(rotate=True))
     assert tried == 130
 
