@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Protocol
 
+from firmware_ref.nvs.commit import COMMIT_KEY, commit_value
 from firmware_ref.partitions import (
     DEFAULT_NVS_SIZE,
     PARTITION_TABLE_MAX_LEN,
@@ -45,9 +46,19 @@ from provisioning.image import (
     build_image,
     check_partition_size,
     read_layout,
+    with_commit,
 )
 from provisioning.keys import DEFAULT_KEY_BYTES, RandomSource, check_key_bytes, generate_psk
+from provisioning.resume import (
+    InterruptedRunFound,
+    Leftover,
+    board_holds,
+    find_leftovers,
+    install,
+    remove_stale,
+)
 from provisioning.validate import validate_operators
+from provisioning.write_order import write_plan
 
 DTLS_PORT = 5684
 WRITE_ATTEMPTS = 2  # one retry of write + verify on the same link before giving up
@@ -67,10 +78,17 @@ class ProvisionRequest:
     force: bool = False
     host: str | None = None
     dtls_port: int | None = DTLS_PORT
+    resume: bool = False  # finish an interrupted run (provisioning/resume.py); no flash write
 
     def check(self) -> None:
         check_key_bytes(self.key_bytes)
         validate_operators(self.operator_names)
+        if self.resume and (
+            self.rotate or self.operator_names or self.speed_lim_mm_s is not None or self.wifi_ssid
+        ):
+            raise ValidationError(
+                "--resume finishes an interrupted run as it was: drop the other options"
+            )
         if (self.wifi_ssid is None) != (self.wifi_password is None):
             raise ValidationError("give both --wifi-ssid and a Wi-Fi password, or neither")
         others = (self.operator_names, self.speed_lim_mm_s, self.wifi_ssid)
@@ -170,13 +188,20 @@ def plan_rotation(
             f"the board's NVS names identity {current_id.value!r} but its MAC gives "
             f"{identity}: provision it without --rotate"
         )
+    record = security.get(COMMIT_KEY)
+    entries = [(ns, k, v.type, v.value) for ns, keys in existing.items() for k, v in keys.items()]
+    if record is None or record.value != commit_value(entries):
+        raise ValidationError(
+            "--rotate found a key store from an interrupted provisioning (security/commit "
+            "does not match its keys): provision it without --rotate"
+        )
     key = generate_psk(request.key_bytes, source) if source else generate_psk(request.key_bytes)
     layout: Layout = {ns: dict(keys) for ns, keys in existing.items() if ns != NS_SECURITY}
     new_security = {k: v for k, v in security.items() if k not in ("dtls_id", "dtls_psk")}
     new_security["dtls_id"] = NvsValue("string", identity)
     new_security["dtls_psk"] = NvsValue("blob", key)
     layout[NS_SECURITY] = new_security
-    return layout
+    return with_commit(layout)
 
 
 def credentials_from_layout(
@@ -338,6 +363,22 @@ def provision_board(
 
     t = time.perf_counter()
     existing = _existing_layout(current, rep, request.rotate)
+    leftover = _interrupted_run(request, mac, existing, rep)
+    if leftover is not None:
+        target = request.credentials_out or leftover.target
+        installed = install(leftover, target, request.force)
+        rep.step(f"finished the interrupted run: {installed} holds the board's credentials")
+        return ProvisionResult(
+            mac=mac,
+            identity=leftover.identity,
+            partition=part,
+            image=current,
+            credentials=leftover.credentials,
+            credentials_path=installed,
+            rotated=False,
+            kept_keys=(),
+            seconds=seconds,
+        )
     kept: tuple[str, ...] = ()
     if request.rotate:
         assert existing is not None
@@ -346,7 +387,7 @@ def provision_board(
             f"{ns}/{key}"
             for ns, keys in layout.items()
             for key in keys
-            if (ns, key) != (NS_SECURITY, "dtls_psk")
+            if (ns, key) not in ((NS_SECURITY, "dtls_psk"), (NS_SECURITY, COMMIT_KEY))
         )
     else:
         layout = plan_fresh(request, mac, existing, source).layout()
@@ -362,7 +403,7 @@ def provision_board(
     )
     seconds["build"] = time.perf_counter() - t
     try:
-        seconds.update(_flash_and_verify(board, part, image, rep))
+        seconds.update(_flash_and_verify(board, part, current, image, rep))
     except BaseException:
         if staged is not None:
             staged.discard()
@@ -386,15 +427,48 @@ def provision_board(
     )
 
 
+def _interrupted_run(
+    request: ProvisionRequest, mac: MacAddress, existing: Layout | None, rep: Reporter
+) -> Leftover | None:
+    """The leftover to finish (``--resume``), after removing leftovers whose keys never
+    reached the board; raises :class:`InterruptedRunFound` when one is found without
+    ``--resume``, so that nothing overwrites the only copy of the board's keys."""
+    out = request.credentials_out
+    folder = out.parent if out is not None and str(out.parent) else Path(".")
+    held = None
+    for leftover in find_leftovers(folder, mac):
+        if board_holds(leftover, existing):
+            held = held or leftover
+        elif remove_stale(leftover):
+            rep.step(
+                f"removed {leftover.path}: the credentials of an interrupted run whose keys "
+                "never reached the board"
+            )
+    if held is not None:
+        if request.resume:
+            return held
+        raise InterruptedRunFound(held)
+    if request.resume:
+        raise ProvisioningError(
+            f"--resume: no interrupted run of this board to finish in {folder} (its hidden "
+            f".NAME.xxxxxxxx.tmp file is gone, or its keys are not on the board); nothing "
+            "was written"
+        )
+    return None
+
+
 def _flash_and_verify(
-    board: Board, part: Partition, image: bytes, rep: Reporter
+    board: Board, part: Partition, current: bytes, image: bytes, rep: Reporter
 ) -> dict[str, float]:
     seconds = {"write": 0.0, "verify": 0.0}
     problem = ""
     for attempt in range(1, WRITE_ATTEMPTS + 1):
         t = time.perf_counter()
         try:
-            board.write_flash(part.offset, image, _progress(rep, "flashing"))
+            # old commit erased first, the store next, its commit record last: a power cut
+            # anywhere leaves the old store, the new one, or "provisioning interrupted"
+            for offset, data in write_plan(current, image):
+                board.write_flash(part.offset + offset, data, _progress(rep, "flashing"))
         except BOARD_ERRORS as exc:
             raise BoardError(
                 f"writing the nvs partition failed: {exc}", BoardState.PARTIAL
@@ -416,6 +490,7 @@ def _flash_and_verify(
         want = md5_hex(image)
         if back == image and device_md5 == want:
             return seconds
+        current = back
         bad = next((i for i, (a, b) in enumerate(zip(back, image, strict=True)) if a != b), None)
         problem = (
             f"first differing byte at {part.offset + bad:#x}"

@@ -80,6 +80,7 @@ from firmware_ref.xrce.streams import (
     ReliableInputStream,
     ReliableOutputStream,
     StreamFullError,
+    discarded_chains,
     is_best_effort_stream,
     is_reliable_stream,
     seq_cmp,
@@ -664,7 +665,9 @@ class ClientSession(_SansIoEnd):
         return self._ep.streams.retransmissions()
 
     def counters(self) -> dict[str, int]:
-        return link_counters(self.stats, self.decoder.stats, self.retransmissions())
+        chains = discarded_chains(self._ep.streams.in_rel.values())
+        counters = link_counters(self.stats, self.decoder.stats, self.retransmissions())
+        return {**counters, "discarded_chains": chains}
 
     # -- internals ---------------------------------------------------------------------------
 
@@ -1161,7 +1164,10 @@ class Agent(_SansIoEnd):
         return sum(s.retransmissions() for s in self.sessions.values())
 
     def counters(self) -> dict[str, int]:
-        return link_counters(self.stats, self.decoder.stats, self.retransmissions())
+        streams = [s.endpoint.streams for s in self.sessions.values()]
+        chains = discarded_chains(rel for st in streams for rel in st.in_rel.values())
+        counters = link_counters(self.stats, self.decoder.stats, self.retransmissions())
+        return {**counters, "discarded_chains": chains}
 
     def output_acknowledged(self) -> bool:
         """True once every client has acknowledged everything the agent sent it on reliable
