@@ -26,8 +26,9 @@ from firmware_ref.xrce.messages import (
     ParticipantBinary,
     ServiceBinary,
 )
-from firmware_ref.xrce.session import DataWritten, SessionLost, split_sample_identity
+from firmware_ref.xrce.session import SessionLost, split_sample_identity
 from firmware_ref.xrce.types import GET_SPEED_LIMIT, SET_SPEED_LIMIT, TRIGGER
+from rig.uros.xrce_agent import DataWritten
 
 S = SafetyState
 

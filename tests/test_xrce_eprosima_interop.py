@@ -37,17 +37,15 @@ from firmware_ref.xrce.messages import (
     iter_raw_submessages,
 )
 from firmware_ref.xrce.session import (
-    Agent,
-    DataWritten,
     EntityCreated,
     Event,
-    ReadRequested,
     SessionEstablished,
     split_sample_identity,
 )
 from firmware_ref.xrce.types import STRING, TRIGGER, TWIST
 from rig.uros import agent as agent_mod
 from rig.uros.agent import SerialAgent, UrosError
+from rig.uros.xrce_agent import Agent, DataWritten, ReadRequested
 
 pytestmark = pytest.mark.req("NET-UROS")
 

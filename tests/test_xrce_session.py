@@ -60,12 +60,10 @@ from firmware_ref.xrce.messages import (
     encode_message,
 )
 from firmware_ref.xrce.session import (
-    Agent,
     ClientConfig,
     ClientSession,
     ConnectFailed,
     DataReceived,
-    DataWritten,
     EntityCreated,
     EntityFailed,
     SessionClosed,
@@ -83,6 +81,7 @@ from firmware_ref.xrce.types import (
     service_request_topic,
     topic_name,
 )
+from rig.uros.xrce_agent import Agent, DataWritten
 
 pytestmark = pytest.mark.req("NET-UROS")
 

@@ -11,9 +11,10 @@ from xrce_link import LossyLink
 from firmware_ref.config import DEFAULT_CONFIG, FirmwareConfig
 from firmware_ref.uros.node import UrosConfig, UrosNode
 from firmware_ref.uros.transport import BufferUart
-from firmware_ref.xrce.session import Agent, DataWritten, Event, split_sample_identity
+from firmware_ref.xrce.session import Event, split_sample_identity
 from firmware_ref.xrce.types import TWIST, ServiceType, message_type_by_dds_name
 from rig.sim.runner import SimRunner
+from rig.uros.xrce_agent import Agent, DataWritten
 
 
 @dataclass

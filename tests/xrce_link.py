@@ -5,7 +5,8 @@ from __future__ import annotations
 import random
 from dataclasses import dataclass, field
 
-from firmware_ref.xrce.session import Agent, ClientConfig, ClientSession, Event
+from firmware_ref.xrce.session import ClientConfig, ClientSession, Event
+from rig.uros.xrce_agent import Agent
 
 
 @dataclass

@@ -17,10 +17,7 @@ from typing import Any, Protocol, cast
 
 import serial
 
-from firmware_ref.xrce.messages import OBJK_REPLIER, ObjectId, ServiceBinary
-from firmware_ref.xrce.session import (
-    Agent,
-    DataWritten,
+from firmware_ref.xrce.endpoint import (
     EntityCreated,
     Event,
     SessionEstablished,
@@ -28,6 +25,7 @@ from firmware_ref.xrce.session import (
     SessionLost,
     split_sample_identity,
 )
+from firmware_ref.xrce.messages import OBJK_REPLIER, ObjectId, ServiceBinary
 from firmware_ref.xrce.types import (
     MessageType,
     MessageValueError,
@@ -36,6 +34,7 @@ from firmware_ref.xrce.types import (
     topic_name,
 )
 from rig.errors import UserError
+from rig.uros.xrce_agent import Agent, DataWritten
 
 DEFAULT_BAUD = 921_600
 BITS_PER_BYTE_8N1 = 10
