@@ -144,7 +144,7 @@ def link_counters(stats: LinkStats, framing: FramingStats, retransmissions: int)
     }
 
 
-class _Streams:
+class StreamSet:
     """One side's streams of one session; both ends of the link use the same machinery."""
 
     def __init__(
@@ -182,8 +182,13 @@ class _Streams:
         return sum(s.retransmissions for s in self.out_rel.values())
 
 
-class _Endpoint:
-    """What ClientSession and the Agent's per-client proxy share: header, streams, framing out."""
+class Endpoint:
+    """One end of one session: the message header, its :class:`StreamSet`, framing out into
+    the shared ``out`` buffer. ClientSession has one; the agent has one per client.
+
+    ``send`` queues a submessage on a stream, ``flush`` emits what is due (new and resent
+    reliable messages, ACKNACKs, HEARTBEATs), ``accept_message`` admits an incoming
+    message through its stream, ``handle_stream_control`` takes HEARTBEAT / ACKNACK."""
 
     def __init__(
         self,
@@ -205,7 +210,9 @@ class _Endpoint:
         self.client_key = client_key
         self.mtu = mtu
         self.header_size = MAX_HEADER_SIZE if session_id < SESSION_ID_WITHOUT_CLIENT_KEY else 4
-        self.streams = _Streams(out_history, mtu - self.header_size, in_window, heartbeat_period_us)
+        self.streams = StreamSet(
+            out_history, mtu - self.header_size, in_window, heartbeat_period_us
+        )
         self._out = out
         self.stats = stats
 
@@ -299,7 +306,7 @@ class _Endpoint:
         return False
 
     def reset_streams(self) -> None:
-        self.streams = _Streams(
+        self.streams = StreamSet(
             self.streams.out_history,
             self.streams.out_capacity,
             self.streams.in_window,
@@ -318,8 +325,9 @@ def decode_deliveries(deliveries: list[Delivery], stats: LinkStats) -> list[Subm
     return subs
 
 
-class _SansIoEnd:
-    """What both ends hand their caller, h11-style: bytes to send and events to act on."""
+class SansIoEnd:
+    """The outbox and event queue both ends hand their caller: bytes to send and events to
+    act on. A subclass fills ``_out`` (the buffer its endpoints frame into) and ``_events``."""
 
     _out: bytearray
     _events: deque[Event]
@@ -357,3 +365,28 @@ def split_sample_identity(data: bytes) -> tuple[int, bytes]:
     high = int.from_bytes(data[16:20], "little", signed=True)
     low = int.from_bytes(data[20:24], "little")
     return (high << 32) | low, data[SAMPLE_IDENTITY_SIZE:]
+
+
+__all__ = [
+    "SAMPLE_IDENTITY_SIZE",
+    "US_PER_MS",
+    "ConnectFailed",
+    "DataReceived",
+    "Endpoint",
+    "EntityCreated",
+    "EntityFailed",
+    "Event",
+    "LinkStats",
+    "SansIoEnd",
+    "SessionClosed",
+    "SessionEstablished",
+    "SessionKey",
+    "SessionLost",
+    "SessionRejected",
+    "StreamSet",
+    "TimeSynced",
+    "decode_deliveries",
+    "link_counters",
+    "sample_identity",
+    "split_sample_identity",
+]

@@ -16,18 +16,18 @@ from firmware_ref.xrce.endpoint import (
     US_PER_MS,
     ConnectFailed,
     DataReceived,
+    Endpoint,
     EntityCreated,
     EntityFailed,
     Event,
     LinkStats,
+    SansIoEnd,
     SessionClosed,
     SessionEstablished,
     SessionKey,
     SessionLost,
     SessionRejected,
     TimeSynced,
-    _Endpoint,
-    _SansIoEnd,
     decode_deliveries,
     link_counters,
     split_sample_identity,
@@ -114,7 +114,7 @@ class ClientConfig:
     reconnect_delay_us: int = 500 * US_PER_MS
 
 
-class ClientSession(_SansIoEnd):
+class ClientSession(SansIoEnd):
     """The micro-ROS client's XRCE session over a framed serial link."""
 
     def __init__(self, config: ClientConfig | None = None) -> None:
@@ -125,7 +125,7 @@ class ClientSession(_SansIoEnd):
         self.stats = LinkStats()
         self.decoder = FrameDecoder(local_addr=cfg.local_addr, max_payload=cfg.mtu)
         self.key = SessionKey(cfg.agent_addr, cfg.session_id, cfg.client_key)
-        self._ep = _Endpoint(
+        self._ep = Endpoint(
             local_addr=cfg.local_addr,
             remote_addr=cfg.agent_addr,
             session_id=cfg.session_id,

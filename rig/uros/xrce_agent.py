@@ -14,15 +14,15 @@ from dataclasses import dataclass, field
 from firmware_ref.xrce.cdr import CdrError
 from firmware_ref.xrce.endpoint import (
     US_PER_MS,
+    Endpoint,
     EntityCreated,
     Event,
     LinkStats,
+    SansIoEnd,
     SessionClosed,
     SessionEstablished,
     SessionKey,
     SessionLost,
-    _Endpoint,
-    _SansIoEnd,
     decode_deliveries,
     link_counters,
     sample_identity,
@@ -151,7 +151,7 @@ class AgentSession:
     ) -> None:
         self.key = key
         self.agent = agent
-        self.endpoint = _Endpoint(
+        self.endpoint = Endpoint(
             local_addr=agent.local_addr,
             remote_addr=key.src_addr,
             session_id=key.session_id,
@@ -420,7 +420,7 @@ class AgentSession:
                 del self.pending_samples[reader]
 
 
-class Agent(_SansIoEnd):
+class Agent(SansIoEnd):
     """The XRCE agent core: accepts sessions on one framed link and routes their samples."""
 
     def __init__(
