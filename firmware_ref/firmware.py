@@ -18,7 +18,7 @@ from firmware_ref.drivers.encoders import WheelEncoders
 from firmware_ref.drivers.ina219 import Ina219
 from firmware_ref.drivers.mcp23017 import Mcp23017
 from firmware_ref.drivers.ultrasonic import MIN_CYCLE_US, Ultrasonic
-from firmware_ref.hal import DigitalOut, ms
+from firmware_ref.hal import DigitalOut
 from firmware_ref.motion.drive import WheelDuties
 from firmware_ref.motion.mecanum import DEFAULT_GEOMETRY, MecanumGeometry, WheelSpeeds
 from firmware_ref.safety.core import CycleReadings, SafetyCore, SafetyStatus
@@ -236,15 +236,6 @@ class Firmware:
     def add_tick_hook(self, hook: Callable[[], None]) -> None:
         """Run ``hook`` after every control cycle (telemetry publishers attach here)."""
         self._on_tick.append(hook)
-
-    def stall_control_loop(self, duration_ms: float) -> None:
-        """Emulator fault: hold the control task for ``duration_ms`` (the watchdog keeps
-        running on its own one-shot, as a hardware timer would)."""
-        if self.control_timer is None:
-            raise RuntimeError("the control loop is not running; call boot() first")
-        if not math.isfinite(duration_ms) or duration_ms <= 0:
-            raise ValueError(f"stall duration must be a positive number of ms, got {duration_ms}")
-        self.scheduler.postpone(self.control_timer, self.clock.now_us() + ms(duration_ms))
 
     # the channel-facing API ---------------------------------------------------------------
     def cmd_vel_callback(self, source: str, vx: float, vy: float, wz: float) -> CmdVelResult:

@@ -154,7 +154,7 @@ def test_stalled_loop_trips_the_watchdog_at_last_feed_plus_1000_ms(
     fw = runner.firmware
     runner.run_until_us(ms(500))  # the 500 ms tick fed it
     fw.cmd_vel_callback("uros", 0.3, 0.0, 0.0)
-    fw.stall_control_loop(stall_ms)
+    runner.stall_control_loop(stall_ms)
     runner.run_until_us(ms(1500) - 1)
     assert fw.core.state is S.SAFETY_NORMAL
     runner.run_until_us(ms(1500))

@@ -86,7 +86,7 @@ class FirmwareMachine(RuleBasedStateMachine):
 
     @rule(stall_ms=st.sampled_from([300, 990, 1000, 1500]))
     def stall(self, stall_ms: int) -> None:
-        self.runner.firmware.stall_control_loop(stall_ms)
+        self.runner.stall_control_loop(stall_ms)
 
     @rule(wait_ms=st.sampled_from([3, 10, 49, 50, 60, 200, 500, 1100]))
     def wait(self, wait_ms: int) -> None:
@@ -151,7 +151,7 @@ class FirmwareMachine(RuleBasedStateMachine):
         elif fault == "deep_brownout":
             board.brownout(3.0, wait_ms * 1000)
         elif fault == "stall":
-            runner.firmware.stall_control_loop(900 + wait_ms % 200)
+            runner.stall_control_loop(900 + wait_ms % 200)
         elif fault == "press":
             board.press_button()
         else:

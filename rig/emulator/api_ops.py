@@ -21,6 +21,7 @@ from rig.emulator.bench_api import PROTOCOL_VERSION, BenchApiError
 from rig.emulator.board import EmulatedBoard
 from rig.emulator.uros_service import UrosService
 from rig.sim.relay import RelayFailure
+from rig.sim.stall import stall_control_loop
 
 Handler = Callable[[dict[str, Any]], Any]
 
@@ -392,7 +393,7 @@ class BenchOps:
                 return {"kind": kind, "volts": volts, "ms": brown_ms}
             case "stall":
                 stall_ms = _arg(args, "ms", float)
-                self._firmware().stall_control_loop(stall_ms)
+                stall_control_loop(self._firmware(), stall_ms)
                 return {"kind": kind, "ms": stall_ms}
             case "i2c_nack":
                 address = _i2c_address(args.get("address"))

@@ -19,6 +19,7 @@ from firmware_ref.scheduler import Scheduler, advance_to
 from firmware_ref.settings import MemorySettingsStore, SettingsStore
 from rig.emulator.clocks import MonotonicClock
 from rig.sim.board import SimBoard
+from rig.sim.stall import stall_control_loop
 
 ClockKind = Literal["stepped", "real"]
 
@@ -78,6 +79,10 @@ class SimRunner:
         self.firmware = Firmware(self.board.io, self.scheduler, self.store, self.config)
         self.power_cycles += 1
         return self.boot()
+
+    def stall_control_loop(self, duration_ms: float) -> None:
+        """The board's "stall" fault: see :func:`rig.sim.stall.stall_control_loop`."""
+        stall_control_loop(self.firmware, duration_ms)
 
     def _mount_nvs(self) -> SettingsStore:
         """The settings in the emulated flash's NVS partition (default partition table)."""
