@@ -7,7 +7,6 @@ owns the transport. It knows nothing of sockets, threads or the bench.
 
 from __future__ import annotations
 
-import logging
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -29,7 +28,14 @@ from firmware_ref.wifi.station import (
     select_credentials,
 )
 
-log = logging.getLogger("firmware.wifi")
+# Where the manager's ESP_LOGx lines go: (level "I" or "W", the line). The host decides (the
+# emulator hands them to its logger); the firmware port itself writes nothing anywhere.
+WifiLog = Callable[[str, str], None]
+
+
+def _no_log(level: str, line: str) -> None:
+    """The default sink: the lines are dropped."""
+
 
 AP_SSID_PREFIX = "RobotPlatform_"
 SOFTAP_ADDRESS = "192.168.4.1"  # ESP-IDF's default soft-AP address (its DHCP server's gateway)
@@ -89,7 +95,9 @@ class WifiManager:
         restart: Callable[[], None] | None = None,
         portal_host: str = SOFTAP_ADDRESS,
         dns_address: str | None = None,
+        log: WifiLog = _no_log,
     ) -> None:
+        self._log = log
         self.scheduler = scheduler
         self.clock = scheduler.clock
         self.radio = radio
@@ -122,14 +130,14 @@ class WifiManager:
     def boot(self, settings: PersistedSettings) -> None:
         credentials = select_credentials(settings, self.build, self.problems)
         for problem in self.problems:
-            log.warning("wifi: %s", problem)
+            self._log("W", f"wifi: {problem}")
         if credentials is None:
             self.source = None
             self._start_ap(FailureReason.NO_CREDENTIALS, None)
             return
         self.source = credentials.source
-        log.info(
-            "wifi: joining %r (credentials from %s)", credentials.ssid, credentials.source.value
+        self._log(
+            "I", f"wifi: joining {credentials.ssid!r} (credentials from {credentials.source.value})"
         )
         self.station.start(credentials)
 
@@ -163,19 +171,17 @@ class WifiManager:
 
     # -- the station's story -----------------------------------------------------------------
     def _station_event(self, event: StationEvent) -> None:
-        log.info(
-            "wifi: %s %r attempt %d (%s)",
-            event.state.value,
-            event.ssid,
-            event.attempt,
-            event.reason.value,
+        self._log(
+            "I",
+            f"wifi: {event.state.value} {event.ssid!r} attempt {event.attempt} "
+            f"({event.reason.value})",
         )
         if event.state is WifiState.FAILED and not self._down:
             self._start_ap(event.reason, event.ssid)
         elif event.state is WifiState.CONNECTED and self.ap_started_us is not None:
             # a background probe joined: the access point and the portal go down
-            log.warning(
-                "wifi: joined %r from AP mode; access point %s down", event.ssid, self.ap_ssid
+            self._log(
+                "W", f"wifi: joined {event.ssid!r} from AP mode; access point {self.ap_ssid} down"
             )
             self._stop_ap_timers()
             self.ap_started_us = None
@@ -184,7 +190,7 @@ class WifiManager:
         self.ap_started_us = self.clock.now_us()
         self.portal.notice = PortalNotice(failed_ssid, _REASON_TEXT.get(reason, ""))
         self.station.enter_ap_mode(reason)
-        log.warning("wifi: access point %s up, captive portal serving", self.ap_ssid)
+        self._log("W", f"wifi: access point {self.ap_ssid} up, captive portal serving")
         self._scan()
         self._ap_timers = [self.scheduler.call_every(SCAN_PERIOD_US, self._scan, "wifi_ap_scan")]
         if reason in _RETRYABLE:
@@ -222,7 +228,7 @@ class WifiManager:
     def _do_restart(self) -> None:
         if self._down:
             return
-        log.warning("wifi: restarting into station mode with the portal's credentials")
+        self._log("W", "wifi: restarting into station mode with the portal's credentials")
         if self._restart is not None:
             self._restart()
 

@@ -34,6 +34,12 @@ if TYPE_CHECKING:
     from rig.emulator.board import EmulatedBoard
 
 log = logging.getLogger("rig.emulator.wifi")
+_firmware_wifi_log = logging.getLogger("firmware.wifi")
+
+
+def _firmware_log(level: str, line: str) -> None:
+    """The firmware's Wi-Fi ESP_LOGx lines, into the emulator's log as before."""
+    _firmware_wifi_log.log(logging.WARNING if level == "W" else logging.INFO, line)
 
 MAX_CONNECTIONS = 64  # lwIP's default pool is far smaller; more than this is refused at once
 IDLE_TIMEOUT_S = 10.0  # a connection that has not sent a whole request by then gets a 408
@@ -128,6 +134,7 @@ class WifiService:
             restart=self._restart,
             portal_host=self._portal_host,
             dns_address=board.options.host,
+            log=_firmware_log,
         )
         firmware.attach_wifi(manager)
         manager.boot(board.settings)
