@@ -16,7 +16,7 @@ from typing import Any
 import click
 
 from firmware_ref.partitions import DEFAULT_NVS_SIZE
-from provisioning.errors import ProvisioningError, ValidationError
+from provisioning.errors import ProvisioningError, UsageError, UserError, ValidationError, run_cli
 from provisioning.flasher import AFTER_MODES, BEFORE_MODES, EsptoolBoard
 from provisioning.flow import (
     DTLS_PORT,
@@ -42,7 +42,6 @@ from provisioning.validate import (
     validate_speed_limit,
     validate_wifi,
 )
-from rig.errors import UsageError, UserError, run_cli
 
 PASSWORD_ENV = "PROVISION_KEYS_WIFI_PASSWORD"
 

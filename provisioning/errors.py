@@ -1,14 +1,44 @@
 """The typed failures ``provision-keys`` reports: each says what was wrong and what to do.
 
-They subclass :class:`rig.errors.UserError` so the CLI prints one line; they never carry a key
-or a password (messages name the field, never its value).
+They subclass :class:`UserError`, which :func:`run_cli` turns into one line and an exit code;
+they never carry a key or a password (messages name the field, never its value). The tool
+stands on its own: this is its own error base; the bench (``rig.errors``) re-uses it.
 """
 
 from __future__ import annotations
 
+import sys
+from collections.abc import Callable
 from enum import Enum
+from typing import NoReturn
 
-from rig.errors import UsageError, UserError
+
+class UserError(Exception):
+    """A failure with a message that says what was wrong and what to do; never holds secrets."""
+
+    exit_code = 1
+
+
+class UsageError(UserError):
+    """The command line itself was wrong."""
+
+    exit_code = 2
+
+
+def fail(message: str, code: int = 1) -> NoReturn:
+    print(f"error: {message}", file=sys.stderr)
+    raise SystemExit(code)
+
+
+def run_cli(entry: Callable[[], object]) -> None:
+    """Call a click entry point with expected failures mapped to one line each, so no
+    traceback (which could carry a key in a local variable's repr) reaches the terminal."""
+    try:
+        entry()
+    except UserError as exc:
+        fail(str(exc), exc.exit_code)
+    except KeyboardInterrupt:
+        fail("interrupted", 130)
 
 
 class ProvisioningError(UserError):

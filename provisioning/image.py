@@ -13,11 +13,12 @@ import csv
 import io
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Literal, cast
 
 from esp_idf_nvs_partition_gen import nvs_partition_gen as nvs_gen
 
 from firmware_ref.settings import PskIdentity
+from provisioning._nvs_adapter import read_entries
 from provisioning.errors import ImageBuildError
 
 NvsType = Literal["u8", "i8", "u16", "i16", "u32", "i32", "u64", "i64", "string", "blob"]
@@ -210,9 +211,10 @@ def generate_image(csv_text: str, size: int) -> bytes:
 
 def read_layout(partition_image: bytes) -> Layout:
     """Every namespace and key of an NVS partition image, read with ``firmware_ref.nvs``."""
-    from provisioning._nvs_adapter import read_entries
-
-    return read_entries(partition_image)
+    layout: Layout = {}
+    for namespace, key, type_name, value in read_entries(partition_image):
+        layout.setdefault(namespace, {})[key] = NvsValue(cast("NvsType", type_name), value)
+    return layout
 
 
 def _same(a: NvsValue, b: NvsValue) -> bool:

@@ -2,37 +2,14 @@
 
 Every CLI entry point runs through :func:`run_cli`, so no traceback (which could carry a key
 in a local variable's repr) ever reaches the terminal for an expected failure.
+
+The classes are the provisioning tool's (:mod:`provisioning.errors`): the bench and the tool
+share one hierarchy, so a provisioning failure inside a ``rig`` command (a bad ``--mac``)
+prints one line and exits 2 as well. ``rig`` may import ``provisioning``, never the reverse.
 """
 
 from __future__ import annotations
 
-import sys
-from collections.abc import Callable
-from typing import NoReturn
+from provisioning.errors import UsageError, UserError, fail, run_cli
 
-
-class UserError(Exception):
-    """A failure with a message that says what was wrong and what to do; never holds secrets."""
-
-    exit_code = 1
-
-
-class UsageError(UserError):
-    """The command line itself was wrong."""
-
-    exit_code = 2
-
-
-def fail(message: str, code: int = 1) -> NoReturn:
-    print(f"error: {message}", file=sys.stderr)
-    raise SystemExit(code)
-
-
-def run_cli(entry: Callable[[], object]) -> None:
-    """Call a click entry point with standalone errors mapped to one line each."""
-    try:
-        entry()
-    except UserError as exc:
-        fail(str(exc), exc.exit_code)
-    except KeyboardInterrupt:
-        fail("interrupted", 130)
+__all__ = ["UsageError", "UserError", "fail", "run_cli"]
