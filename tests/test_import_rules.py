@@ -75,7 +75,7 @@ def _imported_names(module: str, path: Path) -> Iterator[tuple[str, int]]:
 def _edges(module: str) -> set[str]:
     """The project modules ``module`` imports: ``from a.b import c`` is an edge to ``a.b.c``
     when that is a module, else to ``a.b`` (never to the parent packages' ``__init__``)."""
-    out = set()
+    out: set[str] = set()
     for source, names, _ in _imports(module, MODULES[module]):
         targets = [f"{source}.{n}" if f"{source}.{n}" in MODULES else source for n in names]
         out.update(t for t in targets or [source] if t in MODULES and t != module)
