@@ -11,8 +11,8 @@ from mbedtls import tls
 from mbedtls.exceptions import TLSError
 
 from firmware_ref.net import control_proto as cp
+from firmware_ref.net.control_interface import TargetStatus
 from firmware_ref.net.dtls_server import DTLS_CIPHERS, Address, DtlsServer
-from firmware_ref.net.target import TargetStatus
 
 ROBOT_ID = "robot-AABBCCDDEEFF"
 OPERATOR_ID = "operator-alice"

@@ -14,6 +14,7 @@ from net_fakes import OPERATOR_ID, ROBOT_ID, FakeTarget, make_store
 from firmware_ref.net import control_proto as cp
 from firmware_ref.net.stack import NetStack
 from rig.emulator.clocks import MonotonicClock
+from rig.emulator.net_host import NetHost
 from rig.errors import UserError
 from rig.links.dtls_client import (
     Credential,
@@ -23,7 +24,6 @@ from rig.links.dtls_client import (
     load_credentials,
     parse_credentials,
 )
-from rig.net_host import NetHost
 
 
 def credentials_json(store: dict[str, bytes], **extra: object) -> str:

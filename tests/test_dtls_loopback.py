@@ -24,9 +24,9 @@ from firmware_ref.net.authority import AuthorityConfig
 from firmware_ref.net.dtls_server import DTLS_CIPHERS
 from firmware_ref.net.stack import NetConfig, NetStack
 from rig.emulator.clocks import MonotonicClock
+from rig.emulator.net_host import NetHost
 from rig.links.dtls_client import Credential, DtlsControlClient, DtlsLinkError
 from rig.links.telemetry import TelemetryListener
-from rig.net_host import NetHost
 
 OPENSSL = shutil.which("openssl")
 

@@ -11,6 +11,7 @@ from net_fakes import OPERATOR_ID, ROBOT_ID, FakeTarget, make_store
 from firmware_ref.net.dtls_server import DTLS_CIPHERS
 from firmware_ref.net.stack import NetConfig, NetStack
 from rig.emulator.clocks import MonotonicClock
+from rig.emulator.net_host import NetHost
 from rig.links.dtls_client import Credential, DtlsControlClient
 from rig.net_bench import (
     Latency,
@@ -21,7 +22,6 @@ from rig.net_bench import (
     rig_handshake_s,
     sessions_held,
 )
-from rig.net_host import NetHost
 
 
 def server_side_handshake_us(host: NetHost, address: tuple[str, int] | None) -> int:

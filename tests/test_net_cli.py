@@ -14,8 +14,8 @@ from net_fakes import OPERATOR_ID, ROBOT_ID, FakeTarget, make_store
 from firmware_ref.net.stack import NetConfig, NetStack
 from rig.cli import cli
 from rig.emulator.clocks import MonotonicClock
+from rig.emulator.net_host import NetHost
 from rig.links.telemetry import TelemetryListener
-from rig.net_host import NetHost
 
 
 class Served:

@@ -10,9 +10,9 @@ from net_fakes import OPERATOR_ID, ROBOT_ID, MemoryClient, make_store
 
 from firmware_ref.hal import ms
 from firmware_ref.net import control_proto as cp
-from firmware_ref.net.firmware_target import FirmwareControlTarget
+from firmware_ref.net.control_interface import ControlTarget
+from firmware_ref.net.firmware_adapter import FirmwareControlTarget
 from firmware_ref.net.stack import NetConfig, NetStack
-from firmware_ref.net.target import ControlTarget
 from firmware_ref.safety import SafetyState
 from rig.sim.runner import SimRunner
 

@@ -6,7 +6,7 @@ from __future__ import annotations
 import pytest
 
 from firmware_ref.net import control_proto as cp
-from firmware_ref.net.firmware_target import FirmwareControlTarget
+from firmware_ref.net.firmware_adapter import FirmwareControlTarget
 from firmware_ref.net.stack import NetStack
 from firmware_ref.settings import MemorySettingsStore, PersistedSettings
 from firmware_ref.wifi import WifiManager

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 from firmware_ref.net import control_proto as cp
 from firmware_ref.net.authority import AuthorityDecision, AuthorityManager
-from firmware_ref.net.target import ControlTarget
+from firmware_ref.net.control_interface import ControlTarget
 
 
 @dataclass

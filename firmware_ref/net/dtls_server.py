@@ -33,8 +33,8 @@ from mbedtls.exceptions import TLSError
 from firmware_ref.hal import US_PER_MS, US_PER_S, Clock
 from firmware_ref.net import control_proto as cp
 from firmware_ref.net.authority import AuthorityManager
+from firmware_ref.net.control_interface import build_telemetry
 from firmware_ref.net.dispatch import ControlDispatcher, ReplayWindow
-from firmware_ref.net.target import build_telemetry
 
 Address = tuple[str, int]
 Datagram = tuple[Address, bytes]

@@ -10,8 +10,8 @@ import math
 from typing import Any
 
 from firmware_ref.firmware import Firmware
+from firmware_ref.net.control_interface import TargetStatus
 from firmware_ref.net.control_proto import ResultCode, WireSafetyState, WireWifiState
-from firmware_ref.net.target import TargetStatus
 from firmware_ref.safety.clamp import SpeedLimitAboveCapError, SpeedLimitError
 from firmware_ref.safety.state import CmdVelResult, RequestResult, SafetyState
 from firmware_ref.wifi.manager import WifiStatus

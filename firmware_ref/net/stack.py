@@ -1,7 +1,7 @@
 """The robot's whole network side in one sans-I/O object: DTLS 5684, command 8888, telemetry 9999.
 
 It wires one authority model and one dispatcher behind all channels, so rules cannot drift
-apart between ports; a host (rig.net_host, or the emulator) owns sockets and time and calls it.
+apart between ports; a host (rig.emulator.net_host) owns sockets and time and calls it.
 It knows nothing of sockets, threads or the bench.
 """
 
@@ -14,9 +14,9 @@ from firmware_ref.config import FirmwareConfig
 from firmware_ref.hal import US_PER_S, Clock
 from firmware_ref.net import control_proto as cp
 from firmware_ref.net.authority import AuthorityConfig, AuthorityManager
+from firmware_ref.net.control_interface import ControlTarget, build_telemetry
 from firmware_ref.net.dispatch import ControlDispatcher
 from firmware_ref.net.dtls_server import Address, Datagram, DtlsServer, DtlsServerConfig
-from firmware_ref.net.target import ControlTarget, build_telemetry
 from firmware_ref.net.udp_plain import (
     DEFAULT_TELEMETRY_PERIOD_US,
     PlaintextControl,

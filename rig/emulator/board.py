@@ -21,11 +21,11 @@ from firmware_ref.config import DEFAULT_CONFIG, FirmwareConfig
 from firmware_ref.firmware import FIRMWARE_VERSION, Firmware
 from firmware_ref.hal import US_PER_S, Clock, SteppedClock
 from firmware_ref.net.authority import AuthorityConfig
+from firmware_ref.net.control_interface import TargetStatus
 from firmware_ref.net.control_proto import ResultCode
 from firmware_ref.net.dtls_server import DtlsServerConfig
-from firmware_ref.net.firmware_target import FirmwareControlTarget
+from firmware_ref.net.firmware_adapter import FirmwareControlTarget
 from firmware_ref.net.stack import NetConfig, NetStack
-from firmware_ref.net.target import TargetStatus
 from firmware_ref.nvs.errors import NvsError
 from firmware_ref.nvs.mount import nvs_flash_init
 from firmware_ref.nvs.settings_store import NvsSettingsStore
@@ -36,10 +36,10 @@ from firmware_ref.settings import MemorySettingsStore, PersistedSettings, Settin
 from rig.emulator.bench_api import BenchApiServer, Dispatcher
 from rig.emulator.clocks import MonotonicClock
 from rig.emulator.executor import BoardExecutor, ExecutorStopped
+from rig.emulator.net_host import NetHost, NetHostError
 from rig.emulator.state_dir import StateDir
 from rig.emulator.uart import PtyUart
 from rig.errors import UserError
-from rig.net_host import NetHost, NetHostError
 from rig.rom.chip import EfuseBlock
 from rig.rom.flashfile import open_flash_file
 from rig.rom.protocol import Event, FlashErased, FlashWritten, RomLoader
