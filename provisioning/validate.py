@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import math
 import re
-from collections.abc import Iterable, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 
 from firmware_ref.settings import HARD_SPEED_CAP_MPS
@@ -154,10 +154,6 @@ def read_operators_file(path: Path) -> tuple[str, ...]:
     except UnicodeDecodeError:
         raise ValidationError(f"operators file {path} is not UTF-8 text") from None
     return parse_operators_file(text, source=str(path))
-
-
-def merge_operator_names(cli_names: Iterable[str], file_names: Iterable[str]) -> tuple[str, ...]:
-    return tuple(cli_names) + tuple(file_names)
 
 
 def validate_speed_limit(speed_limit_mps: float) -> int:

@@ -52,7 +52,6 @@ def test_dtls_non_finite_velocity_stops_at_once(target: Any, operator: Any) -> N
     assert drive(target) == 0
 
 
-@pytest.mark.needs_uart
 def test_uros_cmd_vel_above_limit_is_clamped(target: Any, uros: Any, measure: Any) -> None:
     uros.cmd_vel(3.0)
     target.wait(20)
@@ -61,7 +60,6 @@ def test_uros_cmd_vel_above_limit_is_clamped(target: Any, uros: Any, measure: An
     assert rim == pytest.approx(DEFAULT_LIMIT_MPS, abs=0.005)
 
 
-@pytest.mark.needs_uart
 def test_uros_cmd_vel_within_limit_is_applied_unscaled(target: Any, uros: Any) -> None:
     uros.cmd_vel(0.3)
     target.wait(20)
@@ -102,7 +100,6 @@ def test_speed_limit_above_the_hard_cap_is_refused_and_unchanged(target: Any,
     assert safety(target)["speed_limit_mps"] == pytest.approx(DEFAULT_LIMIT_MPS)
 
 
-@pytest.mark.needs_uart
 def test_uros_speed_limit_service_sets_persists_and_refuses_above_cap(target: Any,
                                                                      uros: Any) -> None:
     assert uros.call("/safety/set_speed_limit", {"limit_mps": 1.5})["success"] is False

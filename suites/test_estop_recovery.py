@@ -68,7 +68,6 @@ def test_a_bounce_shorter_than_the_debounce_is_ignored(target: Any, operator: An
 
 
 @pytest.mark.req("SAFE-ESTOP")
-@pytest.mark.needs_uart
 def test_while_pressed_no_channel_reenables_motors(target: Any, operator: Any, uros: Any,
                                                    plain: Any, probe: Any) -> None:
     _driving(target, operator)
@@ -155,7 +154,6 @@ def test_confirm_from_a_non_authority_client_is_refused(target: Any, operator: A
 
 
 @pytest.mark.req("SAFE-RECOVERY")
-@pytest.mark.needs_uart
 def test_uros_confirm_service_completes_recovery(target: Any, uros: Any, probe: Any) -> None:
     _estop_and_release(target, probe)
     assert uros.call("/safety/confirm_reset")["success"] is True

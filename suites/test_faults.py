@@ -156,7 +156,6 @@ def test_permanent_nfault_blocks_recovery_until_it_clears(target: Any, operator:
 # -- SAFE-THERMAL ----------------------------------------------------------------------------
 
 @pytest.mark.req("SAFE-THERMAL")
-@pytest.mark.needs_uart
 def test_thermal_ramp_warning_then_critical_then_hysteresis_back(
     target: Any, operator: Any, faults: Any, probe: Any, measure: Any, uros: Any
 ) -> None:

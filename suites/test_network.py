@@ -19,7 +19,6 @@ AUTHORITY_IDLE_MS = 30_000.0
 # -- NET-UROS --------------------------------------------------------------------------------
 
 @pytest.mark.req("NET-UROS")
-@pytest.mark.needs_uart
 def test_uros_graph_has_sensor_topics_cmd_vel_and_safety_services(uros: Any) -> None:
     topics = {t.name: t for t in uros.agent.topics()}
     for name in ("/ultrasonic/front", "/imu/data", "/odom", "/emergency_stop_state",
@@ -32,7 +31,6 @@ def test_uros_graph_has_sensor_topics_cmd_vel_and_safety_services(uros: Any) -> 
 
 
 @pytest.mark.req("NET-UROS")
-@pytest.mark.needs_uart
 def test_uros_sensor_samples_decode_and_state_reports_normal(uros: Any) -> None:
     imu = uros.next_sample("/imu/data")
     assert "linear_acceleration" in imu
@@ -43,7 +41,6 @@ def test_uros_sensor_samples_decode_and_state_reports_normal(uros: Any) -> None:
 
 
 @pytest.mark.req("NET-UROS")
-@pytest.mark.needs_uart
 def test_uros_cmd_vel_drives_and_a_non_finite_one_stops(target: Any, uros: Any) -> None:
     uros.cmd_vel(0.3)
     target.wait(20)
@@ -54,7 +51,6 @@ def test_uros_cmd_vel_drives_and_a_non_finite_one_stops(target: Any, uros: Any) 
 
 
 @pytest.mark.req("NET-UROS")
-@pytest.mark.needs_uart
 @pytest.mark.emulator_only("corrupts the UART through the bench API")
 def test_uros_link_survives_bit_errors(target: Any, uros: Any, faults: Any) -> None:
     faults.uart(bit_error_rate=1e-3)

@@ -56,7 +56,6 @@ def test_commands_every_400_ms_keep_the_motors_running(target: Any, operator: An
 
 
 @pytest.mark.req("SAFE-CMDVEL-TIMEOUT")
-@pytest.mark.needs_uart
 def test_uros_cmd_vel_stops_500_ms_after_the_last_one(target: Any, uros: Any, probe: Any,
                                                       measure: Any) -> None:
     before = target.ground_truth()["safety"]["counters"]["cmd_accepted"]
@@ -125,7 +124,6 @@ def test_stall_over_1000_ms_estops_at_1000_ms(target: Any, operator: Any, faults
 
 @pytest.mark.req("SAFE-WATCHDOG")
 @pytest.mark.req("SAFE-RECOVERY")
-@pytest.mark.needs_uart
 @pytest.mark.emulator_only("stalls the control loop through the bench API")
 def test_after_a_watchdog_estop_recovery_takes_reset_then_confirm(
     target: Any, faults: Any, uros: Any, operator: Any

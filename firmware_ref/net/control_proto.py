@@ -19,7 +19,6 @@ non-zero padding all raise a :class:`ControlProtocolError` subclass, and nothing
 from __future__ import annotations
 
 import enum
-import math
 import struct
 from dataclasses import dataclass
 from typing import ClassVar
@@ -558,7 +557,3 @@ def decode_request(data: bytes) -> Request:
             message.TYPE,
         )
     return message
-
-
-def is_finite(*values: float) -> bool:
-    return all(math.isfinite(v) for v in values)

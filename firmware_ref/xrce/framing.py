@@ -227,8 +227,3 @@ class FrameDecoder:
             self.stats.payload_bytes_ok += len(payload)
             return Frame(self._src, self._dst, payload)
         return None
-
-
-def wire_bits(frame_len_bytes: int, bits_per_byte: int = 10) -> int:
-    """Bits a frame of this many (escaped) bytes costs on an 8N1 UART."""
-    return frame_len_bytes * bits_per_byte

@@ -6,6 +6,7 @@ Pure codecs (typed dataclasses <-> bytes) following eProsima Micro-XRCE-DDS-Clie
 
 from __future__ import annotations
 
+import abc
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import ClassVar
@@ -76,19 +77,6 @@ STATUS_ERR_UNKNOWN_REFERENCE = 0x84
 STATUS_ERR_INVALID_DATA = 0x85
 STATUS_ERR_INCOMPATIBLE = 0x86
 STATUS_ERR_RESOURCES = 0x87
-
-STATUS_NAMES = {
-    STATUS_OK: "OK",
-    STATUS_OK_MATCHED: "OK_MATCHED",
-    STATUS_ERR_DDS_ERROR: "ERR_DDS_ERROR",
-    STATUS_ERR_MISMATCH: "ERR_MISMATCH",
-    STATUS_ERR_ALREADY_EXISTS: "ERR_ALREADY_EXISTS",
-    STATUS_ERR_DENIED: "ERR_DENIED",
-    STATUS_ERR_UNKNOWN_REFERENCE: "ERR_UNKNOWN_REFERENCE",
-    STATUS_ERR_INVALID_DATA: "ERR_INVALID_DATA",
-    STATUS_ERR_INCOMPATIBLE: "ERR_INCOMPATIBLE",
-    STATUS_ERR_RESOURCES: "ERR_RESOURCES",
-}
 
 INFO_CONFIGURATION = 0x01
 INFO_ACTIVITY = 0x02
@@ -623,7 +611,7 @@ class ObjectRepresentation:
 # --- submessages ---------------------------------------------------------------------------
 
 
-class Submessage:
+class Submessage(abc.ABC):
     """Base of all submessage payload types."""
 
     SUBMESSAGE_ID: ClassVar[int]
@@ -633,12 +621,14 @@ class Submessage:
         """Flags other than endianness."""
         return 0
 
+    @abc.abstractmethod
     def write_payload(self, w: CdrWriter) -> None:
-        raise NotImplementedError
+        """The payload after the submessage header, in the writer's byte order."""
 
     @classmethod
+    @abc.abstractmethod
     def read_payload(cls, r: CdrReader, flags: int) -> Submessage:
-        raise NotImplementedError
+        """The submessage from its payload (``flags`` without the endianness bit)."""
 
 
 @dataclass(frozen=True)
@@ -1194,7 +1184,3 @@ def decode_message(data: bytes) -> tuple[MessageHeader, list[Submessage]]:
     header = MessageHeader.decode(data)
     subs = [raw.decode() for raw in iter_raw_submessages(data, header.size)]
     return header, subs
-
-
-def status_name(status: int) -> str:
-    return STATUS_NAMES.get(status, f"{status:#04x}")

@@ -192,13 +192,6 @@ class ClientSession(SansIoEnd):
         self._queue(stream_id, Create(req, object_id, representation, reuse, replace), now_us)
         return req
 
-    def delete_entity(self, object_id: ObjectId, now_us: int) -> int:
-        self._require_established()
-        req = self.next_request_id()
-        self._pending[req] = _Pending(object_id, now_us + self.config.entity_timeout_us)
-        self._queue(STREAM_ID_RELIABLE, Delete(req, object_id), now_us)
-        return req
-
     def write_data(
         self,
         writer_id: ObjectId,

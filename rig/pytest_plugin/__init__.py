@@ -45,7 +45,6 @@ def pytest_configure(config: pytest.Config) -> None:
     config.addinivalue_line(
         "markers", "emulator_only(reason): needs the emulator's bench API; skipped on hardware"
     )
-    config.addinivalue_line("markers", "needs_uart: uses the micro-ROS UART link")
     spec = str(config.getoption("rig_target", "emu"))
     kind = spec.partition(":")[0]
     if kind not in ("emu", "emu-attach", "board"):
@@ -306,14 +305,6 @@ def target(rig_target: Any, credentials: Any, monkeypatch: pytest.MonkeyPatch) -
 
 
 @pytest.fixture
-def ground_truth(target: Any) -> Callable[[], dict[str, Any]]:
-    if not target.is_emulator:
-        pytest.skip("ground truth needs the emulator's bench API")
-    fn: Callable[[], dict[str, Any]] = target.ground_truth
-    return fn
-
-
-@pytest.fixture
 def faults(target: Any, request: pytest.FixtureRequest) -> Any:
     """The fault injector: the emulator's bench API, or the bench fault board on hardware."""
     if target.is_emulator:
@@ -358,7 +349,7 @@ def operator2(dtls: Callable[..., Any]) -> Any:
 
 
 @pytest.fixture
-def unlisted(dtls: Callable[..., Any], credentials: Any) -> Any:
+def unlisted(dtls: Callable[..., Any]) -> Any:
     """An authenticated identity that is not on the operator allow-list (the robot's own)."""
     return dtls(role="robot")
 
