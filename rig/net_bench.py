@@ -8,7 +8,6 @@ openssl; it knows nothing of the firmware internals.
 from __future__ import annotations
 
 import shutil
-import socket
 import statistics
 import subprocess
 import time
@@ -18,6 +17,7 @@ from dataclasses import dataclass
 
 from firmware_ref.net import control_proto as cp
 from rig.links.dtls_client import Credential, DtlsControlClient, DtlsLinkError
+from rig.links.plaintext import PlaintextLink
 
 OPENSSL_CIPHERS = {
     "TLS-PSK-WITH-AES-128-GCM-SHA256": "PSK-AES128-GCM-SHA256",
@@ -134,22 +134,14 @@ def dtls_request_latency(client: DtlsControlClient, samples: int = 200) -> Laten
 def plaintext_request_latency(host: str, port: int, samples: int = 200) -> Latency:
     """The same round trip on the plaintext port (needs CONFIG_ROBOT_ALLOW_PLAINTEXT_CTRL)."""
     times: list[float] = []
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
-        sock.settimeout(1.0)
-        sock.connect((host, port))
+    with PlaintextLink(host, port, timeout_s=1.0) as link:
         for seq in range(1, samples + 1):
             t0 = time.perf_counter()
-            sock.send(cp.encode(cp.Velocity(seq, 0.0, 0.0, 0.0)))
-            try:
-                while True:
-                    reply = cp.decode(sock.recv(65536))
-                    if isinstance(reply, cp.Reply) and reply.seq == seq:
-                        break
-            except (TimeoutError, cp.ControlProtocolError):
+            if link.request_or_none(cp.Velocity(seq, 0.0, 0.0, 0.0)) is None:
                 raise NetBenchError(
                     f"no plaintext reply from {host}:{port}; is "
                     f"CONFIG_ROBOT_ALLOW_PLAINTEXT_CTRL enabled?"
-                ) from None
+                )
             times.append(time.perf_counter() - t0)
     return Latency.of(times)
 

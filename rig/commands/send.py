@@ -7,7 +7,6 @@ the plaintext port; prints each reply's result code. Knows nothing of the firmwa
 from __future__ import annotations
 
 import json
-import socket
 import time
 from collections.abc import Callable
 
@@ -17,7 +16,8 @@ from firmware_ref.net import control_proto as cp
 from firmware_ref.net.dtls_server import DTLS_CIPHERS
 from firmware_ref.net.udp_plain import COMMAND_PORT
 from rig.errors import UsageError
-from rig.links.dtls_client import DtlsControlClient, DtlsTimeout, load_credentials
+from rig.links.dtls_client import DtlsControlClient, load_credentials
+from rig.links.plaintext import PlaintextLink
 
 CIPHER_CHOICES = {"aes128": DTLS_CIPHERS[0], "aes256": DTLS_CIPHERS[1], "any": None}
 REQUESTS = ("velocity", "release", "soft-stop", "reset", "confirm", "speed-limit", "ping")
@@ -81,39 +81,6 @@ def reply_json(reply: cp.Reply, rtt_ms: float) -> str:
             "rtt_ms": round(rtt_ms, 3),
         }
     )
-
-
-class PlaintextLink:
-    """Requests over the plaintext port (answered only with CONFIG_ROBOT_ALLOW_PLAINTEXT_CTRL)."""
-
-    def __init__(self, host: str, port: int, timeout_s: float) -> None:
-        self.host, self.port, self.timeout_s = host, port, timeout_s
-        self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self._sock.connect((host, port))
-        self._sock.settimeout(timeout_s)
-
-    def request(self, message: cp.Request) -> cp.Reply:
-        self._sock.send(cp.encode(message))
-        deadline = time.perf_counter() + self.timeout_s
-        while True:
-            try:
-                data = self._sock.recv(65536)
-            except (TimeoutError, ConnectionRefusedError):
-                raise DtlsTimeout(
-                    f"no reply on the plaintext port {self.host}:{self.port}; it drops "
-                    f"everything unless CONFIG_ROBOT_ALLOW_PLAINTEXT_CTRL=y"
-                ) from None
-            try:
-                reply = cp.decode(data)
-            except cp.ControlProtocolError:
-                reply = None
-            if isinstance(reply, cp.Reply) and reply.seq == message.seq:
-                return reply
-            if time.perf_counter() >= deadline:
-                raise DtlsTimeout(f"no reply to request {message.seq} in time")
-
-    def close(self) -> None:
-        self._sock.close()
 
 
 @click.command("send", context_settings={"ignore_unknown_options": True})

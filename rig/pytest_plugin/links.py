@@ -1,5 +1,6 @@
 """Link drivers the suites use on top of a target: the micro-ROS agent kept in step with a
-stepped clock, a timeline sampler over the bench API's ground truth, plaintext UDP control.
+stepped clock, a timeline sampler over the bench API's ground truth; plaintext UDP control
+is ``rig.links.plaintext``.
 
 They drive a target only through its public face (bench API, UART, UDP); nothing here knows
 the firmware's internals.
@@ -7,14 +8,13 @@ the firmware's internals.
 
 from __future__ import annotations
 
-import socket
 import threading
 import time
 from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
 from typing import Any, TypeVar
 
-from firmware_ref.net import control_proto as cp
+from rig.links.plaintext import PlaintextLink
 from rig.pytest_plugin.recorder import Timeline, TimelineSample
 from rig.target import Target
 from rig.uros.agent import SerialAgent, UrosError
@@ -125,44 +125,9 @@ class UrosLink:
         self.agent.close()
 
 
-class PlaintextControl:
-    """Plaintext control datagrams to port 8888 (NET-UDP): same codec as DTLS, no security."""
-
-    def __init__(self, host: str, port: int, timeout_s: float = 1.0) -> None:
-        self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self._sock.connect((host, port))
-        self._sock.settimeout(timeout_s)
-        self._seq = 0
-
-    def request(self, message: cp.Request) -> cp.Reply | None:
-        """Send one request; its reply, or None when the robot answered nothing."""
-        self._sock.send(cp.encode(message))
-        deadline = time.monotonic() + (self._sock.gettimeout() or 1.0)
-        while time.monotonic() < deadline:
-            try:
-                data = self._sock.recv(512)
-            except (TimeoutError, ConnectionRefusedError):
-                return None
-            try:
-                decoded = cp.decode(data)
-            except cp.ControlProtocolError:
-                continue
-            if isinstance(decoded, cp.Reply) and decoded.seq == message.seq:
-                return decoded
-        return None
-
-    def next_seq(self) -> int:
-        self._seq += 1
-        return self._seq
-
-    def velocity(self, vx: float, vy: float = 0.0, wz: float = 0.0) -> cp.Reply | None:
-        return self.request(cp.Velocity(self.next_seq(), vx, vy, wz))
-
-    def soft_stop(self) -> cp.Reply | None:
-        return self.request(cp.SoftStop(self.next_seq()))
-
-    def close(self) -> None:
-        self._sock.close()
+# The suites' name for the rig's one plaintext client (velocity / soft_stop answer None when
+# the robot sends nothing back, which is what the port does unless plaintext is enabled).
+PlaintextControl = PlaintextLink
 
 
 def motor_drive(gt: Mapping[str, Any]) -> float:
