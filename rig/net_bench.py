@@ -15,7 +15,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 
-from firmware_ref.net import control_proto as cp
+from rig.links import control_codec as cp
 from rig.links.dtls_client import Credential, DtlsControlClient, DtlsLinkError
 from rig.links.plaintext import PlaintextLink
 

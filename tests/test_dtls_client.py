@@ -11,11 +11,11 @@ from pathlib import Path
 import pytest
 from net_fakes import OPERATOR_ID, ROBOT_ID, FakeTarget, make_store
 
-from firmware_ref.net import control_proto as cp
 from firmware_ref.net.stack import NetStack
 from rig.emulator.clocks import MonotonicClock
 from rig.emulator.net_host import NetHost
 from rig.errors import UserError
+from rig.links import control_codec as cp
 from rig.links.dtls_client import (
     Credential,
     CredentialsError,

@@ -19,12 +19,12 @@ import pytest
 from net_fakes import OPERATOR_ID, OTHER_ID, ROBOT_ID, FakeTarget, make_store
 
 from firmware_ref.hal import US_PER_S, Clock, SteppedClock
-from firmware_ref.net import control_proto as cp
 from firmware_ref.net.authority import AuthorityConfig
 from firmware_ref.net.dtls_server import DTLS_CIPHERS
 from firmware_ref.net.stack import NetConfig, NetStack
 from rig.emulator.clocks import MonotonicClock
 from rig.emulator.net_host import NetHost
+from rig.links import control_codec as cp
 from rig.links.dtls_client import Credential, DtlsControlClient, DtlsLinkError
 from rig.links.telemetry import TelemetryListener
 

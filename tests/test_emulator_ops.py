@@ -15,11 +15,11 @@ from typing import Any
 import pytest
 
 from firmware_ref.config import DEFAULT_CONFIG
-from firmware_ref.net import control_proto as cp
 from rig.emulator.bench_api import MAX_LINE_BYTES, BenchApiError, BenchClient
 from rig.emulator.board import EmulatorOptions, PortPlan
 from rig.emulator.faults import BenchActions
 from rig.emulator.process import InProcessEmulator
+from rig.links import control_codec as cp
 
 MAC = "7C:DF:A1:00:00:42"
 

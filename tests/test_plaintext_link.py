@@ -8,8 +8,8 @@ from collections.abc import Iterator
 
 import pytest
 
-from firmware_ref.net import control_proto as cp
 from rig.errors import UserError
+from rig.links import control_codec as cp
 from rig.links.dtls_client import DtlsLinkError
 from rig.links.plaintext import PlaintextLink, PlaintextTimeout
 

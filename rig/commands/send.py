@@ -12,10 +12,10 @@ from collections.abc import Callable
 
 import click
 
-from firmware_ref.net import control_proto as cp
 from firmware_ref.net.dtls_server import DTLS_CIPHERS
 from firmware_ref.net.udp_plain import COMMAND_PORT
 from rig.errors import UsageError
+from rig.links import control_codec as cp
 from rig.links.dtls_client import DtlsControlClient, load_credentials
 from rig.links.plaintext import PlaintextLink
 

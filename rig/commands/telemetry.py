@@ -11,9 +11,9 @@ import time
 
 import click
 
-from firmware_ref.net import control_proto as cp
 from firmware_ref.net.udp_plain import TELEMETRY_PORT
 from rig.errors import UserError
+from rig.links import control_codec as cp
 from rig.links.telemetry import TelemetryListener
 
 

@@ -18,7 +18,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
-from firmware_ref.net import control_proto as cp
 from rig.console.model import (
     EventLog,
     LogEntry,
@@ -31,6 +30,7 @@ from rig.console.model import (
 from rig.emulator.bench_api import BenchApiError
 from rig.errors import UserError
 from rig.faultboard import FaultBoard
+from rig.links import control_codec as cp
 from rig.links.dtls_client import Credentials, DtlsControlClient, load_credentials
 from rig.links.telemetry import TelemetryListener
 from rig.target import Target

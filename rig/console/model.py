@@ -16,8 +16,8 @@ from pathlib import Path
 from typing import Any
 
 from firmware_ref.config import DEFAULT_CONFIG, FirmwareConfig
-from firmware_ref.net import control_proto as cp
 from firmware_ref.safety.clamp import SpeedLimitError, validate_speed_limit
+from rig.links import control_codec as cp
 
 NO_COMMAND_AGE_MS = 0xFFFFFFFF
 CMD_TIMEOUT_MS = DEFAULT_CONFIG.cmd_vel_timeout_us / 1000

@@ -22,6 +22,7 @@ MAGIC = b"RC"
 PROTOCOL_VERSION = 1
 HEADER_SIZE = 8
 MAX_DATAGRAM_SIZE = 256
+MAX_SEQ = 0xFFFF_FFFF
 SHORT_STRING_BYTES = 47  # a short string field: u8 length, then 47 bytes of UTF-8, zero-padded
 NO_RSSI = -128
 NO_COMMAND_AGE = 0xFFFF_FFFF
@@ -421,3 +422,11 @@ def _decode_telemetry(seq: int, r: _Reader, has_wifi: bool) -> Telemetry:
         temperature, bus_v, current, heading, age, ticks, accepted, clamped, refused, dropped,
         holder, wifi_state, ssid, rssi,
     )  # fmt: skip
+
+
+def decode_telemetry(data: bytes) -> Telemetry:
+    """A telemetry datagram; any other message is a ControlProtocolError here."""
+    message = decode(data)
+    if not isinstance(message, Telemetry):
+        raise ControlProtocolError(f"{message.TYPE.name} where telemetry was expected")
+    return message

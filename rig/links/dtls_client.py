@@ -20,9 +20,9 @@ from types import TracebackType
 from mbedtls import tls
 from mbedtls.exceptions import TLSError
 
-from firmware_ref.net import control_proto as cp
 from firmware_ref.net.dtls_server import DTLS_CIPHERS, DTLS_PORT
 from rig.errors import UserError
+from rig.links import control_codec as cp
 
 ROLES = ("robot", "operator")
 MIN_KEY_BYTES = 16

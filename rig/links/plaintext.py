@@ -11,8 +11,8 @@ from __future__ import annotations
 import socket
 import time
 
-from firmware_ref.net import control_proto as cp
 from rig.errors import UserError
+from rig.links import control_codec as cp
 
 RECV_BYTES = 65536
 

@@ -14,9 +14,9 @@ import time
 from dataclasses import dataclass
 from types import TracebackType
 
-from firmware_ref.net import control_proto as cp
-from firmware_ref.net.udp_plain import TELEMETRY_PORT, decode_telemetry
+from firmware_ref.net.udp_plain import TELEMETRY_PORT
 from rig.errors import UserError
+from rig.links import control_codec as cp
 
 
 class TelemetryListenError(UserError):
@@ -79,7 +79,7 @@ class TelemetryListener:
                 return None
             data = self._sock.recv(65536)
             try:
-                message = decode_telemetry(data)
+                message = cp.decode_telemetry(data)
             except cp.ControlProtocolError:
                 self.undecodable += 1
                 continue
