@@ -786,7 +786,7 @@ class BoardTarget(Target):
 
     def test_hook_stall(self, ms: float) -> str:
         """Ask the firmware (over DTLS, holding authority) to stall its control loop."""
-        from firmware_ref.net import control_proto as cp
+        from rig.links import control_codec as cp
 
         if self.credentials is None:
             raise TargetError("a test hook goes over DTLS: give the target its credentials")

@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 from test_bench_host import SERVED
 
-from firmware_ref.net import control_proto as cp
+from rig.links import control_codec as cp
 from provisioning.flasher import EsptoolBoard
 from provisioning.flow import ProvisionRequest, provision_board
 from rig.bench_host.rehearsal import BoardRehearsal

@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from firmware_ref.net import control_proto as cp
-from firmware_ref.net.firmware_target import FirmwareControlTarget
+from firmware_ref.net.firmware_adapter import FirmwareControlTarget
 from firmware_ref.nvs import Nvs
 from firmware_ref.nvs.image import BufferFlash
 from firmware_ref.nvs.settings_store import NvsSettingsStore

@@ -8,7 +8,7 @@ from net_fakes import OPERATOR_ID, OTHER_ID, ROBOT_ID, MemoryClient, make_store
 from firmware_ref.config import FirmwareConfig
 from firmware_ref.hal import ms
 from firmware_ref.net import control_proto as cp
-from firmware_ref.net.firmware_target import FirmwareControlTarget
+from firmware_ref.net.firmware_adapter import FirmwareControlTarget
 from firmware_ref.net.stack import NetConfig, NetStack
 from firmware_ref.safety import SafetyState
 from rig.sim.runner import SimRunner

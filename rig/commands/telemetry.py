@@ -12,11 +12,11 @@ from dataclasses import dataclass
 
 import click
 
-from firmware_ref.net import control_proto as cp
 from firmware_ref.net.udp_plain import TELEMETRY_PORT
 from rig.commands._target import is_emulator, resolve_target, target_option
 from rig.commands._wire import f32
 from rig.errors import UserError
+from rig.links import control_codec as cp
 from rig.links.telemetry import TelemetryListener
 
 

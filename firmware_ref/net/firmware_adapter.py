@@ -10,6 +10,7 @@ import math
 from typing import Any
 
 from firmware_ref.firmware import Firmware
+from firmware_ref.net.control_interface import TargetStatus
 from firmware_ref.net.control_proto import (
     MAX_TEST_HOOK_STALL_MS,
     ResultCode,
@@ -17,7 +18,6 @@ from firmware_ref.net.control_proto import (
     WireSafetyState,
     WireWifiState,
 )
-from firmware_ref.net.target import TargetStatus
 from firmware_ref.safety.clamp import SpeedLimitAboveCapError, SpeedLimitError
 from firmware_ref.safety.state import CmdVelResult, RequestResult, SafetyState
 from firmware_ref.wifi.manager import WifiStatus
@@ -66,7 +66,12 @@ class FirmwareControlTarget:
         if hook == TestHookKind.STALL_CONTROL_LOOP:
             if not 0 < arg <= MAX_TEST_HOOK_STALL_MS:
                 return ResultCode.INVALID_VALUE
-            self.firmware.stall_control_loop(float(arg))
+            # the hook holds the firmware's own control task, as a starved task would be held;
+            # the watchdog runs on its own one-shot and keeps counting
+            timer = self.firmware.control_timer
+            if timer is None:
+                return ResultCode.NOT_NORMAL
+            self.firmware.scheduler.postpone(timer, self.firmware.clock.now_us() + arg * 1000)
             return ResultCode.ACCEPTED
         return ResultCode.INVALID_VALUE
 
