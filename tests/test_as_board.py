@@ -12,12 +12,12 @@ from pathlib import Path
 import pytest
 from test_bench_host import SERVED
 
-from rig.links import control_codec as cp
 from provisioning.flasher import EsptoolBoard
 from provisioning.flow import ProvisionRequest, provision_board
 from rig.bench_host.rehearsal import BoardRehearsal
 from rig.emulator.bench_api import BenchApiError, BenchClient
 from rig.emulator.board import EmulatorError, EmulatorOptions, PortPlan
+from rig.links import control_codec as cp
 from rig.links.dtls_client import load_credentials
 from rig.target import (
     GROUND_TRUTH,

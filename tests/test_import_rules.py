@@ -19,8 +19,6 @@ import ast
 from collections.abc import Iterator
 from pathlib import Path
 
-import pytest
-
 ROOT = Path(__file__).resolve().parent.parent
 PACKAGES = ("firmware_ref", "rig", "provisioning")
 FIRMWARE_FORBIDDEN = ("rig", "provisioning", "time", "socket", "threading", "logging")
