@@ -92,7 +92,7 @@ def test_the_vectors_cover_every_message_type_result_code_and_state() -> None:
     valid = VECTORS["valid"]
     assert {v["message"] for v in valid} == {
         "Velocity", "Release", "SoftStop", "RecoveryConfirm", "RecoveryRequest",
-        "SetSpeedLimit", "Ping", "Reply", "Telemetry",
+        "SetSpeedLimit", "Ping", "TestHook", "Reply", "Telemetry",
     }  # fmt: skip
     results = {v["fields"]["result"] for v in valid if v["message"] == "Reply"}
     assert results == set(control_codec.ResultCode.__members__)
