@@ -18,11 +18,19 @@ from typing import Any
 
 import pytest
 
-from rig.pytest_plugin.recorder import Measurement, RunPart, TestRecord, Timeline
-from rig.pytest_plugin.requirements import REQUIREMENTS, unknown
+from rig.pytest_plugin.recorder import (
+    Measurement,
+    RunPart,
+    TestRecord,
+    Timeline,
+    junit_properties,
+)
+from rig.pytest_plugin.requirements import Catalogue, CatalogueError, load
 
 RECORD_KEY = pytest.StashKey[TestRecord]()
 PART_KEY = pytest.StashKey[RunPart]()
+CATALOGUE_KEY = pytest.StashKey[Catalogue]()
+STARTED_KEY = pytest.StashKey[float]()
 DEFAULT_OPERATORS = ("alice", "bob")
 PROVISIONED_DEADLINE_S = 60.0
 FAULT_KINDS_TO_CLEAR = ("relay", "nfault", "current", "brownout", "i2c_nack", "obstacle", "jam")
@@ -41,10 +49,18 @@ def pytest_addoption(parser: pytest.Parser) -> None:
                     help="write per-test records here and render the report at the end")
     group.addoption("--rig-req", dest="rig_req", action="append", default=[], metavar="ID",
                     help="run only the tests tagged @pytest.mark.req(ID) (repeatable)")
+    group.addoption("--rig-requirements", dest="rig_requirements", action="append", default=[],
+                    metavar="FILE", help="a team's requirement catalogue (TOML, same shape as "
+                    "the built-in one) added to the known ids (repeatable)")
+    group.addoption("--require-all", dest="rig_require_all", action="store_true", default=False,
+                    help="a requirement no test ran (NOT RUN) fails the report's verdict")
+    parser.addini("rig_requirements", type="paths", default=[],
+                  help="requirement catalogue files added to the built-in one")
 
 
 def pytest_configure(config: pytest.Config) -> None:
-    config.addinivalue_line("markers", "req(id): the DESIGN.md requirement id this test proves")
+    config.stash[STARTED_KEY] = time.time()
+    config.addinivalue_line("markers", "req(id): the catalogue requirement id this test proves")
     config.addinivalue_line(
         "markers", "emulator_only(reason): needs the emulator's bench API; skipped on hardware"
     )
@@ -55,6 +71,12 @@ def pytest_configure(config: pytest.Config) -> None:
             f"--target {spec!r}: use emu, emu-attach:READY_FILE or board:uart=...,host=..."
         )
     config.stash[PART_KEY] = RunPart(worker=_xdist_worker(config))
+    files = [Path(str(f)) for f in config.getini("rig_requirements")]
+    files += [Path(str(f)) for f in config.getoption("rig_requirements", [])]
+    try:
+        config.stash[CATALOGUE_KEY] = load(files)
+    except CatalogueError as exc:
+        raise pytest.UsageError(f"requirement catalogue: {exc}") from None
 
 
 def _xdist_worker(config: pytest.Config) -> str:
@@ -68,13 +90,14 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
     bad: list[str] = []
     on_hardware = str(config.getoption("rig_target", "emu")).startswith("board")
     wanted = [str(w) for w in config.getoption("rig_req", [])]
-    for missing in unknown(wanted):
+    catalogue = config.stash[CATALOGUE_KEY]
+    for missing in catalogue.unknown(wanted):
         bad.append(f"--rig-req: {missing}")
     keep: list[pytest.Item] = []
     dropped: list[pytest.Item] = []
     for item in items:
         ids = [str(a) for m in item.iter_markers("req") for a in m.args]
-        for missing in unknown(ids):
+        for missing in catalogue.unknown(ids):
             bad.append(f"{item.nodeid}: {missing}")
         # the ids go into the JUnit XML too, so a reader sees which rule a failure proves
         for rid in ids:
@@ -88,7 +111,8 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
     if bad:
         raise pytest.UsageError(
             "unknown requirement id(s) in @pytest.mark.req: " + "; ".join(bad)
-            + f". Known ids: {', '.join(REQUIREMENTS)}"
+            + f". Known ids: {', '.join(catalogue.ids)} (add one to a file named with "
+            "--rig-requirements)"
         )
     if dropped:
         config.hook.pytest_deselected(items=dropped)
@@ -110,6 +134,35 @@ def pytest_runtest_makereport(
         record.outcome = "failed" if report.when == "call" else "error"
         record.longrepr = str(report.longreprtext)[-4000:]
     return report
+
+
+@pytest.hookimpl(wrapper=True)
+def pytest_runtest_call(item: pytest.Item) -> Generator[None, None, None]:
+    """Per-test logs (rig.pytest_plugin.testlogs) around the test's call, when a report
+    folder is asked for and the test has a target."""
+    folder = item.config.getoption("rig_report_dir")
+    funcargs: dict[str, Any] = getattr(item, "funcargs", {})
+    target = funcargs.get("target")
+    if not folder or target is None:
+        return (yield)
+    from rig.pytest_plugin.testlogs import Capture
+
+    log_file = getattr(target, "log_file", None)
+    emulator_log = Path(log_file.name) if log_file is not None else None
+    # a board that is dead before or after the test must not hide the test's own outcome
+    try:
+        capture: Capture | None = Capture.start(target, funcargs.get("telemetry"), emulator_log)
+    except Exception as exc:
+        capture = None
+        item.add_report_section("call", "rig logs", f"per-test logs not started: {exc!r}")
+    try:
+        return (yield)
+    finally:
+        if capture is not None:
+            try:
+                _record_of(item).logs = capture.stop(Path(folder), item.nodeid)
+            except Exception as exc:
+                item.add_report_section("call", "rig logs", f"per-test logs not saved: {exc!r}")
 
 
 def _record_of(item: pytest.Item) -> TestRecord:
@@ -143,7 +196,23 @@ def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
     if part.worker == "main":  # the controller (or a plain run) renders; workers only record
         from rig.report import render_run
 
+        write_session(session.config, Path(folder))
         render_run(Path(folder))
+
+
+def write_session(config: pytest.Config, folder: Path) -> None:
+    """The run's one wall time (this controller's configure to its sessionfinish: collection,
+    every worker and every test included), its catalogue, --require-all and provenance."""
+    from rig.report.provenance import collect
+
+    config.stash[CATALOGUE_KEY].write(folder / "requirements.json")
+    doc = {
+        "wall_time_s": round(time.time() - config.stash[STARTED_KEY], 2),
+        "require_all": bool(config.getoption("rig_require_all")),
+        "provenance": collect(Path(str(config.rootpath)),
+                              ["pytest", *map(str, config.invocation_params.args)]),
+    }
+    (folder / "session.json").write_text(json.dumps(doc, indent=1))
 
 
 # -- targets -----------------------------------------------------------------------------------
@@ -413,15 +482,17 @@ def record(request: pytest.FixtureRequest) -> TestRecord:
 
 
 @pytest.fixture
-def measure(record: TestRecord) -> Callable[..., Measurement]:
+def measure(record: TestRecord, request: pytest.FixtureRequest) -> Callable[..., Measurement]:
     """``measure(name, value, spec, unit, tolerance=None, req=None)``: record a figure for the
-    report (and return it); the test still asserts on it."""
+    report and the JUnit XML (and return it); the test still asserts on it."""
+    node: pytest.Item = request.node
 
     def add(name: str, value: float, spec: float | None, unit: str,
             tolerance: float | None = None, req: str | None = None) -> Measurement:
         m = Measurement(name, float(value), spec, unit, tolerance,
                         req or (record.reqs[0] if record.reqs else None))
         record.measurements.append(m)
+        node.user_properties.extend(junit_properties(m, len(record.measurements)))
         return m
 
     return add

@@ -56,6 +56,7 @@ class TestRecord:
     skip_reason: str = ""
     measurements: list[Measurement] = field(default_factory=list)
     timelines: list[Timeline] = field(default_factory=list)
+    logs: dict[str, str] = field(default_factory=dict)  # name -> path under the report folder
 
     def to_json(self) -> dict[str, Any]:
         body = asdict(self)
@@ -84,3 +85,21 @@ class RunPart:
         tmp.write_text(json.dumps(doc, indent=1, default=str))
         tmp.replace(path)
         return path
+
+
+def junit_properties(m: Measurement, index: int) -> list[tuple[str, str]]:
+    """The JUnit ``<property>`` pairs of the test's ``index``-th measurement (1-based), so CI
+    test views show each figure beside its spec: ``measurement.1.name`` = ``press -> estop``,
+    ``measurement.1.value`` = ``50.0`` (full float precision), ... An absent spec or
+    tolerance is left out, not written as "None"."""
+    key = f"measurement.{index}"
+    pairs = [(f"{key}.name", m.name), (f"{key}.value", str(m.value)), (f"{key}.unit", m.unit)]
+    if m.spec is not None:
+        pairs.append((f"{key}.spec", str(m.spec)))
+    if m.tolerance is not None:
+        pairs.append((f"{key}.tolerance", str(m.tolerance)))
+    if m.req:
+        pairs.append((f"{key}.req", m.req))
+    if m.within is not None:
+        pairs.append((f"{key}.within", "true" if m.within else "false"))
+    return pairs

@@ -6,6 +6,7 @@ Knows the record format (rig.pytest_plugin.recorder) and nothing of targets or p
 
 from __future__ import annotations
 
+import hashlib
 import io
 import json
 import os
@@ -17,7 +18,7 @@ from typing import Any
 
 import jinja2
 
-from rig.pytest_plugin.requirements import REQUIREMENTS, TIMING_SPECS_MS
+from rig.pytest_plugin.requirements import BUILT_IN, Catalogue, Requirement
 
 VERDICT_ORDER = {"FAIL": 0, "PARTIAL": 1, "PASS": 2, "SKIPPED": 3, "NOT RUN": 4}
 
@@ -29,6 +30,10 @@ class RequirementRow:
     verdict: str
     tests: list[dict[str, Any]] = field(default_factory=list)
     measurements: list[dict[str, Any]] = field(default_factory=list)
+    section: str = ""
+    spec: float | None = None
+    tolerance: float | None = None
+    unit: str | None = None
 
     @property
     def skipped(self) -> list[dict[str, str]]:
@@ -37,7 +42,8 @@ class RequirementRow:
                 for t in self.tests if t["outcome"] == "skipped"]
 
     def to_json(self) -> dict[str, Any]:
-        return {"id": self.id, "rule": self.rule, "verdict": self.verdict,
+        return {"id": self.id, "rule": self.rule, "section": self.section, "spec": self.spec,
+                "tolerance": self.tolerance, "unit": self.unit, "verdict": self.verdict,
                 "tests": [{"nodeid": t["nodeid"], "outcome": t["outcome"]} for t in self.tests],
                 "skipped": self.skipped, "measurements": self.measurements}
 
@@ -50,17 +56,29 @@ class RunSummary:
     records: list[dict[str, Any]]
     counts: dict[str, int]
     wall_time_s: float | None = None
+    require_all: bool = False
+    provenance: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def not_run(self) -> list[str]:
+        return [r.id for r in self.requirements if r.verdict == "NOT RUN"]
 
     @property
     def ok(self) -> bool:
-        return all(r.verdict == "PASS" for r in self.requirements) and not (
-            self.counts.get("failed", 0) or self.counts.get("error", 0)
-        )
+        """No test failed and every requirement a test ran for passed. A requirement no
+        test ran (a ``-k`` or one-file run) is NOT RUN and fails the verdict only with
+        ``--require-all`` (``rig bench`` passes it)."""
+        proven = all(r.verdict == "PASS" or (r.verdict == "NOT RUN" and not self.require_all)
+                     for r in self.requirements)
+        return proven and not (self.counts.get("failed", 0) or self.counts.get("error", 0))
 
     def to_json(self) -> dict[str, Any]:
         return {
             "run_id": self.run_id,
             "ok": self.ok,
+            "require_all": self.require_all,
+            "not_run": self.not_run,
+            "provenance": self.provenance,
             "target": self.target,
             "counts": self.counts,
             "wall_time_s": self.wall_time_s,
@@ -68,7 +86,8 @@ class RunSummary:
             "tests": [
                 {"nodeid": r["nodeid"], "reqs": r["reqs"], "outcome": r["outcome"],
                  "skip_reason": r.get("skip_reason", ""),
-                 "duration_s": round(r["duration_s"], 4), "measurements": r["measurements"]}
+                 "duration_s": round(r["duration_s"], 4), "measurements": r["measurements"],
+                 "logs": r.get("logs", {})}
                 for r in self.records
             ],
         }
@@ -98,26 +117,52 @@ def requirement_verdict(outcomes: set[str]) -> str:
     return "SKIPPED" if outcomes else "NOT RUN"
 
 
+def catalogue_of(run_dir: Path) -> Catalogue:
+    """The catalogue the run's plugin used (its team files included), or the built-in one for
+    parts written without it."""
+    path = run_dir / "requirements.json"
+    return Catalogue.read(path) if path.exists() else BUILT_IN
+
+
+def _row(req: Requirement, records: list[dict[str, Any]]) -> RequirementRow:
+    tests = [r for r in records if req.id in r["reqs"]]
+    verdict = requirement_verdict({t["outcome"] for t in tests})
+    meas = [m for t in tests for m in t["measurements"] if m.get("req") in (req.id, None)]
+    return RequirementRow(req.id, req.rule, verdict, tests, meas, req.section, req.spec,
+                          req.tolerance, req.unit)
+
+
 def build_summary(run_dir: Path) -> RunSummary:
     target, records = load_parts(run_dir)
-    rows: list[RequirementRow] = []
-    for rid, rule in REQUIREMENTS.items():
-        tests = [r for r in records if rid in r["reqs"]]
-        verdict = requirement_verdict({t["outcome"] for t in tests})
-        meas = [m for t in tests for m in t["measurements"] if m.get("req") in (rid, None)]
-        rows.append(RequirementRow(rid, rule, verdict, tests, meas))
+    rows = [_row(req, records) for req in catalogue_of(run_dir).requirements.values()]
     counts: dict[str, int] = {}
     for r in records:
         counts[r["outcome"]] = counts.get(r["outcome"], 0) + 1
-    wall = None
-    meta = run_dir / "run.json"
+    # the one wall time: the plugin's controller, from its configure to its sessionfinish
+    session: dict[str, Any] = {}
+    meta = run_dir / "session.json"
     if meta.exists():
-        wall = json.loads(meta.read_text()).get("wall_time_s")
-    return RunSummary(run_dir.name, target, rows, records, counts, wall)
+        session = json.loads(meta.read_text())
+    return RunSummary(run_dir.name, target, rows, records, counts, session.get("wall_time_s"),
+                      bool(session.get("require_all")), session.get("provenance") or {})
 
 
-def timeline_svg(timeline: dict[str, Any]) -> str:
-    """Motor drive and safety state against board time, as an inline SVG."""
+def spec_window(timeline: dict[str, Any], spec_ms: float | None,
+                tolerance_ms: float | None) -> tuple[float, float] | None:
+    """Where on the board-time axis the rule's reaction must land: the spec (and tolerance)
+    counted from the timeline's first mark (the stimulus), or None without both."""
+    marks = timeline.get("marks") or []
+    if spec_ms is None or not marks:
+        return None
+    at = spec_ms + float(marks[0][0])
+    tol = tolerance_ms or 0.0
+    return at - tol, at + tol
+
+
+def timeline_svg(timeline: dict[str, Any],
+                 window: tuple[float, float] | None = None) -> str:
+    """Motor drive and safety state against board time, as an inline SVG; ``window`` shades
+    the spec window (spec +- tolerance after the stimulus)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -136,6 +181,10 @@ def timeline_svg(timeline: dict[str, Any]) -> str:
     ax2.step(t, [level[s["state"]] for s in samples], where="post", color="#d62728")
     ax2.set_yticks(range(len(states)), [s.removeprefix("SAFETY_") for s in states], fontsize=7)
     ax2.set_xlabel("board time (ms)")
+    if window is not None:
+        for ax in (ax1, ax2):
+            ax.axvspan(window[0], window[1], color="#2ca02c", alpha=0.18, linewidth=0)
+        ax1.annotate("spec window", (window[1], 0.5), fontsize=7, color="#2ca02c")
     for at, label in timeline.get("marks", []):
         for ax in (ax1, ax2):
             ax.axvline(at, color="#888", linestyle="--", linewidth=0.8)
@@ -154,17 +203,31 @@ def render_html(summary: RunSummary) -> str:
         loader=jinja2.FunctionLoader(_template), autoescape=True,
         undefined=jinja2.StrictUndefined,
     )
+    rows = {r.id: r for r in summary.requirements}
     plots = []
     for rec in summary.records:
-        for tl in rec["timelines"]:
+        for n, tl in enumerate(rec["timelines"]):
             if tl["samples"]:
+                row = rows.get(tl.get("req") or "")
+                window = None
+                if row is not None and row.unit == "ms":
+                    window = spec_window(tl, row.spec, row.tolerance)
                 plots.append({"nodeid": rec["nodeid"], "req": tl.get("req"),
-                              "svg": timeline_svg(tl)})
+                              "anchor": f"plot-{anchor(rec['nodeid'])}-{n}",
+                              "window": window, "svg": timeline_svg(tl, window)})
     failures = [r for r in summary.records if r["outcome"] in ("failed", "error")]
     return env.get_template("report.html.j2").render(
-        s=summary, plots=plots, failures=failures, timing_specs=TIMING_SPECS_MS,
+        s=summary, plots=plots, failures=failures, anchor=anchor,
+        plots_of={p["nodeid"]: [q for q in plots if q["nodeid"] == p["nodeid"]] for p in plots},
         generated=datetime.now(UTC).strftime("%Y-%m-%d %H:%M:%S UTC"),
     )
+
+
+def anchor(nodeid: str) -> str:
+    """An HTML id for a test: readable letters and digits, plus a short hash of the exact
+    test id so ``a.b`` and ``a_b`` never share one."""
+    plain = "".join(c if c.isalnum() or c in "-_" else "_" for c in nodeid)
+    return f"{plain[-80:]}-{hashlib.sha1(nodeid.encode()).hexdigest()[:8]}"
 
 
 def _template(name: str) -> str:
