@@ -1,5 +1,5 @@
 """The safety subsystem of the firmware port: states, clamp, E-stop, watchdog, relay, nFAULT,
-thermal, and the SafetyCore state machine that combines them (SAFE-* in DESIGN.md).
+thermal, and the SafetyCore state machine that combines them (SAFE-* in docs/requirements.md).
 
 Pure logic over the scheduler and an output sink; it knows nothing of drivers or channels.
 """

@@ -61,7 +61,7 @@ def run_bench(
     cmd = [sys.executable, "-m", "pytest", str(suites), "-p", "no:cacheprovider",
            f"--target={target}", f"--clock={clock}", f"--rig-report-dir={run_dir}",
            f"--junitxml={run_dir / 'junit.xml'}", "-o", "junit_family=xunit2",
-           "--rootdir", str(root), "-q", "-rfE"]
+           "--rootdir", str(root), "-q", "-rfE", "--require-all"]
     if workers:
         cmd += ["-n", str(workers)]
     if progress:
@@ -74,14 +74,15 @@ def run_bench(
                           stdout=None if progress else subprocess.DEVNULL)
     wall = time.monotonic() - start
     (run_dir / "run.json").write_text(json.dumps(
-        {"wall_time_s": round(wall, 2), "target": target, "clock": clock, "workers": workers,
+        {"target": target, "clock": clock, "workers": workers,
          "pytest_exit_status": proc.returncode}, indent=2))
     if not (run_dir / "parts").exists():
         raise UserError(f"pytest wrote no results (exit status {proc.returncode}); run "
                         f"`pytest {suites}` by hand to see why")
     summary = render_run(run_dir)
     update_latest(reports_dir, run_dir)
-    return BenchRun(run_dir, summary, wall, proc.returncode)
+    # one wall time, the report's (the plugin's session); ours only if pytest wrote none
+    return BenchRun(run_dir, summary, summary.wall_time_s or wall, proc.returncode)
 
 
 def format_measurement(m: dict[str, Any]) -> str:

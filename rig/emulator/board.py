@@ -387,7 +387,7 @@ class EmulatedBoard:
 
     # -- the ready line ----------------------------------------------------------------------
     def ready(self) -> dict[str, Any]:
-        """The ready line's keys (**contract**, DESIGN.md) plus what else a tool may want."""
+        """The ready line's keys (**contract**, docs/emulator.md) plus what else a tool may want."""
         assert self.net is not None and self.rom is not None
         assert self.uart is not None and self.api is not None
         psk = self.settings.robot_psk

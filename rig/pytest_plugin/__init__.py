@@ -197,7 +197,10 @@ def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
         from rig.report import render_run
 
         write_session(session.config, Path(folder))
-        render_run(Path(folder))
+        summary = render_run(Path(folder))
+        if session.config.getoption("rig_require_all") and summary.not_run and not exitstatus:
+            # every rule must be proven: a clean run that left some unproven did not pass
+            session.exitstatus = pytest.ExitCode.TESTS_FAILED
 
 
 def write_session(config: pytest.Config, folder: Path) -> None:

@@ -33,7 +33,7 @@ class Requirement:
     spec: float | None = None
     tolerance: float | None = None
     unit: str | None = None
-    source: str = "built-in"  # which catalogue file defined it
+    source: str = "built-in catalogue.toml"  # which catalogue file defined it
 
     def to_json(self) -> dict[str, Any]:
         return asdict(self)
