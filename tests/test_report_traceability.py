@@ -231,3 +231,16 @@ def test_log_folder_names_are_safe_and_distinct() -> None:
     assert "/" not in a and ".." not in a.replace("...", "") and a != b
     long = log_folder_name("suites/a.py::t[" + "x" * 400 + "]")
     assert len(long) <= 160
+
+
+def test_the_window_follows_the_tests_own_spec_before_the_catalogues() -> None:
+    from rig.report.render import RequirementRow, timing_spec
+
+    rows = {"SAFE-ESTOP": RequirementRow("SAFE-ESTOP", "r", "PASS", spec=50.0, tolerance=10.0,
+                                         unit="ms"),
+            "SAFE-RELAY": RequirementRow("SAFE-RELAY", "r", "PASS")}
+    own = {"measurements": [{"name": "x", "value": 3.0, "spec": 0.0, "tolerance": 10.0,
+                             "unit": "ms", "req": "SAFE-ESTOP"}]}
+    assert timing_spec(own, {"req": "SAFE-ESTOP"}, rows) == (0.0, 10.0)
+    assert timing_spec({"measurements": []}, {"req": "SAFE-ESTOP"}, rows) == (50.0, 10.0)
+    assert timing_spec({"measurements": []}, {"req": "SAFE-RELAY"}, rows) == (None, None)

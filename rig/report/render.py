@@ -208,10 +208,7 @@ def render_html(summary: RunSummary) -> str:
     for rec in summary.records:
         for n, tl in enumerate(rec["timelines"]):
             if tl["samples"]:
-                row = rows.get(tl.get("req") or "")
-                window = None
-                if row is not None and row.unit == "ms":
-                    window = spec_window(tl, row.spec, row.tolerance)
+                window = spec_window(tl, *timing_spec(rec, tl, rows))
                 plots.append({"nodeid": rec["nodeid"], "req": tl.get("req"),
                               "anchor": f"plot-{anchor(rec['nodeid'])}-{n}",
                               "window": window, "svg": timeline_svg(tl, window)})
@@ -221,6 +218,21 @@ def render_html(summary: RunSummary) -> str:
         plots_of={p["nodeid"]: [q for q in plots if q["nodeid"] == p["nodeid"]] for p in plots},
         generated=datetime.now(UTC).strftime("%Y-%m-%d %H:%M:%S UTC"),
     )
+
+
+def timing_spec(record: dict[str, Any], timeline: dict[str, Any],
+                rows: dict[str, RequirementRow]) -> tuple[float | None, float | None]:
+    """The (spec, tolerance) in ms a timeline's window shows: the test's own first ms
+    measurement of the timeline's rule (what the test judged), else the catalogue's spec of
+    that rule if it is a timing rule, else none."""
+    req = timeline.get("req")
+    for m in record.get("measurements", []):
+        if m.get("unit") == "ms" and m.get("spec") is not None and m.get("req") in (req, None):
+            return float(m["spec"]), m.get("tolerance")
+    row = rows.get(req or "")
+    if row is not None and row.unit == "ms":
+        return row.spec, row.tolerance
+    return None, None
 
 
 def anchor(nodeid: str) -> str:
