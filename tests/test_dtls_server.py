@@ -168,10 +168,13 @@ def test_handshake_slots_are_limited_and_expire() -> None:
     for c in stalled[:2]:
         c.handshake_rounds(2)
     assert rig.server.handshake_count == 2
-    with pytest.raises(TLSError, match="nothing back"):
-        stalled[2].handshake_rounds(2)
-    assert rig.server.counters.refused_no_slot == 1
+    rig.clock.advance_us(1)
+    # the slots are full: the third evicts the oldest half-open handshake, never is refused
+    stalled[2].handshake_rounds(2)
+    assert rig.server.counters.refused_no_slot == 0
+    assert rig.server.counters.handshakes_evicted == 1
     assert rig.server.handshake_count == 2
+    assert {s.address for s in rig.server.sessions()} == {stalled[1].addr, stalled[2].addr}
     rig.clock.advance_us(5 * US_PER_S)
     rig.server.poll()
     assert rig.server.handshake_count == 0

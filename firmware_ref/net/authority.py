@@ -8,6 +8,7 @@ Rules (docs/control-protocol.md, "Authority"):
 
 * Claim: the first authority-bearing request (velocity, recovery confirm, speed-limit set)
   from an identity that may claim, while nobody holds authority, makes that session the holder.
+  A recovery request is checked but never claims (:meth:`AuthorityManager.permit`).
 * Only the holder's authority-bearing requests pass; others get NOT_AUTHORITY. An identity
   outside a configured allow-list gets NOT_OPERATOR and never claims.
 * Release: explicitly by the holder, or after ``idle_timeout_us`` without an authority-bearing
@@ -38,10 +39,11 @@ class AuthorityDecision(enum.Enum):
     CLAIMED = "claimed"  # authority was free and this session now holds it
     NOT_AUTHORITY = "not_authority"  # somebody else holds (or has reserved) it
     NOT_OPERATOR = "not_operator"  # the identity is not on the allow-list
+    FREE = "free"  # nobody holds authority and this (non-claiming) check took none
 
     @property
     def granted(self) -> bool:
-        return self in (AuthorityDecision.HELD, AuthorityDecision.CLAIMED)
+        return self in (AuthorityDecision.HELD, AuthorityDecision.CLAIMED, AuthorityDecision.FREE)
 
 
 class ReleaseCause(enum.Enum):
@@ -124,6 +126,23 @@ class AuthorityManager:
             return AuthorityDecision.CLAIMED
         if holder.session == session:
             holder.last_command_us = now
+            return AuthorityDecision.HELD
+        self.counters.refused_not_authority += 1
+        return AuthorityDecision.NOT_AUTHORITY
+
+    def permit(self, session: str, identity: str) -> AuthorityDecision:
+        """Check a request that needs authority only while somebody holds it, and never
+        claims (RECOVERY_REQUEST): the holder passes (HELD), anybody else NOT_AUTHORITY, and
+        while authority is free an identity that may claim passes without claiming (FREE).
+        It does not refresh the holder's idle timer."""
+        self.poll()
+        if not self.may_claim(identity):
+            self.counters.refused_not_operator += 1
+            return AuthorityDecision.NOT_OPERATOR
+        holder = self._holder
+        if holder is None:
+            return AuthorityDecision.FREE
+        if holder.session == session:
             return AuthorityDecision.HELD
         self.counters.refused_not_authority += 1
         return AuthorityDecision.NOT_AUTHORITY

@@ -103,7 +103,12 @@ class ControlDispatcher:
             case cp.Release():
                 ok = self.authority.release(session)
                 return (cp.ResultCode.ACCEPTED if ok else cp.ResultCode.NOT_AUTHORITY), 0
-        decision = self.authority.request(session, identity)
+        if isinstance(request, cp.RecoveryRequest):
+            # not authority-bearing: only the holder may ask while authority is held, but a
+            # request (refused or not) never makes its sender the holder
+            decision = self.authority.permit(session, identity)
+        else:
+            decision = self.authority.request(session, identity)
         if decision is AuthorityDecision.NOT_OPERATOR:
             self.counters.refused_authority += 1
             return cp.ResultCode.NOT_OPERATOR, 0

@@ -9,7 +9,11 @@ stores in a repr or raises with key material.
 Limits, as on an ESP32-S3 with a few hundred KiB of heap (each Mbed TLS context holds input
 and output record buffers of up to 16 KiB each by default): at most ``max_sessions`` (4)
 sessions, established and in handshake together, and at most ``max_handshakes`` (2) handshakes
-in progress. A handshake not finished after ``handshake_timeout_us`` (5 s) is dropped; an
+in progress. When those slots are full a new cookie-verified hello is not refused: it evicts a
+half-open handshake, the oldest one of the source address holding the most of them, so peers
+that pass the cookie exchange but hold no key (and so never finish) cannot keep keyed clients
+out; only established sessions are never evicted. A handshake not finished after
+``handshake_timeout_us`` (5 s) is dropped; an
 established session that has sent nothing for ``session_idle_timeout_us`` (60 s) is dropped
 (clients ping to stay). Telemetry goes to every established session every
 ``telemetry_period_us`` (50 ms, 20 Hz).
@@ -106,7 +110,8 @@ class DtlsCounters:
     handshakes_completed: int = 0
     handshakes_failed: int = 0
     handshakes_timed_out: int = 0
-    refused_no_slot: int = 0
+    refused_no_slot: int = 0  # every slot held by an established session
+    handshakes_evicted: int = 0  # half-open handshakes dropped to make room for a new one
     records_rejected: int = 0  # datagrams of a session that carried no valid record
     sessions_expired: int = 0
     sessions_closed_by_peer: int = 0
@@ -357,14 +362,30 @@ class DtlsServer:
         handshakes = self.handshake_count
         in_use = len(self._conns) - (1 if replacing is not None else 0)
         if handshakes >= self.config.max_handshakes or in_use >= self.config.max_sessions:
-            self.counters.refused_no_slot += 1
-            return out
+            victim = self._eviction_victim()
+            if victim is None:
+                self.counters.refused_no_slot += 1
+                return out
+            self._drop(victim)
+            self.counters.handshakes_evicted += 1
         if replacing is not None:
             self._drop(replacing)
             self.counters.sessions_replaced += 1
         self._conns[addr] = conn
         self.counters.handshakes_started += 1
         return out + self._advance(conn)
+
+    def _eviction_victim(self) -> _Connection | None:
+        """The half-open handshake to give up for a new one: from the source host holding the
+        most half-open handshakes, its oldest (so one host cannot keep more than its share
+        of the slots, and a stalled handshake is the first to go). None: all established."""
+        half_open = [c for c in self._conns.values() if c.phase is _Phase.HANDSHAKE]
+        if not half_open:
+            return None
+        per_host: dict[str, int] = {}
+        for c in half_open:
+            per_host[c.addr[0]] = per_host.get(c.addr[0], 0) + 1
+        return min(half_open, key=lambda c: (-per_host[c.addr[0]], c.started_us, c.number))
 
     def _step(self, conn: _Connection) -> None:
         self._psk.take()
