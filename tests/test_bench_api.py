@@ -8,6 +8,7 @@ from rig.emulator.bench_api import (
     BenchClient,
     Dispatcher,
     LineBuffer,
+    LineTooLong,
     parse_request,
 )
 
@@ -43,8 +44,8 @@ def test_malformed_requests_get_clear_errors(line: bytes, message: str) -> None:
 
 def test_overlong_line_is_refused() -> None:
     buf = LineBuffer()
-    with pytest.raises(BenchApiError, match="longer than"):
-        buf.feed(b"x" * 70_000)
+    (refused,) = buf.feed(b"x" * 70_000)
+    assert isinstance(refused, LineTooLong) and "longer than" in str(refused)
 
 
 @given(st.binary(max_size=300))

@@ -314,24 +314,40 @@ class BenchOps:
             fw = self.board.firmware
             return None if fw is None else fw.core.state.value
 
-        stepped = isinstance(self.board.clock, SteppedClock)
-        step_ms = 10.0
-        waited = 0.0
-        end = time.monotonic() + timeout_ms / 1000
-        while True:
-            state = executor.call(current)
-            if state == target.value:
-                return {"reached": True, "state": state, "waited_ms": waited}
-            if stepped:
+        if isinstance(self.board.clock, SteppedClock):
+            step_ms = 10.0
+            waited = 0.0
+            while True:
+                state = executor.call(current)
+                if state == target.value:
+                    return {"reached": True, "state": state, "waited_ms": waited}
                 if waited >= timeout_ms:
                     break
+                # one 10 ms job at a time: the board lock is free between the steps
                 executor.advance_us(round(step_ms * US_PER_MS))
                 waited += step_ms
-            else:
-                if time.monotonic() >= end:
-                    break
-                time.sleep(step_ms / 1000)
-                waited = timeout_ms - max(0.0, (end - time.monotonic()) * 1000)
+            return {"reached": False, "state": state, "waited_ms": round(waited, 3)}
+        # Real time: sleep on the board's transition condition, never under the board lock,
+        # and look again at every transition (and at least every 0.25 s: reboots, download
+        # mode). Only this client's worker waits; other clients go on.
+        board = self.board
+        start = time.monotonic()
+        end = start + timeout_ms / 1000
+        while True:
+            seq = board.event_seq
+            state = executor.call(current)
+            if state == target.value:
+                waited = (time.monotonic() - start) * 1000
+                return {"reached": True, "state": state, "waited_ms": round(waited, 3)}
+            remaining = end - time.monotonic()
+            if remaining <= 0 or not executor.running:
+                break
+            def changed(seq: int = seq) -> bool:
+                return board.event_seq != seq
+
+            with board.transitions:
+                board.transitions.wait_for(changed, timeout=min(remaining, 0.25))
+        waited = min(timeout_ms, (time.monotonic() - start) * 1000)
         return {"reached": False, "state": state, "waited_ms": round(waited, 3)}
 
     # -- faults --------------------------------------------------------------------------------

@@ -8,6 +8,7 @@ moves only through :meth:`BoardExecutor.advance_us`.
 
 from __future__ import annotations
 
+import functools
 import queue
 import threading
 from collections.abc import Callable
@@ -22,6 +23,9 @@ T = TypeVar("T")
 
 # Upper bound on one idle wait so a stop request is noticed promptly even with no timers.
 _MAX_IDLE_WAIT_S = 0.05
+# A long stepped advance runs as jobs of this much board time each; the board lock is free
+# between them, so other clients' operations and the network interleave with it.
+ADVANCE_CHUNK_US = 100_000
 
 
 class ExecutorStopped(RuntimeError):
@@ -88,17 +92,32 @@ class BoardExecutor:
     def call(self, fn: Callable[[], T], timeout_s: float = 10.0) -> T:
         return self.submit(fn).result(timeout_s)
 
-    def advance_us(self, delta_us: int, timeout_s: float = 60.0) -> int:
-        """Advance a stepped clock, running every timer at its own deadline; returns now."""
+    def advance_us(
+        self, delta_us: int, timeout_s: float = 60.0, chunk_us: int = ADVANCE_CHUNK_US
+    ) -> int:
+        """Advance a stepped clock, running every timer at its own deadline; returns now.
+
+        Off the board thread the advance is cut into ``chunk_us`` jobs, each posted when the
+        previous one is done (``timeout_s`` bounds each), so a long advance never holds the
+        board lock for longer than one chunk's worth of timers."""
         if not isinstance(self.clock, SteppedClock):
             raise ValueError("this emulator runs on real time; only a stepped clock advances")
         clock = self.clock
 
-        def step() -> int:
-            advance_to(clock, self.scheduler, clock.now_us() + delta_us)
+        def step(us: int) -> int:
+            advance_to(clock, self.scheduler, clock.now_us() + us)
             return clock.now_us()
 
-        return self.call(step, timeout_s)
+        if threading.current_thread() is self._thread:
+            return step(delta_us)
+        left = delta_us
+        now = clock.now_us()
+        while True:
+            us = min(left, max(1, chunk_us))
+            now = self.call(functools.partial(step, us), timeout_s)
+            left -= us
+            if left <= 0:
+                return now
 
     # -- the thread --------------------------------------------------------------------------
     def _wait_s(self) -> float | None:
