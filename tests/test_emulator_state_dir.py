@@ -31,11 +31,16 @@ def test_bad_mac_is_refused(tmp_path: Path) -> None:
 def test_unwritable_board_file_is_a_clear_error(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
+    import os
+
     state = StateDir(tmp_path)
+    real_open = os.open
 
-    def refuse(self: Path, *args: object, **kwargs: object) -> int:
-        raise PermissionError(13, "Permission denied")
+    def refuse(path: object, *args: object, **kwargs: object) -> int:
+        if str(path).endswith("board.json"):
+            raise PermissionError(13, "Permission denied")
+        return real_open(path, *args, **kwargs)  # type: ignore[arg-type]
 
-    monkeypatch.setattr(Path, "write_text", refuse)  # tests run as root: chmod would not stop it
+    monkeypatch.setattr(os, "open", refuse)  # tests run as root: chmod would not stop it
     with pytest.raises(StateDirError, match=r"cannot write .*Permission denied"):
         state.mac()

@@ -256,12 +256,17 @@ class EmulatedBoard:
         self.config = options.config
         self.services: list[BoardService] = list(services or [])
         self.state = StateDir(options.state_dir)
-        self.mac = self.state.mac(options.mac)
+        self.state.lock()  # one emulator per state directory, released by stop()
+        try:
+            self.mac = self.state.mac(options.mac)
+            self.flash: FileFlash = open_flash_file(self.state.flash_path)
+        except BaseException:
+            self.state.unlock()
+            raise
         self.clock: Clock = SteppedClock() if options.clock == "stepped" else MonotonicClock()
         self.scheduler = Scheduler(self.clock)
         self.lock = threading.RLock()
         self.executor = BoardExecutor(self.clock, self.scheduler, self.lock)
-        self.flash: FileFlash = open_flash_file(self.state.flash_path)
         self.sim = SimBoard(self.clock, self.scheduler, flash=self.flash, seed=options.seed)
         self.firmware: Firmware | None = None
         self.settings: PersistedSettings = PersistedSettings()
@@ -273,6 +278,8 @@ class EmulatedBoard:
         self.nvs_mount_errors: list[str] = []
         self.events: deque[SafetyEvent] = deque(maxlen=MAX_EVENTS)
         self._event_seq = 0
+        # notified at every safety transition: bench API waits block on it, not on the board
+        self.transitions = threading.Condition()
         self.uart_rx_handlers: list[Callable[[bytes], None]] = []
         self.uart_rx_bytes = 0
         self._service_keys: dict[str, Any] = {}
@@ -379,6 +386,7 @@ class EmulatedBoard:
             if not self._flash_closed:
                 self._flash_closed = True
                 self.flash.close()
+        self.state.unlock()
 
     # -- the ready line ----------------------------------------------------------------------
     def ready(self) -> dict[str, Any]:
@@ -573,6 +581,13 @@ class EmulatedBoard:
             )
         )
         log.info("safety: %s", t.describe())
+        with self.transitions:
+            self.transitions.notify_all()
+
+    @property
+    def event_seq(self) -> int:
+        """The newest safety transition's sequence number (0: none yet)."""
+        return self._event_seq
 
     def events_since(self, seq: int) -> list[dict[str, Any]]:
         return [e.to_json() for e in self.events if e.seq > seq]

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import mmap
 import os
+import stat
 from pathlib import Path
 
 from firmware_ref.hal import FlashError
@@ -101,15 +102,20 @@ class MemoryFlash(_FlashBase):
 class FileFlash(_FlashBase):
     """Flash backed by a file in the emulator's state directory, so NVS survives power cycles.
 
-    The file is memory-mapped; :meth:`flush` (and :meth:`close`) push it to disk.
+    The file is memory-mapped; :meth:`flush` (and :meth:`close`) push it to disk. It holds
+    the board's keys in the clear: created 0600, and an existing one readable by others is
+    made 0600 when opened.
     """
+
+    FILE_MODE = 0o600
 
     def __init__(self, path: str | os.PathLike[str], size: int = DEFAULT_SIZE) -> None:
         self.path = Path(path)
         if not self.path.exists():
             if size % SECTOR_SIZE:
                 raise ValueError(f"flash size must be a multiple of {SECTOR_SIZE}")
-            with self.path.open("wb") as f:
+            fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, self.FILE_MODE)
+            with os.fdopen(fd, "wb") as f:
                 f.write(b"\xff" * size)
         actual = self.path.stat().st_size
         if actual == 0 or actual % SECTOR_SIZE:
@@ -118,6 +124,9 @@ class FileFlash(_FlashBase):
                 "sectors: not a flash image"
             )
         self._file = self.path.open("r+b")
+        st = os.fstat(self._file.fileno())
+        if st.st_uid == os.getuid() and stat.S_IMODE(st.st_mode) & ~self.FILE_MODE:
+            os.fchmod(self._file.fileno(), stat.S_IMODE(st.st_mode) & self.FILE_MODE)
         super().__init__(mmap.mmap(self._file.fileno(), 0))
 
     @property
