@@ -167,6 +167,9 @@ class BenchOps:
             "now_us": b.clock.now_us(),
             "boots": b.boots,
             "download_mode": b.download_mode,
+            # who holds it there: a client on the ROM port, dropped after its idle timeout
+            "rom_client": b.rom is not None and b.rom.client_connected,
+            "rom_idle_timeout_s": b.options.rom_idle_timeout_s,
             "provisioned": b.settings.provisioned,
             "motors": motors,
             "motor_power": sim.motor_power_present,

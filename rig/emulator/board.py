@@ -93,6 +93,8 @@ class EmulatorOptions:
     baud: int | None = None  # None: the sdkconfig's CONFIG_ROBOT_UART_BAUD
     pace: bool = True
     seed: int = 0
+    # a ROM-port client silent this long is dropped and the board boots its firmware
+    rom_idle_timeout_s: float = 30.0
 
 
 class BoardService(Protocol):
@@ -328,6 +330,7 @@ class EmulatedBoard:
                 on_reset=self._rom_reset,
                 on_disconnect=self._rom_disconnected,
                 lock=self.lock,
+                idle_timeout_s=opts.rom_idle_timeout_s,
             )
             try:
                 self.rom.start()

@@ -90,6 +90,9 @@ ROM_DEFAULT_CHIP_SIZE = 2 * 1024 * 1024  # the ROM assumes 2 MB until SPI_SET_PA
 READ_FLASH_SLOW_MAX = 64
 STUB_GREETING = b"OHAI"
 READ_FLASH_MAX_IN_FLIGHT = 256
+# A stub READ_FLASH stream is encoded this far ahead of what the caller has taken; the rest
+# of the host's window is produced as data_to_send() is called (bounded memory).
+READ_AHEAD = 64 * 1024
 
 
 class Failure(Enum):
@@ -355,6 +358,12 @@ class RomLoader:
         self._read_stream = None
         self._out.clear()
 
+    def connection_lost(self) -> None:
+        """The client went away: nothing half-received or unsent is kept for the next one."""
+        self._decoder.reset()
+        self._read_stream = None
+        self._out.clear()
+
     def reset(self, reason: str = "hard-reset") -> Reset:
         """Reset the chip from outside (the bench's EN button); back to the ROM loader."""
         self._enter_rom()
@@ -372,10 +381,32 @@ class RomLoader:
                 events.extend(self._handle_frame(item.payload))
         return events
 
-    def data_to_send(self) -> bytes:
-        out = bytes(self._out)
-        self._out.clear()
+    def data_to_send(self, max_bytes: int | None = None) -> bytes:
+        """Bytes to put on the wire: at most about ``max_bytes`` (None: all there are).
+
+        A stub READ_FLASH stream is produced here, lazily, one packet at a time as the caller
+        takes them (and only inside the host's ack window): the loader never holds a whole
+        read in memory, so a host that asks and does not read costs nothing."""
+        limit = max_bytes if max_bytes is not None else None
+        if self._read_stream is not None:
+            self._pump_read(limit)
+        if limit is None or len(self._out) <= limit:
+            out = bytes(self._out)
+            self._out.clear()
+            return out
+        out = bytes(self._out[:limit])
+        del self._out[:limit]
         return out
+
+    @property
+    def has_output(self) -> bool:
+        """True while :meth:`data_to_send` would return something."""
+        stream = self._read_stream
+        return bool(self._out) or (
+            stream is not None
+            and stream.sent < stream.length
+            and stream.sent - stream.acked < stream.max_unacked * stream.packet_size
+        )
 
     # -- framing ------------------------------------------------------------------
 
@@ -825,19 +856,29 @@ class RomLoader:
         # than READ_FLASH_MAX_IN_FLIGHT of them.
         in_flight = min(max_unacked, READ_FLASH_MAX_IN_FLIGHT)
         self._read_stream = _ReadStream(offset, length, packet_size, in_flight)
-        self._pump_read()
+        self._finish_read()  # a zero-length read is over at once
+        if self._read_stream is not None:
+            self._pump_read(READ_AHEAD)
 
-    def _pump_read(self) -> None:
+    def _pump_read(self, limit: int | None) -> None:
+        """Encode stream packets until ``limit`` bytes are queued or the ack window is full."""
         stream = self._read_stream
         assert stream is not None
         window = stream.max_unacked * stream.packet_size
-        while stream.sent < stream.length and stream.sent - stream.acked < window:
+        while (
+            stream.sent < stream.length
+            and stream.sent - stream.acked < window
+            and (limit is None or len(self._out) < limit)
+        ):
             n = min(stream.packet_size, stream.length - stream.sent)
             chunk = self.flash.read(stream.offset + stream.sent, n)
             stream.md5.update(chunk)
             stream.sent += n
             self._out += slip.encode(chunk)
-        if stream.acked >= stream.length:
+
+    def _finish_read(self) -> None:
+        stream = self._read_stream
+        if stream is not None and stream.acked >= stream.length:
             self._out += slip.encode(stream.md5.digest())
             self._read_stream = None
 
@@ -851,7 +892,9 @@ class RomLoader:
                 )
             ]
         stream.acked = acked
-        self._pump_read()
+        self._finish_read()
+        if self._read_stream is not None:
+            self._pump_read(READ_AHEAD)
         return []
 
     def _cmd_run_user_code(self, op: int, data: bytes, chk: int, events: list[Event]) -> None:

@@ -3,6 +3,11 @@
 
 Owns sockets, the pty, the thread and callbacks; knows nothing of the protocol beyond
 "bytes in, bytes and events out", and nothing of what a reset does to the rest of the board.
+
+Memory per connection is bounded: output is taken from the loader only as the socket drains
+(at most ``OUT_HIGH_WATER`` queued here) and no input is read while that much is waiting, so
+a host that sends requests and never reads the answers is held back by TCP itself. A TCP
+client that sends nothing for ``idle_timeout_s`` (30 s) is dropped like a host that went away.
 """
 
 from __future__ import annotations
@@ -16,12 +21,14 @@ import os
 import selectors
 import socket
 import threading
+import time
 import tty
 from collections.abc import Callable
 from pathlib import Path
 from types import TracebackType
 from typing import Literal
 
+from rig.accept import GuardedListener
 from rig.rom.protocol import Event, Reset, RomLoader, RunUserCode
 
 log = logging.getLogger(__name__)
@@ -30,6 +37,11 @@ EventCallback = Callable[[Event], None]
 Transport = Literal["tcp", "pty"]
 
 _READ_CHUNK = 65536
+# Output queued in the server at most; below the low mark more is taken from the loader.
+OUT_HIGH_WATER = 256 * 1024
+_OUT_PULL = 64 * 1024
+# A TCP client that sends nothing for this long is dropped (the board leaves download mode).
+IDLE_TIMEOUT_S = 30.0
 
 
 def esptool_stub_entries(chip: str = "esp32s3") -> frozenset[int]:
@@ -81,6 +93,8 @@ class RomServer:
         on_event: EventCallback | None = None,
         on_disconnect: Callable[[], None] | None = None,
         lock: threading.Lock | threading.RLock | None = None,
+        idle_timeout_s: float | None = IDLE_TIMEOUT_S,
+        clock: Callable[[], float] = time.monotonic,
     ) -> None:
         if transport not in ("tcp", "pty"):
             raise ValueError(f"transport must be 'tcp' or 'pty', not {transport!r}")
@@ -92,9 +106,12 @@ class RomServer:
         self.on_event = on_event
         self.on_disconnect = on_disconnect
         self._lock = lock if lock is not None else threading.Lock()
+        self.idle_timeout_s = idle_timeout_s
+        self._clock = clock
+        self._last_rx = 0.0  # last traffic with the TCP client (either way)
         self._selector = selectors.DefaultSelector()
         self._wake_r, self._wake_w = os.pipe()
-        self._listener: socket.socket | None = None
+        self._listener: GuardedListener | None = None
         self._client: socket.socket | None = None
         self._master_fd: int | None = None
         self._slave_fd: int | None = None
@@ -105,6 +122,8 @@ class RomServer:
         self.connections = 0
         self.failure: BaseException | None = None  # the serving thread died of this
         self.client_errors: list[str] = []  # sessions dropped because the loader raised
+        self.idle_drops = 0  # clients dropped for sending nothing for idle_timeout_s
+        self.max_queued_bytes = 0  # high-water mark of output waiting for the socket
 
     # -- lifecycle ----------------------------------------------------------------
 
@@ -115,11 +134,12 @@ class RomServer:
         if self.transport == "tcp":
             listener = socket.create_server((self.host, self.port), backlog=4)
             listener.setblocking(False)
-            self._listener = listener
+            self._listener = GuardedListener(
+                listener, self._selector, "accept", name="ROM loader", clock=self._clock
+            )
             host, port = listener.getsockname()[:2]
             self.port = port
             self.url = f"socket://{host}:{port}"
-            self._selector.register(listener, selectors.EVENT_READ, "accept")
         else:
             master, slave = os.openpty()
             # Raw and kept open by us: no echo, no line discipline, and no EIO on the master
@@ -157,11 +177,9 @@ class RomServer:
 
     def _close_all(self) -> None:
         self._drop_client()
-        for fd_owner in (self._listener,):
-            if fd_owner is not None:
-                with contextlib.suppress(KeyError, ValueError):
-                    self._selector.unregister(fd_owner)
-                fd_owner.close()
+        if self._listener is not None:
+            with contextlib.suppress(KeyError, ValueError):
+                self._listener.close()
         self._listener = None
         for fd in (self._master_fd, self._slave_fd):
             if fd is not None:
@@ -178,10 +196,20 @@ class RomServer:
 
     # -- the loop -----------------------------------------------------------------
 
+    @property
+    def client_connected(self) -> bool:
+        return self._client is not None
+
+    @property
+    def queued_bytes(self) -> int:
+        """Output waiting here for the socket (the loader itself holds at most one chunk)."""
+        return len(self._out)
+
     def _serve(self) -> None:
         try:
             while not self._stopping:
-                for key, mask in self._selector.select(timeout=1.0):
+                timeout = 1.0 if self._listener is None else self._listener.timeout(1.0)
+                for key, mask in self._selector.select(timeout=timeout):
                     if key.data == "wake":
                         return
                     if key.data == "accept":
@@ -191,15 +219,28 @@ class RomServer:
                             self._readable()
                         if mask & selectors.EVENT_WRITE:
                             self._writable()
+                if self._listener is not None:
+                    self._listener.tick()
+                self._check_idle()
         except BaseException as exc:  # keep the reason; the owner decides what to do
             self.failure = exc
             log.exception("ROM loader server stopped")
 
+    def _check_idle(self) -> None:
+        if self._client is None or self.idle_timeout_s is None:
+            return
+        if self._clock() - self._last_rx >= self.idle_timeout_s:
+            self.idle_drops += 1
+            log.warning(
+                "ROM loader: no traffic for %.0f s; dropping the client (the board leaves "
+                "download mode)", self.idle_timeout_s,
+            )
+            self._drop_client()
+
     def _accept(self) -> None:
         assert self._listener is not None
-        try:
-            client, _ = self._listener.accept()
-        except BlockingIOError:
+        client = self._listener.accept()
+        if client is None:
             return
         client.setblocking(False)
         # Request/response traffic: Nagle plus delayed ACKs would add ~40 ms per command.
@@ -207,10 +248,11 @@ class RomServer:
         self._client = client
         self.connections += 1
         self._out.clear()
+        self._last_rx = self._clock()
         with self._lock:
             self.loader.connection_made()
         # One client at a time, like a serial port: later connections wait in the backlog.
-        self._selector.unregister(self._listener)
+        self._listener.enabled = False
         self._selector.register(client, selectors.EVENT_READ, "client")
 
     def _drop_client(self) -> None:
@@ -222,8 +264,10 @@ class RomServer:
             self._selector.unregister(client)
         client.close()
         self._out.clear()
+        with self._lock:
+            self.loader.connection_lost()  # forget a half-read frame and any read stream
         if self._listener is not None and not self._stopping:
-            self._selector.register(self._listener, selectors.EVENT_READ, "accept")
+            self._listener.enabled = True
         if self.on_disconnect is not None:
             self.on_disconnect()
 
@@ -249,10 +293,10 @@ class RomServer:
             return
         if not data:
             return
+        self._last_rx = self._clock()
         try:
             with self._lock:
                 events = self.loader.receive_data(data)
-                self._out += self.loader.data_to_send()
         except Exception as exc:
             # A loader bug must cost one client its session, not the board its ROM port.
             log.exception("ROM loader failed on received data; dropping the session")
@@ -272,7 +316,17 @@ class RomServer:
         if is_reboot(event) and self.on_reset is not None:
             self.on_reset(event)
 
+    def _pull(self) -> None:
+        """Take output from the loader while little is queued (backpressure: a read stream
+        is produced only as fast as the socket drains)."""
+        if len(self._out) >= _OUT_PULL:
+            return
+        with self._lock:
+            self._out += self.loader.data_to_send(_OUT_PULL)
+        self.max_queued_bytes = max(self.max_queued_bytes, len(self._out))
+
     def _writable(self) -> None:
+        self._pull()
         if self._out:
             try:
                 if self._client is not None:
@@ -281,6 +335,8 @@ class RomServer:
                     assert self._master_fd is not None
                     sent = os.write(self._master_fd, self._out)
                 del self._out[:sent]
+                if sent:
+                    self._last_rx = self._clock()  # the host is reading: not idle
             except (BlockingIOError, InterruptedError):
                 pass
             except OSError:
@@ -293,7 +349,19 @@ class RomServer:
         )
         if fileobj is None:
             return
-        want = selectors.EVENT_READ | (selectors.EVENT_WRITE if self._out else 0)
+        with self._lock:
+            more = self.loader.has_output
+        pending = bool(self._out) or more
+        # No input is read while output waits: a host that asks without reading stalls
+        # itself (TCP flow control), not the server's memory.
+        reading = len(self._out) < OUT_HIGH_WATER and not more
+        if self._client is None:
+            reading = True  # a pty has no flow control to lean on; its input is tiny
+        want = (selectors.EVENT_READ if reading else 0) | (
+            selectors.EVENT_WRITE if pending else 0
+        )
+        if want == 0:
+            want = selectors.EVENT_READ
         key = self._selector.get_key(fileobj)
         if key.events != want:
             self._selector.modify(fileobj, want, key.data)
