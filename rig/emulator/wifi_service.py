@@ -27,6 +27,7 @@ from firmware_ref.wifi.portal import (
     HttpResponse,
     error_response,
 )
+from rig.accept import GuardedListener
 from rig.emulator.bench_api import BenchApiError
 from rig.sim.radio import RadioConfigError, SimAccessPoint, SimRadio
 
@@ -78,6 +79,7 @@ class WifiService:
         self._dns: socket.socket | None = None
         self._threads: list[threading.Thread] = []
         self._portal_host = ""
+        self._guard: GuardedListener
 
     @classmethod
     def from_files(
@@ -176,15 +178,23 @@ class WifiService:
     def _serve_http(self) -> None:
         assert self._listener is not None
         selector = selectors.DefaultSelector()
-        selector.register(self._listener, selectors.EVENT_READ, None)
+        # accept() without a free descriptor backs off instead of spinning or dying
+        self._guard = GuardedListener(self._listener, selector, None, name="captive portal")
         conns: dict[socket.socket, _Conn] = {}
         try:
             while not self._stop.is_set():
-                for key, events in selector.select(timeout=0.1):
+                self._guard.tick()
+                for key, events in selector.select(timeout=self._guard.timeout(0.1)):
                     if key.data is None:
                         self._accept(selector, conns)
                     else:
-                        self._service(selector, conns, key.data, events)
+                        try:
+                            self._service(selector, conns, key.data, events)
+                        except Exception:  # one client's trouble must not end the portal
+                            self.errors += 1
+                            log.exception("captive portal: a connection failed")
+                            with contextlib.suppress(Exception):
+                                self._close(selector, conns, key.data)
                 now = time.monotonic()
                 for conn in list(conns.values()):
                     if not conn.closing and now - conn.since > IDLE_TIMEOUT_S:
@@ -195,10 +205,8 @@ class WifiService:
             selector.close()
 
     def _accept(self, selector: selectors.BaseSelector, conns: dict[socket.socket, _Conn]) -> None:
-        assert self._listener is not None
-        try:
-            sock, _ = self._listener.accept()
-        except OSError:
+        sock = self._guard.accept()
+        if sock is None:
             return
         if len(conns) >= MAX_CONNECTIONS:
             self.http_refused += 1
@@ -278,10 +286,15 @@ class WifiService:
         while not self._stop.is_set():
             try:
                 data, addr = self._dns.recvfrom(2048)
-            except (TimeoutError, BlockingIOError):
+            except (TimeoutError, BlockingIOError, InterruptedError):
                 continue
             except OSError:
-                return
+                # ENOBUFS/ENOMEM, an ICMP error queued by an earlier send...: not the
+                # socket's end; only stop() ends the responder
+                if self._dns.fileno() < 0:
+                    return
+                self._stop.wait(0.05)
+                continue
             reply = self._call(lambda d=data: self._on_board_dns(d))
             if reply is not None:
                 with contextlib.suppress(OSError):
