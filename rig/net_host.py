@@ -62,7 +62,8 @@ class NetHost:
                 f"cannot bind UDP on {host} (dtls {dtls_port}, command {command_port}): "
                 f"{exc.strerror or exc}; pick free ports or 0"
             ) from None
-        self._telemetry = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        # bound like the other ports: an unbound socket would send from 0.0.0.0 (every interface)
+        self._telemetry = self._bind(host, 0)
         self._selector = selectors.DefaultSelector()
         self._selector.register(self._dtls, selectors.EVENT_READ, "dtls")
         self._selector.register(self._command, selectors.EVENT_READ, "command")

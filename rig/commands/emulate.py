@@ -6,6 +6,8 @@ A thin shell over :func:`rig.emulator.process.run_emulator`; it only turns optio
 
 from __future__ import annotations
 
+import dataclasses
+import ipaddress
 import logging
 import sys
 from pathlib import Path
@@ -28,6 +30,9 @@ PORT = click.IntRange(0, 65535)
               "state directory).")
 @click.option("--clock", type=click.Choice(["real", "stepped"]), default="real",
               show_default=True, help="stepped: time moves only through the bench API's advance.")
+@click.option("--host", default="127.0.0.1", show_default=True,
+              help="IPv4 address every port binds (and telemetry is sent to); 0.0.0.0 opens "
+              "the board to the network.")
 @click.option("--port-base", type=PORT, help="0: every port free; N: DTLS N, command N+1, "
               "telemetry N+2, ROM N+3, bench API N+4.")
 @click.option("--dtls-port", type=PORT, help="DTLS port (default: CONFIG_ROBOT_DTLS_PORT).")
@@ -36,6 +41,9 @@ PORT = click.IntRange(0, 65535)
               help="UDP port on 127.0.0.1 the board sends telemetry to (default 9999).")
 @click.option("--rom-port", type=PORT, help="ROM loader TCP port (default: free).")
 @click.option("--control-port", type=PORT, help="Bench API TCP port (default: free).")
+@click.option("--rom-idle-timeout", type=click.FloatRange(0.1, 3600), default=30.0,
+              show_default=True, help="Seconds a silent ROM-port client holds the board in "
+              "download mode before it is dropped and the firmware boots.")
 @click.option("--sdkconfig", type=click.Path(dir_okay=False, path_type=Path),
               help="Firmware options (CONFIG_ROBOT_*=...), checked against firmware_ref/Kconfig.")
 @click.option("--baud", type=click.IntRange(1200, 10_000_000),
@@ -50,12 +58,14 @@ def emulate(
     state_dir: Path,
     mac: str | None,
     clock: str,
+    host: str,
     port_base: int | None,
     dtls_port: int | None,
     command_port: int | None,
     telemetry_port: int | None,
     rom_port: int | None,
     control_port: int | None,
+    rom_idle_timeout: float,
     sdkconfig: Path | None,
     baud: int | None,
     no_pace: bool,
@@ -77,8 +87,9 @@ def emulate(
         state_dir, mac, clock, port_base,
         {"dtls": dtls_port, "command": command_port, "telemetry": telemetry_port,
          "rom": rom_port, "control": control_port},
-        sdkconfig, baud, not no_pace, seed,
+        sdkconfig, baud, not no_pace, seed, host,
     )
+    options = dataclasses.replace(options, rom_idle_timeout_s=rom_idle_timeout)
     from rig.emulator.process import run_emulator
     from rig.emulator.uros_service import default_services
     from rig.emulator.wifi_service import WifiService
@@ -97,8 +108,13 @@ def build_options(
     baud: int | None,
     pace: bool,
     seed: int,
+    host: str = "127.0.0.1",
 ) -> EmulatorOptions:
     """Options from the command line's values; bad values raise a one-line UserError."""
+    try:
+        ipaddress.IPv4Address(host)
+    except ValueError:
+        raise UsageError(f"--host {host!r} is not an IPv4 address (e.g. 127.0.0.1)") from None
     if mac is not None:
         MacAddress.parse(mac)  # ValidationError (a UsageError) names what is wrong
     try:
@@ -125,6 +141,7 @@ def build_options(
         mac=mac,
         clock="real" if clock == "real" else "stepped",
         ports=plan,
+        host=host,
         config=config,
         baud=baud,
         pace=pace,
