@@ -40,6 +40,7 @@ MAX_QUEUED_LINES = 64
 # Replies (events lists...) can be far longer than a request line.
 MAX_REPLY_LINE_BYTES = 64 * 1024 * 1024
 _SELECT_S = 0.1
+_WORKER_LINGER_S = 2.0
 
 
 class BenchApiError(Exception):
@@ -193,6 +194,9 @@ class BenchApiServer:
         self._clients: dict[socket.socket, _Client] = {}
         # guards every _Client's queued/out/busy/closed between the selector and the workers
         self._mutex = threading.Lock()
+        # a worker with nothing queued waits a little for its client's next request (one
+        # thread per busy client, not one per request)
+        self._more = threading.Condition(self._mutex)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="bench-api", daemon=True)
         self.refused = 0  # connections turned away over MAX_CLIENTS
@@ -224,6 +228,7 @@ class BenchApiServer:
         with self._mutex:
             for client in self._clients.values():
                 client.closed = True
+            self._more.notify_all()
         for client in list(self._clients.values()):
             client.sock.close()
         self._clients.clear()
@@ -285,6 +290,7 @@ class BenchApiServer:
             client.closed = True
             client.queued.clear()
             client.out.clear()
+            self._more.notify_all()
         if self._clients.pop(client.sock, None) is not None and client.events:
             with contextlib.suppress(KeyError, ValueError):
                 self._selector.unregister(client.sock)
@@ -299,13 +305,16 @@ class BenchApiServer:
         except OSError:
             data = b""
         if not data:
-            client.eof = True  # a half-close: its requests still get their replies
+            with self._mutex:
+                client.eof = True  # a half-close: its requests still get their replies
+                self._more.notify_all()
             return
         items = client.lines.feed(data)
         if not items:
             return
         with self._mutex:
             client.queued.extend(items)
+            self._more.notify_all()
         self._start_worker(client)
 
     def _start_worker(self, client: _Client) -> None:
@@ -369,12 +378,35 @@ class BenchApiServer:
         client.events = want
 
     # -- the workers ---------------------------------------------------------------------------
+    def _deliver(self, client: _Client, reply: bytes) -> bool:
+        """Queue a reply; with nothing queued before it, send at once (non-blocking, saving
+        the hop through the selector thread). True if the selector must send the rest."""
+        with self._mutex:
+            if client.closed:
+                return False
+            if client.out:
+                client.out += reply
+                return True
+            try:
+                sent = client.sock.send(reply)
+            except (BlockingIOError, InterruptedError):
+                sent = 0
+            except OSError:
+                return True  # the selector sees the dead socket and drops the client
+            client.out += reply[sent:]
+            return sent < len(reply)
+
     def _work(self, client: _Client) -> None:
         """Run this client's queued requests in order, until none is left (its own thread, so
         an operation that waits holds up no other client)."""
         try:
             while True:
                 with self._mutex:
+                    if not (client.queued or client.closed or client.eof or self._stop.is_set()):
+                        self._more.wait_for(
+                            lambda: bool(client.queued) or client.closed or client.eof,
+                            _WORKER_LINGER_S,
+                        )
                     if client.closed or not client.queued or len(client.out) > MAX_OUTPUT_BYTES:
                         client.busy = False
                         return
@@ -386,10 +418,7 @@ class BenchApiServer:
                         reply = self.dispatcher.handle_line(item)
                     except Exception as exc:  # handle_line catches all; belt and braces
                         reply = encode_reply(None, False, f"internal error: {type(exc).__name__}")
-                if reply:
-                    with self._mutex:
-                        if not client.closed:
-                            client.out += reply
+                if reply and self._deliver(client, reply):
                     self._wake()
         finally:
             self._wake()  # the selector re-evaluates reading and sending for this client
