@@ -14,11 +14,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
 
-from firmware_ref.net import control_proto as cp
 from firmware_ref.partitions import DEFAULT_NVS_OFFSET, DEFAULT_NVS_SIZE
 from firmware_ref.settings import PskIdentity
 from provisioning.image import ProvisioningPlan, build_image
 from rig.emulator.bench_api import BenchClient
+from rig.links import control_codec as cp
 from rig.links.dtls_client import Credential, DtlsControlClient
 from rig.rom.flashfile import open_flash_file
 

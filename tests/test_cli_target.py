@@ -13,7 +13,6 @@ from click.testing import CliRunner
 from net_fakes import ROBOT_ID
 from test_net_cli import Served
 
-from firmware_ref.net import control_proto as cp
 from provisioning.target import parse_target
 from rig.cli import cli
 from rig.commands._wire import f32
@@ -21,6 +20,7 @@ from rig.commands.bench import format_measurement
 from rig.commands.send import refusal_message
 from rig.commands.uros import ros_service_type, round_to_wire
 from rig.errors import UsageError
+from rig.links import control_codec as cp
 from rig.links.dtls_client import DtlsControlClient, load_credentials
 from rig.links.telemetry import TelemetryListener
 from rig.target import parse_board_spec
