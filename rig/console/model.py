@@ -7,7 +7,6 @@ how the data was fetched nor how it is drawn.
 
 from __future__ import annotations
 
-import json
 import math
 import re
 from collections import deque
@@ -443,9 +442,3 @@ def _nfault_text(safety: dict[str, Any]) -> tuple[str, ...]:
     if "nfault" in safety and lines is None:
         return ("unreadable", "unreadable")
     return ()
-
-
-def view_to_json(view: View) -> str:
-    """A one-line summary for logs and the benchmark (no secrets are ever in a View)."""
-    return json.dumps({"state": view.state, "reason": view.reason,
-                       "telemetry_hz": round(view.links.telemetry_hz, 1)})
