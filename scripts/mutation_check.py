@@ -73,7 +73,7 @@ MUTATIONS: tuple[Mutation, ...] = (
     M("SAFE-CLAMP", "logic", "no clamp", CLAMP,
       "    if max_rim_speed_mps(twist, geometry) <= speed_limit_mps:", "    if True:"),
     M("SAFE-CLAMP", "logic", "hard cap not enforced", CLAMP,
-      "    if speed_limit_mps > HARD_SPEED_CAP_MPS:", "    if False:"),
+      "    if speed_limit_mps > HARD_SPEED_CAP_MPS + SPEED_CAP_F32_SLACK_MPS:", "    if False:"),
     # SAFE-ESTOP
     M("SAFE-ESTOP", "shorter", "debounce 30 ms", CONFIG,
       "estop_debounce_us: int = 50 * US_PER_MS", "estop_debounce_us: int = 30 * US_PER_MS"),
@@ -150,8 +150,12 @@ MUTATIONS: tuple[Mutation, ...] = (
     M("NET-AUTH", "longer", "idle release 40 s", KCONFIG,
       "range 1000 600000\n        default 30000", "range 1000 600000\n        default 40000"),
     M("NET-AUTH", "logic", "second client granted while authority is held", AUTHORITY,
+      "            holder.last_command_us = now\n"
+      "            return AuthorityDecision.HELD\n"
       "        self.counters.refused_not_authority += 1\n"
       "        return AuthorityDecision.NOT_AUTHORITY",
+      "            holder.last_command_us = now\n"
+      "            return AuthorityDecision.HELD\n"
       "        return AuthorityDecision.HELD"),
     # NET-ALLOWLIST
     M("NET-ALLOWLIST", "logic", "allow-list ignored", AUTHORITY,
