@@ -602,9 +602,22 @@ class Strategy(Protocol):
     def to_normal(self, credentials: Credentials | None = None) -> dict[str, Any]: ...
 
 
+# the speed limit every start is brought back to (docs/safety.md's default)
+DEFAULT_SPEED_LIMIT_MPS = 1.0
+
+
+def restore_speed_limit(target: Target, credentials: Credentials) -> None:
+    """Set the default speed limit as an operator over DTLS (it persists in NVS)."""
+    with target.dtls_client(credentials, role="operator") as client:
+        client.connect()
+        client.set_speed_limit(DEFAULT_SPEED_LIMIT_MPS)
+        client.release()
+
+
 class EmulatorStrategy:
     """An emulator to a known state through its bench API: no faults, button up, no relay
-    history, a fresh boot in SAFETY_NORMAL."""
+    history, a fresh boot in SAFETY_NORMAL at the default speed limit (set with the
+    credentials, when given, if an earlier test changed it)."""
 
     def __init__(self, target: Target) -> None:
         self.target = target
@@ -623,7 +636,13 @@ class EmulatorStrategy:
             actions.service_relay()
         actions.power_cycle()
         target.wait(300)
-        state = (actions.ground_truth().get("safety") or {}).get("state")
+        safety = actions.ground_truth().get("safety") or {}
+        if safety.get("speed_limit_mps") != DEFAULT_SPEED_LIMIT_MPS and credentials is not None:
+            restore_speed_limit(target, credentials)
+            actions.power_cycle()
+            target.wait(300)
+            safety = actions.ground_truth().get("safety") or {}
+        state = safety.get("state")
         if state != "SAFETY_NORMAL":
             raise TargetError(f"could not bring the emulator to SAFETY_NORMAL (it is {state})")
         return {"state": state, "power_cycled": True, "provisioned": gt["provisioned"]}
@@ -638,7 +657,8 @@ class BoardStrategy:
     """A real board to a known state through the bench host and the board's own channels:
     every fault output released, then (if it is not already NORMAL) a power cycle, then the
     board's telemetry must say SAFETY_NORMAL, and with credentials a DTLS handshake must work
-    (it is provisioned with them)."""
+    (it is provisioned with them) and the speed limit its telemetry reports is put back to the
+    default if a test changed it."""
 
     def __init__(self, target: BoardTarget, boot_timeout_s: float = BOOT_TIMEOUT_S) -> None:
         self.target = target
@@ -666,6 +686,9 @@ class BoardStrategy:
             with target.dtls_client(credentials, role="operator") as client:
                 client.connect()
                 provisioned = True
+            limit = target.telemetry_speed_limit()
+            if limit is not None and abs(limit - DEFAULT_SPEED_LIMIT_MPS) > 0.0005:
+                restore_speed_limit(target, credentials)
         return {"state": state, "power_cycled": cycled, "provisioned": provisioned}
 
 
@@ -772,6 +795,13 @@ class BoardTarget(Target):
         listener.drain()
         message = listener.receive(timeout_s)
         return None if message is None else message.state.name
+
+    def telemetry_speed_limit(self, timeout_s: float = 2.0) -> float | None:
+        """The speed limit (m/s) the board's next telemetry datagram reports."""
+        listener = self.telemetry_listener()
+        listener.drain()
+        message = listener.receive(timeout_s)
+        return None if message is None else float(message.speed_limit_mps)
 
     def wait_telemetry_state(self, state: str, timeout_s: float) -> str | None:
         """Listen to telemetry until it reports ``state``; None if it did not in time."""

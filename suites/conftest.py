@@ -131,9 +131,7 @@ def plain_emulator(request: pytest.FixtureRequest, tmp_path_factory: pytest.Temp
 @pytest.fixture
 def plain(plain_emulator: Any) -> Iterator[tuple[Any, PlaintextControl]]:
     """(the plaintext-build emulator reset to NORMAL, a plaintext control socket to it)."""
-    from rig.pytest_plugin import reset_to_baseline
-
-    reset_to_baseline(plain_emulator, None)
+    plain_emulator.strategy().to_normal(None)
     sock = PlaintextControl("127.0.0.1", plain_emulator.info.command_port)
     try:
         yield plain_emulator, sock

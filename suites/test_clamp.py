@@ -21,6 +21,7 @@ pytestmark = pytest.mark.req("SAFE-CLAMP")
 TOL_DUTY = 0.005
 
 
+@pytest.mark.needs("ground_truth")
 def test_dtls_velocity_within_limit_is_applied_unscaled(target: Any, operator: Any) -> None:
     reply = operator.velocity(0.5)
     assert reply.result == ResultCode.ACCEPTED
@@ -28,6 +29,7 @@ def test_dtls_velocity_within_limit_is_applied_unscaled(target: Any, operator: A
     assert drive(target) == pytest.approx(duty_for(0.5), abs=TOL_DUTY)
 
 
+@pytest.mark.needs("ground_truth")
 def test_dtls_velocity_above_limit_is_clamped_to_it(target: Any, operator: Any,
                                                     measure: Any) -> None:
     reply = operator.velocity(2.0)
@@ -41,6 +43,7 @@ def test_dtls_velocity_above_limit_is_clamped_to_it(target: Any, operator: Any,
 
 @pytest.mark.parametrize("twist", [(1e30, -1e30, 5.0), (0.0, 3.0, 0.0), (0.9, 0.9, 2.0),
                                    (-5.0, 0.0, -40.0)])
+@pytest.mark.needs("ground_truth")
 def test_dtls_extreme_twists_never_exceed_the_limit(target: Any, operator: Any,
                                                     twist: tuple[float, float, float]) -> None:
     reply = operator.velocity(*twist)
@@ -49,6 +52,7 @@ def test_dtls_extreme_twists_never_exceed_the_limit(target: Any, operator: Any,
     assert 0 < drive(target) <= duty_for(DEFAULT_LIMIT_MPS) + 1e-6
 
 
+@pytest.mark.needs("ground_truth")
 def test_dtls_non_finite_velocity_stops_at_once(target: Any, operator: Any) -> None:
     operator.velocity(0.5)
     target.wait(20)
@@ -59,6 +63,7 @@ def test_dtls_non_finite_velocity_stops_at_once(target: Any, operator: Any) -> N
     assert drive(target) == 0
 
 
+@pytest.mark.needs("ground_truth")
 def test_uros_cmd_vel_above_limit_is_clamped(target: Any, uros: Any, measure: Any) -> None:
     uros_cmd_vel(target, uros, 3.0)
     target.wait(20)
@@ -67,6 +72,7 @@ def test_uros_cmd_vel_above_limit_is_clamped(target: Any, uros: Any, measure: An
     assert rim == pytest.approx(DEFAULT_LIMIT_MPS, abs=0.005)
 
 
+@pytest.mark.needs("ground_truth")
 def test_uros_cmd_vel_within_limit_is_applied_unscaled(target: Any, uros: Any) -> None:
     uros_cmd_vel(target, uros, 0.3)
     target.wait(20)
@@ -81,6 +87,7 @@ def test_plaintext_velocity_above_limit_is_clamped(plain: tuple[Any, Any]) -> No
     assert drive(emu) == pytest.approx(duty_for(DEFAULT_LIMIT_MPS), abs=TOL_DUTY)
 
 
+@pytest.mark.needs("ground_truth")
 def test_speed_limit_set_over_dtls_persists_across_power_cycle(
     target: Any, operator: Any, dtls: Any
 ) -> None:
@@ -95,6 +102,7 @@ def test_speed_limit_set_over_dtls_persists_across_power_cycle(
     assert drive(target) == pytest.approx(duty_for(0.5), abs=TOL_DUTY)
 
 
+@pytest.mark.needs("ground_truth")
 def test_speed_limit_above_the_hard_cap_is_refused_and_unchanged(target: Any,
                                                                  operator: Any) -> None:
     reply = operator.set_speed_limit(1.3)
@@ -107,6 +115,7 @@ def test_speed_limit_above_the_hard_cap_is_refused_and_unchanged(target: Any,
     assert safety(target)["speed_limit_mps"] == pytest.approx(DEFAULT_LIMIT_MPS)
 
 
+@pytest.mark.needs("ground_truth")
 def test_uros_speed_limit_service_sets_persists_and_refuses_above_cap(target: Any,
                                                                      uros: Any) -> None:
     assert uros.call("/safety/set_speed_limit", {"limit_mps": 1.5})["success"] is False

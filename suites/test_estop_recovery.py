@@ -42,6 +42,7 @@ def _press(target: Any, probe: Any) -> dict[str, Any]:
 
 
 @pytest.mark.req("SAFE-ESTOP")
+@pytest.mark.needs("ground_truth")
 def test_button_press_estops_after_the_debounce_and_stops_motors(
     target: Any, operator: Any, probe: Any, measure: Any
 ) -> None:
@@ -59,6 +60,7 @@ def test_button_press_estops_after_the_debounce_and_stops_motors(
 
 
 @pytest.mark.req("SAFE-ESTOP")
+@pytest.mark.needs("ground_truth")
 def test_a_bounce_shorter_than_the_debounce_is_ignored(target: Any, operator: Any) -> None:
     _driving(target, operator)
     target.actions.estop_press()
@@ -69,6 +71,7 @@ def test_a_bounce_shorter_than_the_debounce_is_ignored(target: Any, operator: An
 
 
 @pytest.mark.req("SAFE-ESTOP")
+@pytest.mark.needs("ground_truth")
 def test_while_pressed_no_channel_reenables_motors(target: Any, operator: Any, uros: Any,
                                                    plain: Any, probe: Any) -> None:
     _driving(target, operator)
@@ -101,6 +104,7 @@ def _estop_and_release(target: Any, probe: Any) -> Any:
 
 
 @pytest.mark.req("SAFE-RECOVERY")
+@pytest.mark.needs("ground_truth")
 def test_release_then_confirm_in_time_returns_to_normal(target: Any, operator: Any,
                                                         probe: Any) -> None:
     _driving(target, operator)
@@ -116,6 +120,7 @@ def test_release_then_confirm_in_time_returns_to_normal(target: Any, operator: A
 
 
 @pytest.mark.req("SAFE-RECOVERY")
+@pytest.mark.needs("ground_truth", "firmware_internals")
 def test_no_confirm_within_10_s_falls_back_to_estopped(target: Any, operator: Any, probe: Any,
                                                        measure: Any) -> None:
     _driving(target, operator)
@@ -140,6 +145,7 @@ def test_no_confirm_within_10_s_falls_back_to_estopped(target: Any, operator: An
 
 @pytest.mark.req("SAFE-RECOVERY")
 @pytest.mark.req("NET-AUTH")
+@pytest.mark.needs("ground_truth")
 def test_confirm_from_a_non_authority_client_is_refused(target: Any, operator: Any,
                                                         operator2: Any, unlisted: Any,
                                                         probe: Any) -> None:
@@ -155,6 +161,7 @@ def test_confirm_from_a_non_authority_client_is_refused(target: Any, operator: A
 
 
 @pytest.mark.req("SAFE-RECOVERY")
+@pytest.mark.needs("ground_truth")
 def test_uros_confirm_service_completes_recovery(target: Any, uros: Any, probe: Any) -> None:
     _estop_and_release(target, probe)
     assert uros.call("/safety/confirm_reset")["success"] is True
@@ -172,6 +179,7 @@ def _soft_stopped(target: Any, client: Any) -> None:
 
 
 @pytest.mark.req("SAFE-RECOVERY")
+@pytest.mark.needs("ground_truth")
 def test_after_a_soft_stop_the_holder_recovers_with_request_then_confirm(
     target: Any, operator: Any
 ) -> None:
@@ -193,6 +201,7 @@ def test_after_a_soft_stop_the_holder_recovers_with_request_then_confirm(
 
 @pytest.mark.req("SAFE-RECOVERY")
 @pytest.mark.req("NET-AUTH")
+@pytest.mark.needs("ground_truth")
 def test_a_recovery_request_from_a_non_holder_is_refused(
     target: Any, operator: Any, operator2: Any, unlisted: Any
 ) -> None:
@@ -208,6 +217,7 @@ def test_a_recovery_request_from_a_non_holder_is_refused(
 
 @pytest.mark.req("SAFE-ESTOP")
 @pytest.mark.req("SAFE-RECOVERY")
+@pytest.mark.needs("ground_truth")
 def test_a_recovery_request_while_the_button_is_held_is_estopped(
     target: Any, operator: Any, probe: Any
 ) -> None:

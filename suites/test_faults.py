@@ -21,8 +21,6 @@ from suites.conftest import (
     to_mid_period,
 )
 
-pytestmark = pytest.mark.emulator_only("injects faults through the emulated chips")
-
 RELAY_FAULT_LIMIT = 3
 NFAULT_CYCLES = 3
 WARNING_C, WARNING_CLEAR_C = 70.0, 60.0
@@ -34,6 +32,7 @@ CRITICAL_C, CRITICAL_CLEAR_C = 85.0, 75.0
 @pytest.mark.req("SAFE-RELAY")
 @pytest.mark.parametrize("channel", ["K1", "K2"])
 @pytest.mark.parametrize("mode", ["stuck_open", "stuck_closed", "welded"])
+@pytest.mark.needs("ground_truth", "fault:relay")
 def test_relay_feedback_mismatch_stops_motors_and_counts_one_fault(
     target: Any, operator: Any, faults: Any, channel: str, mode: str
 ) -> None:
@@ -56,6 +55,7 @@ def test_relay_feedback_mismatch_stops_motors_and_counts_one_fault(
 
 
 @pytest.mark.req("SAFE-RELAY")
+@pytest.mark.needs("ground_truth")
 def test_healthy_relays_pass_the_boot_self_test_and_count_nothing(target: Any) -> None:
     target.actions.power_cycle()
     target.wait(300)
@@ -64,6 +64,7 @@ def test_healthy_relays_pass_the_boot_self_test_and_count_nothing(target: Any) -
 
 
 @pytest.mark.req("SAFE-RELAY")
+@pytest.mark.needs("ground_truth", "firmware_internals", "fault:relay")
 def test_third_fault_latches_relay_fault_across_power_cycles_until_service(
     target: Any, faults: Any, dtls: Any, probe: Any
 ) -> None:
@@ -104,6 +105,7 @@ def test_third_fault_latches_relay_fault_across_power_cycles_until_service(
 @pytest.mark.req("SAFE-NFAULT")
 @pytest.mark.parametrize("driver", ["front", "rear"])
 @pytest.mark.parametrize("cycles", [1, 2])
+@pytest.mark.needs("ground_truth", "fault:nfault")
 def test_nfault_glitches_shorter_than_3_cycles_are_ignored(
     target: Any, operator: Any, faults: Any, driver: str, cycles: int
 ) -> None:
@@ -121,6 +123,7 @@ def test_nfault_glitches_shorter_than_3_cycles_are_ignored(
 
 @pytest.mark.req("SAFE-NFAULT")
 @pytest.mark.parametrize("driver", ["front", "rear"])
+@pytest.mark.needs("ground_truth", "firmware_internals", "fault:nfault")
 def test_nfault_for_3_cycles_stops_the_motors(target: Any, operator: Any, faults: Any,
                                               driver: str, probe: Any, measure: Any) -> None:
     assert operator.velocity(0.4).result == ResultCode.ACCEPTED
@@ -146,6 +149,7 @@ def test_nfault_for_3_cycles_stops_the_motors(target: Any, operator: Any, faults
 
 
 @pytest.mark.req("SAFE-NFAULT")
+@pytest.mark.needs("ground_truth", "fault:nfault")
 def test_permanent_nfault_blocks_recovery_until_it_clears(target: Any, operator: Any,
                                                           faults: Any) -> None:
     faults.nfault("front")
@@ -163,6 +167,7 @@ def test_permanent_nfault_blocks_recovery_until_it_clears(target: Any, operator:
 # -- SAFE-THERMAL ----------------------------------------------------------------------------
 
 @pytest.mark.req("SAFE-THERMAL")
+@pytest.mark.needs("ground_truth", "fault:current")
 def test_thermal_ramp_warning_then_critical_then_hysteresis_back(
     target: Any, operator: Any, faults: Any, probe: Any, measure: Any, uros: Any
 ) -> None:
@@ -216,6 +221,7 @@ def test_thermal_ramp_warning_then_critical_then_hysteresis_back(
 
 
 @pytest.mark.req("SAFE-THERMAL")
+@pytest.mark.needs("ground_truth", "fault:current")
 def test_current_above_5_a_trips_over_current_at_once(target: Any, operator: Any,
                                                       faults: Any) -> None:
     assert operator.velocity(0.4).result == ResultCode.ACCEPTED
@@ -227,6 +233,7 @@ def test_current_above_5_a_trips_over_current_at_once(target: Any, operator: Any
 
 
 @pytest.mark.req("SAFE-THERMAL")
+@pytest.mark.needs("ground_truth")
 def test_normal_driving_current_never_warms_to_the_warning(target: Any, operator: Any) -> None:
     for _ in range(10):
         operator.velocity(1.0)

@@ -48,6 +48,7 @@ def test_uros_sensor_samples_decode_and_state_reports_normal(uros: Any) -> None:
 
 
 @pytest.mark.req("NET-UROS")
+@pytest.mark.needs("ground_truth")
 def test_uros_cmd_vel_drives_and_a_non_finite_one_stops(target: Any, uros: Any) -> None:
     uros_cmd_vel(target, uros, 0.3)
     target.wait(20)
@@ -58,7 +59,7 @@ def test_uros_cmd_vel_drives_and_a_non_finite_one_stops(target: Any, uros: Any) 
 
 
 @pytest.mark.req("NET-UROS")
-@pytest.mark.emulator_only("corrupts the UART through the bench API")
+@pytest.mark.needs("fault:uart")
 def test_uros_link_survives_bit_errors(target: Any, uros: Any, faults: Any) -> None:
     faults.uart(bit_error_rate=1e-3)
     try:
@@ -96,6 +97,7 @@ def test_dtls_non_gcm_cipher_suites_are_refused(target: Any, credentials: Any,
 
 @pytest.mark.req("NET-DTLS")
 @pytest.mark.parametrize("who", ["unknown identity", "wrong key"])
+@pytest.mark.needs("ground_truth")
 def test_dtls_unknown_identity_or_wrong_key_gets_no_session(target: Any, credentials: Any,
                                                             who: str) -> None:
     good = credentials.choose("op-alice")
@@ -149,6 +151,7 @@ def test_dtls_reconnect_within_60_s_resumes_and_keeps_authority(target: Any, dtl
 # -- NET-AUTH / NET-ALLOWLIST ----------------------------------------------------------------
 
 @pytest.mark.req("NET-AUTH")
+@pytest.mark.needs("ground_truth")
 def test_first_sender_claims_others_get_not_authority_and_telemetry_only(
     target: Any, operator: Any, operator2: Any
 ) -> None:
@@ -180,6 +183,7 @@ def test_explicit_release_lets_the_next_sender_claim(operator: Any, operator2: A
 
 
 @pytest.mark.req("NET-AUTH")
+@pytest.mark.needs("ground_truth")
 def test_authority_is_released_after_30_s_idle(target: Any, operator: Any, operator2: Any,
                                                measure: Any) -> None:
     assert operator.velocity(0.2).flags & ReplyFlag.HOLDS_AUTHORITY
@@ -205,6 +209,7 @@ def test_authority_is_released_after_30_s_idle(target: Any, operator: Any, opera
 
 
 @pytest.mark.req("NET-AUTH")
+@pytest.mark.needs("ground_truth")
 def test_soft_stop_from_a_non_holder_is_obeyed(target: Any, operator: Any,
                                                operator2: Any) -> None:
     operator.velocity(0.3)
@@ -216,6 +221,7 @@ def test_soft_stop_from_a_non_holder_is_obeyed(target: Any, operator: Any,
 
 
 @pytest.mark.req("NET-ALLOWLIST")
+@pytest.mark.needs("ground_truth")
 def test_unlisted_identity_never_claims_authority(target: Any, unlisted: Any,
                                                   operator: Any) -> None:
     reply = unlisted.velocity(0.3)
@@ -237,6 +243,7 @@ def test_plaintext_peer_without_allowlist_may_claim(plain: tuple[Any, Any]) -> N
 # -- NET-UDP ---------------------------------------------------------------------------------
 
 @pytest.mark.req("NET-UDP")
+@pytest.mark.needs("ground_truth")
 def test_plaintext_datagrams_are_dropped_by_default(target: Any) -> None:
     from rig.pytest_plugin.links import PlaintextControl
 

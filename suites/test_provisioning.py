@@ -22,7 +22,6 @@ from rig.pytest_plugin import provision_emulator
 TOOL = str(Path(sys.executable).parent / "provision-keys")
 WIFI_PASSWORD = "bench-wifi-secret-77"
 
-pytestmark = pytest.mark.emulator_only("provisions a fresh emulated board")
 
 
 def _inspect(emu: Any) -> dict[str, Any]:

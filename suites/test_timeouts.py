@@ -35,6 +35,7 @@ def _time_to_stop(target: Any, t_cmd_us: int, probe: Any, title: str) -> float:
 
 
 @pytest.mark.req("SAFE-CMDVEL-TIMEOUT")
+@pytest.mark.needs("ground_truth")
 def test_dtls_commands_stop_500_ms_after_the_last_one(target: Any, operator: Any,
                                                       probe: Any, measure: Any) -> None:
     assert operator.velocity(0.4).result == ResultCode.ACCEPTED
@@ -50,6 +51,7 @@ def test_dtls_commands_stop_500_ms_after_the_last_one(target: Any, operator: Any
 
 
 @pytest.mark.req("SAFE-CMDVEL-TIMEOUT")
+@pytest.mark.needs("ground_truth")
 def test_commands_every_400_ms_keep_the_motors_running(target: Any, operator: Any) -> None:
     for _ in range(6):
         assert operator.velocity(0.4).result == ResultCode.ACCEPTED
@@ -58,6 +60,7 @@ def test_commands_every_400_ms_keep_the_motors_running(target: Any, operator: An
 
 
 @pytest.mark.req("SAFE-CMDVEL-TIMEOUT")
+@pytest.mark.needs("ground_truth")
 def test_uros_cmd_vel_stops_500_ms_after_the_last_one(target: Any, uros: Any, probe: Any,
                                                       measure: Any) -> None:
     # the ticker moves time while the sample travels: t_cmd is when the firmware took it
@@ -85,7 +88,7 @@ def test_plaintext_commands_time_out_too(plain: tuple[Any, Any], measure: Any) -
 
 
 @pytest.mark.req("SAFE-WATCHDOG")
-@pytest.mark.emulator_only("stalls the control loop through the bench API")
+@pytest.mark.needs("ground_truth", "fault:stall")
 def test_stall_under_1000_ms_is_tolerated(target: Any, faults: Any, probe: Any) -> None:
     p = probe("control loop stalled 990 ms")
     p.mark("stall 990 ms")
@@ -96,7 +99,7 @@ def test_stall_under_1000_ms_is_tolerated(target: Any, faults: Any, probe: Any) 
 
 
 @pytest.mark.req("SAFE-WATCHDOG")
-@pytest.mark.emulator_only("stalls the control loop through the bench API")
+@pytest.mark.needs("ground_truth", "firmware_internals", "fault:stall")
 def test_stall_over_1000_ms_estops_at_1000_ms(target: Any, operator: Any, faults: Any,
                                              probe: Any, measure: Any) -> None:
     assert operator.velocity(0.4).result == ResultCode.ACCEPTED
@@ -117,7 +120,7 @@ def test_stall_over_1000_ms_estops_at_1000_ms(target: Any, operator: Any, faults
 
 @pytest.mark.req("SAFE-WATCHDOG")
 @pytest.mark.req("SAFE-RECOVERY")
-@pytest.mark.emulator_only("stalls the control loop through the bench API")
+@pytest.mark.needs("ground_truth", "fault:stall")
 def test_after_a_watchdog_estop_recovery_takes_reset_then_confirm(
     target: Any, faults: Any, uros: Any, operator: Any
 ) -> None:
@@ -136,7 +139,7 @@ def test_after_a_watchdog_estop_recovery_takes_reset_then_confirm(
 
 @pytest.mark.req("SAFE-WATCHDOG")
 @pytest.mark.req("SAFE-RECOVERY")
-@pytest.mark.emulator_only("stalls the control loop through the bench API")
+@pytest.mark.needs("ground_truth", "fault:stall")
 def test_after_a_watchdog_estop_the_holder_recovers_over_dtls(
     target: Any, faults: Any, operator: Any, operator2: Any
 ) -> None:
@@ -155,7 +158,7 @@ def test_after_a_watchdog_estop_the_holder_recovers_over_dtls(
 
 
 @pytest.mark.req("SAFE-WATCHDOG")
-@pytest.mark.emulator_only("power-cycles the board and stalls its loop before the first tick")
+@pytest.mark.needs("ground_truth", "firmware_internals", "fault:stall")
 def test_watchdog_is_not_armed_before_the_first_feed(target: Any, faults: Any) -> None:
     target.actions.power_cycle()
     gt = target.ground_truth()

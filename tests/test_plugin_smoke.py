@@ -92,12 +92,14 @@ def test_bad_target_spec_is_a_usage_error(tmp_path: Path) -> None:
     assert run.returncode == 4 and "--target" in run.stderr
 
 
-def test_emulator_only_tests_skip_with_a_reason_on_hardware(tmp_path: Path) -> None:
+def test_tests_needing_what_the_board_lacks_skip_naming_the_capability(tmp_path: Path) -> None:
     (tmp_path / "test_z.py").write_text(
-        "import pytest\n\n@pytest.mark.emulator_only('needs the bench API')\n"
-        "def test_a():\n    raise AssertionError\n"
+        "import pytest\n\n@pytest.mark.needs('ground_truth', 'fault:relay', 'dtls')\n"
+        "def test_a():\n    raise AssertionError\n\n"
+        "@pytest.mark.needs('dtls', 'telemetry')\ndef test_b():\n    pass\n"
     )
     run = _pytest(str(tmp_path / "test_z.py"), "--target=board:uart=/dev/null,host=127.0.0.1",
                   "-rs", "--rootdir", str(tmp_path), cwd=tmp_path)
     assert run.returncode == 0, run.stdout
-    assert "emulator only: needs the bench API" in run.stdout
+    assert "1 passed, 1 skipped" in run.stdout, run.stdout
+    assert "needs 'ground_truth', 'fault:relay': the board target lacks them" in run.stdout

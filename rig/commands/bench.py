@@ -28,6 +28,14 @@ class BenchFailed(UserError):
     """At least one requirement has a failing test (or none that passed)."""
 
 
+class TooManySkips(UserError):
+    """More than MAX_SKIP_SHARE of the suite tests skipped (and --allow-skips was not given)."""
+
+
+# a run where more of the suite than this skipped proves too little to pass quietly
+MAX_SKIP_SHARE = 0.10
+
+
 @dataclass
 class BenchRun:
     run_dir: Path
@@ -45,6 +53,7 @@ def run_bench(
     target: str = "emu",
     clock: str = "stepped",
     workers: int = 0,
+    credentials: Path | None = None,
     extra: tuple[str, ...] = (),
     suites: Path | None = None,
     progress: bool = True,
@@ -61,7 +70,9 @@ def run_bench(
     cmd = [sys.executable, "-m", "pytest", str(suites), "-p", "no:cacheprovider",
            f"--target={target}", f"--clock={clock}", f"--rig-report-dir={run_dir}",
            f"--junitxml={run_dir / 'junit.xml'}", "-o", "junit_family=xunit2",
-           "--rootdir", str(root), "-q", "-rfE"]
+           "--rootdir", str(root), "-q", "-rfEs"]
+    if credentials is not None:
+        cmd += [f"--credentials={credentials}"]
     if workers:
         cmd += ["-n", str(workers)]
     if progress:
@@ -109,35 +120,81 @@ def print_summary(run: BenchRun, console: Console) -> None:
     console.print(table)
     counts = ", ".join(f"{v} {k}" for k, v in sorted(run.summary.counts.items()))
     console.print(f"tests: {counts}; wall time {run.wall_time_s:.1f} s")
+    skips = skipped_tests(run)
+    if skips:
+        console.print(f"skipped ({len(skips)}):", markup=False)
+        for nodeid, reason in skips:
+            console.print(f"  {nodeid}: {reason}", markup=False, soft_wrap=True)
     console.print(f"report: {run.run_dir / 'report.html'}")
 
 
+def skipped_tests(run: BenchRun) -> list[tuple[str, str]]:
+    """(node id, reason) of every skipped suite test of the run."""
+    return [(str(r["nodeid"]), str(r.get("skip_reason") or "no reason given"))
+            for r in run.summary.records if r.get("outcome") == "skipped"]
+
+
+def skip_share(run: BenchRun) -> float:
+    total = len(run.summary.records)
+    return len(skipped_tests(run)) / total if total else 0.0
+
+
 @click.command("bench")
-@click.option("--target", default="emu", show_default=True,
-              help="emu | emu-attach:READY_FILE | board:uart=...,host=...[,faults=i2c-1]")
+@click.option("--target", default="auto", show_default=True,
+              help="auto (rig-bench.toml / $RIG_BENCH, else an ESP32-S3 on USB, else the "
+              "emulator) | emu | emu-attach:READY_FILE | board:uart=...,host=...[,bench=H:P]")
+@click.option("--credentials", type=click.Path(dir_okay=False, exists=True, path_type=Path),
+              default=None, help="provision-keys credentials JSON of an attached/board target.")
 @click.option("--clock", type=click.Choice(["stepped", "real"]), default="stepped",
-              show_default=True, help="Clock of the emulators the suites start.")
+              show_default=True, help="Clock of the emulators the suites start (a board "
+              "always runs on the real clock).")
 @click.option("-n", "workers", type=click.IntRange(0, 16), default=0,
               help="pytest-xdist workers (each starts its own emulator).")
 @click.option("--reports", "reports_dir", type=click.Path(file_okay=False, path_type=Path),
               default=None, help="Report folder (default: reports/ of the checkout).")
 @click.option("-k", "keyword", default=None, help="Only suite tests matching this expression.")
+@click.option("--allow-skips", is_flag=True,
+              help=f"Pass even when more than {MAX_SKIP_SHARE:.0%} of the tests skipped.")
 @click.option("--quiet", is_flag=True, help="No per-test progress, only the summary.")
-def bench(target: str, clock: str, workers: int, reports_dir: Path | None,
-          keyword: str | None, quiet: bool) -> None:
+def bench(target: str, credentials: Path | None, clock: str, workers: int,
+          reports_dir: Path | None, keyword: str | None, allow_skips: bool,
+          quiet: bool) -> None:
     """Run every HIL suite, write reports/<run-id>/ (HTML, JUnit XML, JSON) and print the
-    verdict per requirement; exits non-zero if any requirement fails."""
+    verdict per requirement and every skip with its reason; exits non-zero if any requirement
+    fails, or if more than 10% of the tests skipped without --allow-skips."""
     console = Console()
     reports = reports_dir or project_root() / "reports"
     extra = ("-k", keyword) if keyword else ()
+    if target == "auto":
+        from rig.target import resolve_auto
+
+        choice = resolve_auto()
+        console.print(f"rig bench: --target auto: {choice.reason}", markup=False)
+        target = choice.spec
+    if target.startswith("board:"):
+        clock = "real"  # a board runs on its own wall clock
+        if credentials is None:
+            raise UserError("a board target needs its credentials: pass --credentials FILE "
+                            "(the file provision-keys wrote)")
     console.print(f"rig bench: suites against {target} ({clock} clock"
-                  f"{f', {workers} workers' if workers else ''})")
-    run = run_bench(reports, target, clock, workers, extra, progress=not quiet)
+                  f"{f', {workers} workers' if workers else ''})", markup=False)
+    run = run_bench(reports, target, clock, workers, credentials, extra, progress=not quiet)
     print_summary(run, console)
-    failing = [r.id for r in run.summary.requirements if r.verdict != "PASS"]
-    if failing or not run.summary.ok:
+    failing = [r.id for r in run.summary.requirements if r.verdict in ("FAIL", "NOT RUN")]
+    failed = run.summary.counts.get("failed", 0) + run.summary.counts.get("error", 0)
+    if failed or failing:
         raise BenchFailed(
             f"requirements not proven: {', '.join(failing) or 'none'}; failed tests: "
-            f"{run.summary.counts.get('failed', 0) + run.summary.counts.get('error', 0)}; "
-            f"see {run.run_dir / 'report.html'}"
+            f"{failed}; see {run.run_dir / 'report.html'}"
         )
+    share = skip_share(run)
+    partial = [r.id for r in run.summary.requirements if r.verdict != "PASS"]
+    if share > MAX_SKIP_SHARE:
+        msg = (f"{share:.0%} of the suite tests skipped (more than {MAX_SKIP_SHARE:.0%}): "
+               f"the run proves too little; the reasons are listed above")
+        if not allow_skips:
+            raise TooManySkips(msg + "; pass --allow-skips to accept it")
+        console.print(f"rig bench: {msg} (accepted: --allow-skips)", markup=False)
+    if partial:
+        console.print(f"rig bench: only partly proven on this target (tests skipped): "
+                      f"{', '.join(partial)}", markup=False)

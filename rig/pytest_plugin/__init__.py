@@ -25,7 +25,6 @@ RECORD_KEY = pytest.StashKey[TestRecord]()
 PART_KEY = pytest.StashKey[RunPart]()
 DEFAULT_OPERATORS = ("alice", "bob")
 PROVISIONED_DEADLINE_S = 60.0
-FAULT_KINDS_TO_CLEAR = ("relay", "nfault", "current", "brownout", "i2c_nack", "obstacle", "jam")
 
 
 def pytest_addoption(parser: pytest.Parser) -> None:
@@ -46,7 +45,9 @@ def pytest_addoption(parser: pytest.Parser) -> None:
 def pytest_configure(config: pytest.Config) -> None:
     config.addinivalue_line("markers", "req(id): the DESIGN.md requirement id this test proves")
     config.addinivalue_line(
-        "markers", "emulator_only(reason): needs the emulator's bench API; skipped on hardware"
+        "markers", "needs(*capabilities): target capabilities the test cannot run without "
+        "(rig.target names, or fault:KIND); skipped naming the missing ones on a target that "
+        "lacks them"
     )
     spec = str(config.getoption("rig_target", "emu"))
     kind = spec.partition(":")[0]
@@ -66,7 +67,6 @@ def _xdist_worker(config: pytest.Config) -> str:
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     bad: list[str] = []
-    on_hardware = str(config.getoption("rig_target", "emu")).startswith("board")
     wanted = [str(w) for w in config.getoption("rig_req", [])]
     for missing in unknown(wanted):
         bad.append(f"--rig-req: {missing}")
@@ -81,10 +81,6 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
             if ("req", rid) not in item.user_properties:
                 item.user_properties.append(("req", rid))
         (keep if not wanted or set(ids) & set(wanted) else dropped).append(item)
-        if on_hardware:
-            for mark in item.iter_markers("emulator_only"):
-                reason = mark.args[0] if mark.args else "needs the emulator's bench API"
-                item.add_marker(pytest.mark.skip(reason=f"emulator only: {reason}"))
     if bad:
         raise pytest.UsageError(
             "unknown requirement id(s) in @pytest.mark.req: " + "; ".join(bad)
@@ -208,6 +204,7 @@ def rig_workdir() -> Iterator[Path]:
 @pytest.fixture(scope="session")
 def rig_target(request: pytest.FixtureRequest, rig_workdir: Path) -> Iterator[Any]:
     """The target of this pytest process (each xdist worker starts its own emulator)."""
+    from rig.links.dtls_client import load_credentials
     from rig.target import AttachedEmulator, BoardTarget, parse_board_spec
 
     config = request.config
@@ -218,7 +215,9 @@ def rig_target(request: pytest.FixtureRequest, rig_workdir: Path) -> Iterator[An
     elif kind == "emu-attach":
         target = AttachedEmulator.from_file(rest)
     else:
-        target = BoardTarget(parse_board_spec(rest))
+        path = config.getoption("rig_credentials")
+        target = BoardTarget(parse_board_spec(rest),
+                             credentials=load_credentials(path) if path else None)
     part = config.stash[PART_KEY]
     part.target = describe_target(target, spec)
     try:
@@ -231,9 +230,15 @@ def rig_target(request: pytest.FixtureRequest, rig_workdir: Path) -> Iterator[An
 
 
 def describe_target(target: Any, spec: str) -> dict[str, Any]:
+    """The report's target section: kind, board mode, capabilities and resources
+    (target.describe()) beside the firmware's own facts."""
     info = target.info
     desc: dict[str, Any] = {"kind": target.kind, "spec": spec.split(":")[0], "mac": info.mac,
                             "host": info.host}
+    try:
+        desc.update(target.describe())
+    except Exception as exc:  # an unreachable bench still gets a report
+        desc["describe_error"] = f"{type(exc).__name__}: {exc}"[:200]
     for key in ("firmware_version", "clock", "plaintext_ctrl", "uart_baud", "uros_node"):
         if key in info.extra:
             desc[key] = info.extra[key]
@@ -253,36 +258,32 @@ def credentials(request: pytest.FixtureRequest, rig_target: Any, rig_workdir: Pa
     return load_credentials(path)
 
 
-def reset_to_baseline(target: Any, credentials: Any) -> None:
-    """A known start for every test: no injected faults, button up, no relay history, fresh
-    boot in SAFETY_NORMAL at the 1.0 m/s default limit."""
-    if not target.is_emulator:
+def needed_capabilities(item: pytest.Item) -> list[str]:
+    """The capabilities a test's @pytest.mark.needs markers (its own, its module's) ask for."""
+    return [str(a) for m in item.iter_markers("needs") for a in m.args]
+
+
+def missing_capabilities(target: Any, needed: list[str]) -> list[str]:
+    """Which of ``needed`` the target lacks: a ``fault:KIND`` is one of its fault kinds,
+    anything else one of its capabilities."""
+    caps = target.capabilities
+    kinds = target.fault_kinds if any(n.startswith("fault:") for n in needed) else frozenset()
+    return [n for n in dict.fromkeys(needed)
+            if (n.removeprefix("fault:") not in kinds if n.startswith("fault:")
+                else n not in caps)]
+
+
+@pytest.fixture(autouse=True)
+def _rig_needs(request: pytest.FixtureRequest) -> None:
+    """Skip a test whose ``needs`` the target cannot meet, naming each missing capability."""
+    needed = needed_capabilities(request.node)
+    if not needed:
         return
-    faults = target.faults
-    for kind in FAULT_KINDS_TO_CLEAR:
-        faults.clear(kind)
-    actions = target.actions
-    gt = actions.ground_truth()
-    if gt["button_pressed"]:
-        actions.estop_release()
-        target.wait(100)  # past the debounce, so the next boot sees the button up
-    safety = gt.get("safety") or {}
-    if safety.get("relay_fault_count") or safety.get("relay_fault_latched"):
-        actions.service_relay()
-    actions.power_cycle()
-    target.wait(300)
-    gt = actions.ground_truth()
-    if gt["safety"]["speed_limit_mps"] != 1.0 and credentials is not None:
-        with target.dtls_client(credentials, role="operator") as client:
-            client.connect()
-            client.set_speed_limit(1.0)
-            client.release()
-        actions.power_cycle()
-        target.wait(300)
-        gt = actions.ground_truth()
-    state = gt["safety"]["state"]
-    if state != "SAFETY_NORMAL":
-        raise AssertionError(f"could not bring the target to SAFETY_NORMAL (it is {state})")
+    target = request.getfixturevalue("rig_target")
+    missing = missing_capabilities(target, needed)
+    if missing:
+        pytest.skip(f"needs {', '.join(repr(m) for m in missing)}: the {target.kind} target "
+                    f"lacks {'it' if len(missing) == 1 else 'them'}")
 
 
 # DTLS clients of the running test: drained while board time passes, since the robot keeps
@@ -310,7 +311,7 @@ def drain_clients() -> None:
 def target(rig_target: Any, credentials: Any, monkeypatch: pytest.MonkeyPatch) -> Any:
     """The target, reset to a known baseline before the test (fresh boot, no faults); its
     ``wait(ms)`` keeps the test's DTLS clients drained."""
-    reset_to_baseline(rig_target, credentials)
+    rig_target.strategy().to_normal(credentials)
     plain_wait = type(rig_target).wait
 
     def wait(ms: float) -> None:
@@ -327,18 +328,16 @@ def target(rig_target: Any, credentials: Any, monkeypatch: pytest.MonkeyPatch) -
 
 
 @pytest.fixture
-def faults(target: Any, request: pytest.FixtureRequest) -> Any:
-    """The fault injector: the emulator's bench API, or the bench fault board on hardware."""
-    if target.is_emulator:
-        return target.faults
-    bus = target.info.extra.get("faults")
-    if not bus:
-        pytest.skip("this board target has no fault board (add faults=i2c-N to --target)")
-    from rig.faultboard import FaultBoard
+def faults(target: Any) -> Any:
+    """The fault injector: the emulator's bench API, or on a board target the bench host's
+    fault board (``bench=HOST:PORT`` or a local ``faults=i2c-N``) and the firmware's test hook.
+    What a fault is cleared to after the test is the next test's strategy's job."""
+    from rig.target import FAULTS
 
-    board = FaultBoard.open(str(bus))
-    request.addfinalizer(board.close)
-    return board
+    if not target.is_emulator and not target.bench_configured:
+        pytest.skip(f"needs {FAULTS!r}: this board target has no bench (add bench=HOST:PORT or "
+                    "faults=i2c-N to it)")
+    return target.faults
 
 
 @pytest.fixture
@@ -432,9 +431,11 @@ def probe(target: Any, record: TestRecord) -> Callable[..., Any]:
     """``probe(title)``: a :class:`~rig.pytest_plugin.links.Probe` whose timeline (motor drive
     and safety state against board time) goes into the report."""
     from rig.pytest_plugin.links import Probe
+    from rig.target import GROUND_TRUTH
 
-    if not target.is_emulator:
-        pytest.skip("timelines need the emulator's ground truth")
+    if GROUND_TRUTH not in target.capabilities:
+        pytest.skip(f"needs {GROUND_TRUTH!r}: a timeline plots the simulation's motor drive "
+                    f"and safety state, which the {target.kind} target lacks")
 
     def make(title: str, req: str | None = None) -> Probe:
         tl = Timeline(title, req or (record.reqs[0] if record.reqs else None))
