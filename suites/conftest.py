@@ -117,7 +117,7 @@ def plain_emulator(request: pytest.FixtureRequest, tmp_path_factory: pytest.Temp
     """An emulator built with CONFIG_ROBOT_ALLOW_PLAINTEXT_CTRL=y and no allow-list (with one,
     plaintext peers can never claim authority)."""
     if str(request.config.getoption("rig_target")) != "emu":
-        pytest.skip("the plaintext build is an emulator the plugin starts (--target emu)")
+        pytest.skip("the plaintext build is an emulator the plugin starts (--rig-target emu)")
     folder = tmp_path_factory.mktemp("plain")
     emu = spawn_emulator(request.config, folder, ["CONFIG_ROBOT_ALLOW_PLAINTEXT_CTRL=y"],
                          operators=())

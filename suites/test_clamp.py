@@ -22,20 +22,20 @@ TOL_DUTY = 0.005
 
 
 @pytest.mark.needs("ground_truth")
-def test_dtls_velocity_within_limit_is_applied_unscaled(target: Any, operator: Any) -> None:
+def test_dtls_velocity_within_limit_is_applied_unscaled(board: Any, operator: Any) -> None:
     reply = operator.velocity(0.5)
     assert reply.result == ResultCode.ACCEPTED
-    target.wait(20)
-    assert drive(target) == pytest.approx(duty_for(0.5), abs=TOL_DUTY)
+    board.wait(20)
+    assert drive(board) == pytest.approx(duty_for(0.5), abs=TOL_DUTY)
 
 
 @pytest.mark.needs("ground_truth")
-def test_dtls_velocity_above_limit_is_clamped_to_it(target: Any, operator: Any,
+def test_dtls_velocity_above_limit_is_clamped_to_it(board: Any, operator: Any,
                                                     measure: Any) -> None:
     reply = operator.velocity(2.0)
     assert reply.result == ResultCode.CLAMPED
-    target.wait(20)
-    rim = drive(target) * FULL_DUTY_RIM_MPS
+    board.wait(20)
+    rim = drive(board) * FULL_DUTY_RIM_MPS
     measure("DTLS rim speed for a 2.0 m/s command", rim, DEFAULT_LIMIT_MPS, "m/s", 0.005)
     assert rim == pytest.approx(DEFAULT_LIMIT_MPS, abs=0.005)
     assert rim <= DEFAULT_LIMIT_MPS + 1e-9
@@ -44,39 +44,39 @@ def test_dtls_velocity_above_limit_is_clamped_to_it(target: Any, operator: Any,
 @pytest.mark.parametrize("twist", [(1e30, -1e30, 5.0), (0.0, 3.0, 0.0), (0.9, 0.9, 2.0),
                                    (-5.0, 0.0, -40.0)])
 @pytest.mark.needs("ground_truth")
-def test_dtls_extreme_twists_never_exceed_the_limit(target: Any, operator: Any,
+def test_dtls_extreme_twists_never_exceed_the_limit(board: Any, operator: Any,
                                                     twist: tuple[float, float, float]) -> None:
     reply = operator.velocity(*twist)
     assert reply.result == ResultCode.CLAMPED
-    target.wait(20)
-    assert 0 < drive(target) <= duty_for(DEFAULT_LIMIT_MPS) + 1e-6
+    board.wait(20)
+    assert 0 < drive(board) <= duty_for(DEFAULT_LIMIT_MPS) + 1e-6
 
 
 @pytest.mark.needs("ground_truth")
-def test_dtls_non_finite_velocity_stops_at_once(target: Any, operator: Any) -> None:
+def test_dtls_non_finite_velocity_stops_at_once(board: Any, operator: Any) -> None:
     operator.velocity(0.5)
-    target.wait(20)
-    assert drive(target) > 0
+    board.wait(20)
+    assert drive(board) > 0
     reply = operator.velocity(float("nan"), 0.0, 0.0)
     assert reply.result == ResultCode.INVALID_VALUE
-    target.wait(10)
-    assert drive(target) == 0
+    board.wait(10)
+    assert drive(board) == 0
 
 
 @pytest.mark.needs("ground_truth")
-def test_uros_cmd_vel_above_limit_is_clamped(target: Any, uros: Any, measure: Any) -> None:
-    uros_cmd_vel(target, uros, 3.0)
-    target.wait(20)
-    rim = drive(target) * FULL_DUTY_RIM_MPS
+def test_uros_cmd_vel_above_limit_is_clamped(board: Any, uros: Any, measure: Any) -> None:
+    uros_cmd_vel(board, uros, 3.0)
+    board.wait(20)
+    rim = drive(board) * FULL_DUTY_RIM_MPS
     measure("micro-ROS rim speed for a 3.0 m/s /cmd_vel", rim, DEFAULT_LIMIT_MPS, "m/s", 0.005)
     assert rim == pytest.approx(DEFAULT_LIMIT_MPS, abs=0.005)
 
 
 @pytest.mark.needs("ground_truth")
-def test_uros_cmd_vel_within_limit_is_applied_unscaled(target: Any, uros: Any) -> None:
-    uros_cmd_vel(target, uros, 0.3)
-    target.wait(20)
-    assert drive(target) == pytest.approx(duty_for(0.3), abs=TOL_DUTY)
+def test_uros_cmd_vel_within_limit_is_applied_unscaled(board: Any, uros: Any) -> None:
+    uros_cmd_vel(board, uros, 0.3)
+    board.wait(20)
+    assert drive(board) == pytest.approx(duty_for(0.3), abs=TOL_DUTY)
 
 
 def test_plaintext_velocity_above_limit_is_clamped(plain: tuple[Any, Any]) -> None:
@@ -89,40 +89,40 @@ def test_plaintext_velocity_above_limit_is_clamped(plain: tuple[Any, Any]) -> No
 
 @pytest.mark.needs("ground_truth")
 def test_speed_limit_set_over_dtls_persists_across_power_cycle(
-    target: Any, operator: Any, dtls: Any
+    board: Any, operator: Any, dtls: Any
 ) -> None:
     reply = operator.set_speed_limit(0.5)
     assert reply.result == ResultCode.ACCEPTED and reply.speed_limit_mps == pytest.approx(0.5)
-    target.actions.power_cycle()
-    target.wait(300)
-    assert safety(target)["speed_limit_mps"] == pytest.approx(0.5)
+    board.actions.power_cycle()
+    board.wait(300)
+    assert safety(board)["speed_limit_mps"] == pytest.approx(0.5)
     again = dtls(identity="op-alice")
     assert again.velocity(1.0).result == ResultCode.CLAMPED
-    target.wait(20)
-    assert drive(target) == pytest.approx(duty_for(0.5), abs=TOL_DUTY)
+    board.wait(20)
+    assert drive(board) == pytest.approx(duty_for(0.5), abs=TOL_DUTY)
 
 
 @pytest.mark.needs("ground_truth")
-def test_speed_limit_above_the_hard_cap_is_refused_and_unchanged(target: Any,
+def test_speed_limit_above_the_hard_cap_is_refused_and_unchanged(board: Any,
                                                                  operator: Any) -> None:
     reply = operator.set_speed_limit(1.3)
     assert reply.result == ResultCode.REFUSED_ABOVE_CAP
     assert reply.speed_limit_mps == pytest.approx(DEFAULT_LIMIT_MPS)
     for bad in (0.0, -1.0, float("inf")):
         assert operator.set_speed_limit(bad).result == ResultCode.INVALID_VALUE
-    target.actions.power_cycle()
-    target.wait(300)
-    assert safety(target)["speed_limit_mps"] == pytest.approx(DEFAULT_LIMIT_MPS)
+    board.actions.power_cycle()
+    board.wait(300)
+    assert safety(board)["speed_limit_mps"] == pytest.approx(DEFAULT_LIMIT_MPS)
 
 
 @pytest.mark.needs("ground_truth")
-def test_uros_speed_limit_service_sets_persists_and_refuses_above_cap(target: Any,
+def test_uros_speed_limit_service_sets_persists_and_refuses_above_cap(board: Any,
                                                                      uros: Any) -> None:
     assert uros.call("/safety/set_speed_limit", {"limit_mps": 1.5})["success"] is False
     assert uros.call("/safety/get_speed_limit")["limit_mps"] == pytest.approx(1.0)
     assert uros.call("/safety/set_speed_limit", {"limit_mps": 0.8})["success"] is True
     got = uros.call("/safety/get_speed_limit")
     assert got["limit_mps"] == pytest.approx(0.8) and got["hard_cap_mps"] == pytest.approx(1.2)
-    target.actions.power_cycle()
-    target.wait(300)
-    assert safety(target)["speed_limit_mps"] == pytest.approx(0.8)
+    board.actions.power_cycle()
+    board.wait(300)
+    assert safety(board)["speed_limit_mps"] == pytest.approx(0.8)

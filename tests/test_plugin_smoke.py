@@ -45,7 +45,7 @@ def test_suite_tests_through_the_plugin_report_and_no_secret(tmp_path: Path) -> 
             str(ROOT / "suites" / "test_estop_recovery.py::"
                 "test_button_press_estops_after_the_debounce_and_stops_motors"),
             str(ROOT / "suites" / "test_network.py::test_unlisted_identity_never_claims_authority"),
-            f"--target=emu-attach:{ready}", f"--credentials={creds}",
+            f"--rig-target=emu-attach:{ready}", f"--rig-credentials={creds}",
             f"--rig-report-dir={report}", f"--junitxml={report / 'junit.xml'}",
         )
         assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-2000:]
@@ -87,9 +87,9 @@ def test_unknown_requirement_id_is_a_usage_error(tmp_path: Path) -> None:
 
 def test_bad_target_spec_is_a_usage_error(tmp_path: Path) -> None:
     (tmp_path / "test_y.py").write_text("def test_a():\n    pass\n")
-    run = _pytest(str(tmp_path / "test_y.py"), "--target=serial:/dev/x", "--rootdir",
+    run = _pytest(str(tmp_path / "test_y.py"), "--rig-target=serial:/dev/x", "--rootdir",
                   str(tmp_path), cwd=tmp_path)
-    assert run.returncode == 4 and "--target" in run.stderr
+    assert run.returncode == 4 and "--rig-target" in run.stderr
 
 
 def test_tests_needing_what_the_board_lacks_skip_naming_the_capability(tmp_path: Path) -> None:
@@ -98,7 +98,7 @@ def test_tests_needing_what_the_board_lacks_skip_naming_the_capability(tmp_path:
         "def test_a():\n    raise AssertionError\n\n"
         "@pytest.mark.needs('dtls', 'telemetry')\ndef test_b():\n    pass\n"
     )
-    run = _pytest(str(tmp_path / "test_z.py"), "--target=board:uart=/dev/null,host=127.0.0.1",
+    run = _pytest(str(tmp_path / "test_z.py"), "--rig-target=board:uart=/dev/null,host=127.0.0.1",
                   "-rs", "--rootdir", str(tmp_path), cwd=tmp_path)
     assert run.returncode == 0, run.stdout
     assert "1 passed, 1 skipped" in run.stdout, run.stdout

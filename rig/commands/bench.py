@@ -68,11 +68,11 @@ def run_bench(
     run_dir = reports_dir / run_id
     run_dir.mkdir(parents=True, exist_ok=True)
     cmd = [sys.executable, "-m", "pytest", str(suites), "-p", "no:cacheprovider",
-           f"--target={target}", f"--clock={clock}", f"--rig-report-dir={run_dir}",
+           f"--rig-target={target}", f"--rig-clock={clock}", f"--rig-report-dir={run_dir}",
            f"--junitxml={run_dir / 'junit.xml'}", "-o", "junit_family=xunit2",
            "--rootdir", str(root), "-q", "-rfEs"]
     if credentials is not None:
-        cmd += [f"--credentials={credentials}"]
+        cmd += [f"--rig-credentials={credentials}"]
     if workers:
         cmd += ["-n", str(workers)]
     if progress:

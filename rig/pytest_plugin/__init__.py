@@ -29,12 +29,12 @@ PROVISIONED_DEADLINE_S = 60.0
 
 def pytest_addoption(parser: pytest.Parser) -> None:
     group = parser.getgroup("rig", "bench rig targets and reports")
-    group.addoption("--target", dest="rig_target", default="emu",
+    group.addoption("--rig-target", dest="rig_target", default="emu",
                     help="emu (default: start own emulators) | emu-attach:READY_FILE | "
                     "board:uart=/dev/ttyUSB0,host=IP[,rom=PORT][,faults=i2c-1]")
-    group.addoption("--clock", dest="rig_clock", choices=("stepped", "real"), default="stepped",
+    group.addoption("--rig-clock", dest="rig_clock", choices=("stepped", "real"), default="stepped",
                     help="clock of the emulators the plugin starts (default stepped)")
-    group.addoption("--credentials", dest="rig_credentials", default=None,
+    group.addoption("--rig-credentials", dest="rig_credentials", default=None,
                     help="provision-keys credentials JSON for emu-attach/board targets")
     group.addoption("--rig-report-dir", dest="rig_report_dir", default=None,
                     help="write per-test records here and render the report at the end")
@@ -53,7 +53,7 @@ def pytest_configure(config: pytest.Config) -> None:
     kind = spec.partition(":")[0]
     if kind not in ("emu", "emu-attach", "board"):
         raise pytest.UsageError(
-            f"--target {spec!r}: use emu, emu-attach:READY_FILE or board:uart=...,host=..."
+            f"--rig-target {spec!r}: use emu, emu-attach:READY_FILE or board:uart=...,host=..."
         )
     config.stash[PART_KEY] = RunPart(worker=_xdist_worker(config))
 
@@ -254,7 +254,7 @@ def credentials(request: pytest.FixtureRequest, rig_target: Any, rig_workdir: Pa
     if path is None:
         path = rig_workdir / "emu" / "credentials.json"
         if not Path(path).exists():
-            pytest.skip("no credentials: pass --credentials FILE for this target")
+            pytest.skip("no credentials: pass --rig-credentials FILE for this target")
     return load_credentials(path)
 
 
@@ -308,8 +308,9 @@ def drain_clients() -> None:
 
 
 @pytest.fixture
-def target(rig_target: Any, credentials: Any, monkeypatch: pytest.MonkeyPatch) -> Any:
-    """The target, reset to a known baseline before the test (fresh boot, no faults); its
+def board(rig_target: Any, credentials: Any, monkeypatch: pytest.MonkeyPatch) -> Any:
+    """The target (named ``board``, not ``target``: pytest-embedded owns that fixture),
+    brought to a known state by its strategy before the test (fresh boot, no faults); its
     ``wait(ms)`` keeps the test's DTLS clients drained."""
     rig_target.strategy().to_normal(credentials)
     plain_wait = type(rig_target).wait
@@ -328,25 +329,25 @@ def target(rig_target: Any, credentials: Any, monkeypatch: pytest.MonkeyPatch) -
 
 
 @pytest.fixture
-def faults(target: Any) -> Any:
+def faults(board: Any) -> Any:
     """The fault injector: the emulator's bench API, or on a board target the bench host's
     fault board (``bench=HOST:PORT`` or a local ``faults=i2c-N``) and the firmware's test hook.
     What a fault is cleared to after the test is the next test's strategy's job."""
     from rig.target import FAULTS
 
-    if not target.is_emulator and not target.bench_configured:
+    if not board.is_emulator and not board.bench_configured:
         pytest.skip(f"needs {FAULTS!r}: this board target has no bench (add bench=HOST:PORT or "
                     "faults=i2c-N to it)")
-    return target.faults
+    return board.faults
 
 
 @pytest.fixture
-def dtls(target: Any, credentials: Any) -> Iterator[Callable[..., Any]]:
+def dtls(board: Any, credentials: Any) -> Iterator[Callable[..., Any]]:
     """``dtls(identity=None, role=None)``: a connected DTLS control client; closed after."""
     clients: list[Any] = []
 
     def connect(identity: str | None = None, role: str | None = None) -> Any:
-        client = target.dtls_client(credentials, identity=identity, role=role, timeout_s=3.0)
+        client = board.dtls_client(credentials, identity=identity, role=role, timeout_s=3.0)
         clients.append(client)
         _LIVE_CLIENTS.append(client)
         client.connect()
@@ -376,12 +377,12 @@ def unlisted(dtls: Callable[..., Any]) -> Any:
 
 
 @pytest.fixture
-def uros(target: Any) -> Iterator[Any]:
+def uros(board: Any) -> Iterator[Any]:
     """A fresh micro-ROS agent on the target's UART (so no session of an earlier boot lingers),
     with the node's graph up."""
     from rig.pytest_plugin.links import UrosLink
 
-    link = UrosLink.open(target)
+    link = UrosLink.open(board)
     try:
         link.wait_graph()
         yield link
@@ -399,7 +400,7 @@ def _telemetry_session(rig_target: Any) -> Iterator[Any]:
 
 
 @pytest.fixture
-def telemetry(target: Any, _telemetry_session: Any) -> Any:
+def telemetry(board: Any, _telemetry_session: Any) -> Any:
     """The UDP telemetry listener (port 9999 or the emulator's), drained of older datagrams."""
     _telemetry_session.drain()
     return _telemetry_session
@@ -427,20 +428,20 @@ def measure(record: TestRecord) -> Callable[..., Measurement]:
 
 
 @pytest.fixture
-def probe(target: Any, record: TestRecord) -> Callable[..., Any]:
+def probe(board: Any, record: TestRecord) -> Callable[..., Any]:
     """``probe(title)``: a :class:`~rig.pytest_plugin.links.Probe` whose timeline (motor drive
     and safety state against board time) goes into the report."""
     from rig.pytest_plugin.links import Probe
     from rig.target import GROUND_TRUTH
 
-    if GROUND_TRUTH not in target.capabilities:
+    if GROUND_TRUTH not in board.capabilities:
         pytest.skip(f"needs {GROUND_TRUTH!r}: a timeline plots the simulation's motor drive "
-                    f"and safety state, which the {target.kind} target lacks")
+                    f"and safety state, which the {board.kind} target lacks")
 
     def make(title: str, req: str | None = None) -> Probe:
         tl = Timeline(title, req or (record.reqs[0] if record.reqs else None))
         record.timelines.append(tl)
-        made = Probe(target, tl)
+        made = Probe(board, tl)
         made.on_idle = drain_clients  # type: ignore[method-assign]
         return made
 
@@ -451,7 +452,7 @@ def probe(target: Any, record: TestRecord) -> Callable[..., Any]:
 def fresh_emulator(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[Any]:
     """An unprovisioned emulator of its own (provisioning tests)."""
     if str(request.config.getoption("rig_target")) != "emu":
-        pytest.skip("needs an emulator the plugin starts (--target emu)")
+        pytest.skip("needs an emulator the plugin starts (--rig-target emu)")
     emu = spawn_emulator(request.config, tmp_path, provision=False)
     try:
         yield emu
