@@ -114,6 +114,7 @@ def test_dtls_unknown_identity_or_wrong_key_gets_no_session(board: Any, credenti
 
 
 @pytest.mark.req("NET-DTLS")
+@pytest.mark.needs("firmware_internals")  # "no state kept" is read from the network counters
 def test_dtls_client_hello_without_cookie_gets_hello_verify_and_no_state(board: Any) -> None:
     before = board.actions.counters()["net"]
     # a minimal DTLS 1.2 ClientHello record (no cookie): the server must answer with a
@@ -261,16 +262,22 @@ def test_plaintext_datagrams_are_dropped_by_default(board: Any) -> None:
 @pytest.mark.req("NET-UDP")
 def test_telemetry_arrives_on_the_telemetry_port_at_20_hz(board: Any, telemetry: Any,
                                                           measure: Any) -> None:
-    # the network host polls the stream every 5 ms of wall time: give it a look at each
-    # 10 ms board step, then count what 1000 ms of board time produced
+    # the rate is counted against the board's own clock (each datagram's uptime_us), so it is
+    # the same figure on a stepped emulator and on a board on the wall clock, where the host's
+    # sleeps between reads would otherwise count as board time. The network host polls the
+    # stream every 5 ms of wall time: give it a look at each 10 ms board step.
     telemetry.drain()
-    got = 0
-    for _ in range(100):
+    stamps: list[int] = []
+    for _ in range(400):  # bounded: 4 s of board time at most
         board.wait(10)
         time.sleep(0.007)
-        while telemetry.receive(timeout_s=0.0005) is not None:
-            got += 1
-    rate = got / 1.0
+        while (message := telemetry.receive(timeout_s=0.0005)) is not None:
+            stamps.append(int(message.uptime_us))
+        if len(stamps) > 1 and stamps[-1] - stamps[0] >= 1_000_000:
+            break
+    assert len(stamps) > 1, "no telemetry arrived"
+    span_s = (stamps[-1] - stamps[0]) / 1e6
+    rate = (len(stamps) - 1) / span_s
     measure("telemetry datagrams per second of board time", rate, 20, "Hz", 2)
     assert 18 <= rate <= 22
 
