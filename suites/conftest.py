@@ -117,7 +117,8 @@ def plain_emulator(request: pytest.FixtureRequest, tmp_path_factory: pytest.Temp
     """An emulator built with CONFIG_ROBOT_ALLOW_PLAINTEXT_CTRL=y and no allow-list (with one,
     plaintext peers can never claim authority)."""
     if str(request.config.getoption("rig_target")) != "emu":
-        pytest.skip("the plaintext build is an emulator the plugin starts (--rig-target emu)")
+        pytest.skip("needs an emulator the plugin starts (--rig-target emu): the plaintext "
+                    "build is a second firmware image, not this target")
     folder = tmp_path_factory.mktemp("plain")
     emu = spawn_emulator(request.config, folder, ["CONFIG_ROBOT_ALLOW_PLAINTEXT_CTRL=y"],
                          operators=())

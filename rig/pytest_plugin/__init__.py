@@ -452,7 +452,8 @@ def probe(board: Any, record: TestRecord) -> Callable[..., Any]:
 def fresh_emulator(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[Any]:
     """An unprovisioned emulator of its own (provisioning tests)."""
     if str(request.config.getoption("rig_target")) != "emu":
-        pytest.skip("needs an emulator the plugin starts (--rig-target emu)")
+        pytest.skip("needs an emulator the plugin starts (--rig-target emu): an "
+                    "unprovisioned board of the test's own")
     emu = spawn_emulator(request.config, tmp_path, provision=False)
     try:
         yield emu
