@@ -27,6 +27,15 @@ def drive(target: Any) -> float:
     return motor_drive(target.ground_truth())
 
 
+def driven(target: Any) -> bool:
+    """Whether the bench sees a motor driven: the motor supply present and a motor terminal
+    sense reading forward or reverse (target.instruments(); a bench resolves drives above
+    rig.target.DIRECTION_SENSE_MIN_DUTY), the same reading on an emulator and a board."""
+    senses = target.instruments().senses()
+    return bool(senses["motor_supply"]) and any(
+        d != "stopped" for d in senses["motors"].values())
+
+
 def safety(target: Any) -> dict[str, Any]:
     gt = target.ground_truth()
     value: dict[str, Any] = gt["safety"]

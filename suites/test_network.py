@@ -15,6 +15,7 @@ from suites.conftest import (
     CONTROL_PERIOD_MS,
     board_time_when,
     drive,
+    driven,
     now_us,
     state,
     uros_cmd_vel,
@@ -97,7 +98,7 @@ def test_dtls_non_gcm_cipher_suites_are_refused(board: Any, credentials: Any,
 
 @pytest.mark.req("NET-DTLS")
 @pytest.mark.parametrize("who", ["unknown identity", "wrong key"])
-@pytest.mark.needs("ground_truth")
+@pytest.mark.needs("instruments")
 def test_dtls_unknown_identity_or_wrong_key_gets_no_session(board: Any, credentials: Any,
                                                             who: str) -> None:
     good = credentials.choose("op-alice")
@@ -110,7 +111,7 @@ def test_dtls_unknown_identity_or_wrong_key_gets_no_session(board: Any, credenti
     finally:
         client.close()
     board.wait(20)
-    assert drive(board) == 0
+    assert not driven(board)
 
 
 @pytest.mark.req("NET-DTLS")
@@ -222,15 +223,17 @@ def test_soft_stop_from_a_non_holder_is_obeyed(board: Any, operator: Any,
 
 
 @pytest.mark.req("NET-ALLOWLIST")
-@pytest.mark.needs("ground_truth")
+@pytest.mark.needs("instruments")
 def test_unlisted_identity_never_claims_authority(board: Any, unlisted: Any,
                                                   operator: Any) -> None:
     reply = unlisted.velocity(0.3)
     assert reply.result == ResultCode.NOT_OPERATOR
     assert unlisted.set_speed_limit(0.5).result == ResultCode.NOT_OPERATOR
     board.wait(20)
-    assert drive(board) == 0
+    assert not driven(board)
     assert operator.velocity(0.3).result == ResultCode.ACCEPTED  # a listed one claims
+    board.wait(20)
+    assert driven(board)  # and the same senses see its drive
 
 
 @pytest.mark.req("NET-ALLOWLIST")
