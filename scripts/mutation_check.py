@@ -73,7 +73,7 @@ MUTATIONS: tuple[Mutation, ...] = (
     M("SAFE-CLAMP", "logic", "no clamp", CLAMP,
       "    if max_rim_speed_mps(twist, geometry) <= speed_limit_mps:", "    if True:"),
     M("SAFE-CLAMP", "logic", "hard cap not enforced", CLAMP,
-      "    if speed_limit_mps > HARD_SPEED_CAP_MPS:", "    if False:"),
+      "    if speed_limit_mps > HARD_SPEED_CAP_MPS + SPEED_CAP_F32_SLACK_MPS:", "    if False:"),
     # SAFE-ESTOP
     M("SAFE-ESTOP", "shorter", "debounce 30 ms", CONFIG,
       "estop_debounce_us: int = 50 * US_PER_MS", "estop_debounce_us: int = 30 * US_PER_MS"),

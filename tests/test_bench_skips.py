@@ -1,0 +1,56 @@
+"""``rig bench``'s end of run: every skip listed with its reason, a run with more than 10%
+skipped refused unless --allow-skips, failures always refused (run_bench faked)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import pytest
+from click.testing import CliRunner
+
+from rig.commands import bench as bench_cmd
+from rig.report.render import RequirementRow, RunSummary
+
+
+def _run(tmp_path: Path, passed: int, skipped: int, failed: int = 0) -> bench_cmd.BenchRun:
+    records: list[dict[str, Any]] = (
+        [{"nodeid": f"suites/test_a.py::test_p{i}", "outcome": "passed", "reqs": ["SAFE-CLAMP"]}
+         for i in range(passed)]
+        + [{"nodeid": f"suites/test_a.py::test_s{i}", "outcome": "skipped", "reqs": ["SAFE-CLAMP"],
+            "skip_reason": f"Skipped: needs 'ground_truth' ({i})"} for i in range(skipped)]
+        + [{"nodeid": f"suites/test_a.py::test_f{i}", "outcome": "failed", "reqs": ["SAFE-CLAMP"]}
+           for i in range(failed)]
+    )
+    counts: dict[str, int] = {}
+    for r in records:
+        counts[r["outcome"]] = counts.get(r["outcome"], 0) + 1
+    verdict = "FAIL" if failed else ("PARTIAL" if skipped else "PASS")
+    rows = [RequirementRow("SAFE-CLAMP", "clamp", verdict, records, [])]
+    return bench_cmd.BenchRun(tmp_path, RunSummary("r1", {}, rows, records, counts, 1.0), 1.0, 0)
+
+
+@pytest.mark.parametrize(("passed", "skipped", "failed", "args", "code", "said"), [
+    (10, 1, 0, [], 0, "only partly proven"),  # 9% skipped: passes, says it
+    (8, 2, 0, [], 1, "20% of the suite tests skipped (more than 10%)"),
+    (8, 2, 0, ["--allow-skips"], 0, "accepted: --allow-skips"),
+    (8, 0, 1, ["--allow-skips"], 1, "failed tests: 1"),
+])
+def test_skips_are_listed_and_too_many_refused(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, passed: int, skipped: int, failed: int,
+    args: list[str], code: int, said: str,
+) -> None:
+    run = _run(tmp_path, passed, skipped, failed)
+    monkeypatch.setattr(bench_cmd, "run_bench", lambda *a, **k: run)
+    result = CliRunner().invoke(bench_cmd.bench, ["--target", "emu", *args])
+    # a UserError is the rig CLI's one-line error (rig.cli prints it and exits 1)
+    out = result.output + (str(result.exception) if result.exception else "")
+    assert result.exit_code == code, out
+    assert said in out.replace("\n", " ")
+    for i in range(skipped):
+        assert f"suites/test_a.py::test_s{i}: Skipped: needs 'ground_truth' ({i})" in out
+
+
+def test_a_board_target_needs_credentials(tmp_path: Path) -> None:
+    result = CliRunner().invoke(bench_cmd.bench, ["--target", "board:uart=/dev/null,host=h"])
+    assert result.exit_code != 0 and "--credentials FILE" in str(result.exception)
