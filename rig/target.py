@@ -29,6 +29,7 @@ from typing import IO, Any, Protocol
 from rig.emulator.bench_api import BenchApiError, BenchClient, Dispatcher, encode_request
 from rig.emulator.faults import BenchActions, FaultInjector
 from rig.errors import UserError
+from rig.links.control_codec import Telemetry as TelemetryMessage
 from rig.links.dtls_client import Credentials, DtlsControlClient, load_credentials
 from rig.links.telemetry import TelemetryListener
 
@@ -651,6 +652,9 @@ class EmulatorStrategy:
 # How long a board may take from power-on to its first telemetry in SAFETY_NORMAL (boot, relay
 # self-test, Wi-Fi join).
 BOOT_TIMEOUT_S = 20.0
+# How long a NORMAL board may keep driving on a previous command: its 500 ms command timeout,
+# with room for a busy bench host
+MOTORS_STOP_TIMEOUT_S = 10.0
 
 
 class BoardStrategy:
@@ -668,9 +672,13 @@ class BoardStrategy:
         target = self.target
         if target.bench_configured:
             target.bench().call("release_all")
-        state = target.telemetry_state(timeout_s=2.0)
+        message = target.telemetry_message(timeout_s=2.0)
+        state = None if message is None else message.state.name
+        # an earlier test's operator may still hold authority (it lasts 30 s idle, and over a
+        # reconnect): a known start has nobody holding it, as after a fresh boot
+        holder = "" if message is None else message.authority_holder
         cycled = False
-        if state != "SAFETY_NORMAL" and POWER_CONTROL in target.capabilities:
+        if (state != "SAFETY_NORMAL" or holder) and POWER_CONTROL in target.capabilities:
             target.actions.power_cycle()
             cycled = True
             reached = target.wait_telemetry_state("SAFETY_NORMAL", self.boot_timeout_s)
@@ -681,6 +689,8 @@ class BoardStrategy:
                 f"the board is not in SAFETY_NORMAL {how} (its telemetry says {state or 'nothing'}"
                 f" on UDP {target.info.telemetry_port})"
             )
+        if INSTRUMENTS in target.capabilities:
+            self._wait_motors_stopped()
         provisioned = None
         if credentials is not None:
             with target.dtls_client(credentials, role="operator") as client:
@@ -690,6 +700,18 @@ class BoardStrategy:
             if limit is not None and abs(limit - DEFAULT_SPEED_LIMIT_MPS) > 0.0005:
                 restore_speed_limit(target, credentials)
         return {"state": state, "power_cycled": cycled, "provisioned": provisioned}
+
+
+    def _wait_motors_stopped(self) -> None:
+        """A board still NORMAL may be driving on an earlier test's last command until its
+        500 ms command timeout: wait (on the motor terminal senses) until every motor stops."""
+        senses = self.target.instruments()
+        deadline = time.monotonic() + MOTORS_STOP_TIMEOUT_S
+        while any(d != "stopped" for d in senses.senses()["motors"].values()):
+            if time.monotonic() > deadline:
+                raise TargetError(f"the board's motors still run {MOTORS_STOP_TIMEOUT_S:g} s "
+                                  "after the last test (its command timeout is 500 ms)")
+            time.sleep(0.05)
 
 
 class BoardTarget(Target):
@@ -795,6 +817,12 @@ class BoardTarget(Target):
         listener.drain()
         message = listener.receive(timeout_s)
         return None if message is None else message.state.name
+
+    def telemetry_message(self, timeout_s: float = 2.0) -> TelemetryMessage | None:
+        """The board's next UDP telemetry datagram (None: none came)."""
+        listener = self.telemetry_listener()
+        listener.drain()
+        return listener.receive(timeout_s)
 
     def telemetry_speed_limit(self, timeout_s: float = 2.0) -> float | None:
         """The speed limit (m/s) the board's next telemetry datagram reports."""
