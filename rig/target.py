@@ -29,6 +29,7 @@ from typing import IO, Any, Protocol
 from rig.emulator.bench_api import BenchApiError, BenchClient, Dispatcher, encode_request
 from rig.emulator.faults import BenchActions, FaultInjector
 from rig.errors import UserError
+from rig.links.control_codec import Telemetry as TelemetryMessage
 from rig.links.dtls_client import Credentials, DtlsControlClient, load_credentials
 from rig.links.telemetry import TelemetryListener
 
@@ -602,9 +603,22 @@ class Strategy(Protocol):
     def to_normal(self, credentials: Credentials | None = None) -> dict[str, Any]: ...
 
 
+# the speed limit every start is brought back to (docs/safety.md's default)
+DEFAULT_SPEED_LIMIT_MPS = 1.0
+
+
+def restore_speed_limit(target: Target, credentials: Credentials) -> None:
+    """Set the default speed limit as an operator over DTLS (it persists in NVS)."""
+    with target.dtls_client(credentials, role="operator") as client:
+        client.connect()
+        client.set_speed_limit(DEFAULT_SPEED_LIMIT_MPS)
+        client.release()
+
+
 class EmulatorStrategy:
     """An emulator to a known state through its bench API: no faults, button up, no relay
-    history, a fresh boot in SAFETY_NORMAL."""
+    history, a fresh boot in SAFETY_NORMAL at the default speed limit (set with the
+    credentials, when given, if an earlier test changed it)."""
 
     def __init__(self, target: Target) -> None:
         self.target = target
@@ -623,7 +637,13 @@ class EmulatorStrategy:
             actions.service_relay()
         actions.power_cycle()
         target.wait(300)
-        state = (actions.ground_truth().get("safety") or {}).get("state")
+        safety = actions.ground_truth().get("safety") or {}
+        if safety.get("speed_limit_mps") != DEFAULT_SPEED_LIMIT_MPS and credentials is not None:
+            restore_speed_limit(target, credentials)
+            actions.power_cycle()
+            target.wait(300)
+            safety = actions.ground_truth().get("safety") or {}
+        state = safety.get("state")
         if state != "SAFETY_NORMAL":
             raise TargetError(f"could not bring the emulator to SAFETY_NORMAL (it is {state})")
         return {"state": state, "power_cycled": True, "provisioned": gt["provisioned"]}
@@ -632,13 +652,17 @@ class EmulatorStrategy:
 # How long a board may take from power-on to its first telemetry in SAFETY_NORMAL (boot, relay
 # self-test, Wi-Fi join).
 BOOT_TIMEOUT_S = 20.0
+# How long a NORMAL board may keep driving on a previous command: its 500 ms command timeout,
+# with room for a busy bench host
+MOTORS_STOP_TIMEOUT_S = 10.0
 
 
 class BoardStrategy:
     """A real board to a known state through the bench host and the board's own channels:
     every fault output released, then (if it is not already NORMAL) a power cycle, then the
     board's telemetry must say SAFETY_NORMAL, and with credentials a DTLS handshake must work
-    (it is provisioned with them)."""
+    (it is provisioned with them) and the speed limit its telemetry reports is put back to the
+    default if a test changed it."""
 
     def __init__(self, target: BoardTarget, boot_timeout_s: float = BOOT_TIMEOUT_S) -> None:
         self.target = target
@@ -648,9 +672,13 @@ class BoardStrategy:
         target = self.target
         if target.bench_configured:
             target.bench().call("release_all")
-        state = target.telemetry_state(timeout_s=2.0)
+        message = target.telemetry_message(timeout_s=2.0)
+        state = None if message is None else message.state.name
+        # an earlier test's operator may still hold authority (it lasts 30 s idle, and over a
+        # reconnect): a known start has nobody holding it, as after a fresh boot
+        holder = "" if message is None else message.authority_holder
         cycled = False
-        if state != "SAFETY_NORMAL" and POWER_CONTROL in target.capabilities:
+        if (state != "SAFETY_NORMAL" or holder) and POWER_CONTROL in target.capabilities:
             target.actions.power_cycle()
             cycled = True
             reached = target.wait_telemetry_state("SAFETY_NORMAL", self.boot_timeout_s)
@@ -661,12 +689,29 @@ class BoardStrategy:
                 f"the board is not in SAFETY_NORMAL {how} (its telemetry says {state or 'nothing'}"
                 f" on UDP {target.info.telemetry_port})"
             )
+        if INSTRUMENTS in target.capabilities:
+            self._wait_motors_stopped()
         provisioned = None
         if credentials is not None:
             with target.dtls_client(credentials, role="operator") as client:
                 client.connect()
                 provisioned = True
+            limit = target.telemetry_speed_limit()
+            if limit is not None and abs(limit - DEFAULT_SPEED_LIMIT_MPS) > 0.0005:
+                restore_speed_limit(target, credentials)
         return {"state": state, "power_cycled": cycled, "provisioned": provisioned}
+
+
+    def _wait_motors_stopped(self) -> None:
+        """A board still NORMAL may be driving on an earlier test's last command until its
+        500 ms command timeout: wait (on the motor terminal senses) until every motor stops."""
+        senses = self.target.instruments()
+        deadline = time.monotonic() + MOTORS_STOP_TIMEOUT_S
+        while any(d != "stopped" for d in senses.senses()["motors"].values()):
+            if time.monotonic() > deadline:
+                raise TargetError(f"the board's motors still run {MOTORS_STOP_TIMEOUT_S:g} s "
+                                  "after the last test (its command timeout is 500 ms)")
+            time.sleep(0.05)
 
 
 class BoardTarget(Target):
@@ -772,6 +817,19 @@ class BoardTarget(Target):
         listener.drain()
         message = listener.receive(timeout_s)
         return None if message is None else message.state.name
+
+    def telemetry_message(self, timeout_s: float = 2.0) -> TelemetryMessage | None:
+        """The board's next UDP telemetry datagram (None: none came)."""
+        listener = self.telemetry_listener()
+        listener.drain()
+        return listener.receive(timeout_s)
+
+    def telemetry_speed_limit(self, timeout_s: float = 2.0) -> float | None:
+        """The speed limit (m/s) the board's next telemetry datagram reports."""
+        listener = self.telemetry_listener()
+        listener.drain()
+        message = listener.receive(timeout_s)
+        return None if message is None else float(message.speed_limit_mps)
 
     def wait_telemetry_state(self, state: str, timeout_s: float) -> str | None:
         """Listen to telemetry until it reports ``state``; None if it did not in time."""
