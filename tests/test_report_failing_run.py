@@ -17,15 +17,15 @@ FAILING = '''
 import pytest
 
 @pytest.mark.req("SAFE-ESTOP")
-def test_press_then_fail(target, telemetry):
-    target.actions.estop_press()
-    target.wait(300)
+def test_press_then_fail(board, telemetry):
+    board.actions.estop_press()
+    board.wait(300)
     assert telemetry.receive(timeout_s=30.0) is not None
     assert False, "deliberate failure after an E-stop"
 
 @pytest.mark.req("SAFE-CLAMP")
-def test_passes(target):
-    target.wait(20)
+def test_passes(board):
+    board.wait(20)
 '''
 
 
@@ -35,7 +35,7 @@ def test_a_failing_test_keeps_its_logs_linked_from_the_report(tmp_path: Path) ->
     report = tmp_path / "report"
     run = subprocess.run(
         [sys.executable, "-m", "pytest", "-p", "no:cacheprovider", "-p", "no:xdist",
-         "--rootdir", str(tmp_path), "test_fail.py", "--target=emu",
+         "--rootdir", str(tmp_path), "test_fail.py", "--rig-target=emu",
          f"--rig-report-dir={report}"],
         cwd=tmp_path, capture_output=True, text=True, timeout=280)
     assert run.returncode == 1, run.stdout[-3000:] + run.stderr[-2000:]
