@@ -22,6 +22,7 @@ COMMANDS: dict[str, str] = {
     "sim-demo": "rig.commands.sim_demo:sim_demo",
     "rom-server": "rig.commands.rom_server:rom_server",
     "emulate": "rig.commands.emulate:emulate",
+    "companion": "rig.commands.companion:companion",
     "fault": "rig.commands.fault:fault",
     "bench-io": "rig.commands.bench_io:bench_io",
     "send": "rig.commands.send:send",

@@ -14,7 +14,7 @@ import click
 
 from firmware_ref.config import ConfigError, FirmwareConfig
 from provisioning.identity import MacAddress
-from rig.emulator.board import EmulatorError, EmulatorOptions, PortPlan
+from rig.emulator.board import BoardService, EmulatorError, EmulatorOptions, PortPlan
 from rig.errors import UsageError, UserError
 from rig.sdkconfig import load_options
 
@@ -49,6 +49,13 @@ PORT = click.IntRange(0, 65535)
               help="Dress rehearsal of a real bench: no emulator bench API; a bench host with "
                    "exactly a real one's ops (docs/bench-host.md) on a simulated fault and "
                    "instrument board; the ready line adds board_target. Real clock only.")
+@click.option("--companion", is_flag=True,
+              help="Also run the companion (micro-ROS agent on this UART + rosbridge "
+                   "WebSocket, docs/companion.md); the ready line adds rosbridge.")
+@click.option("--companion-port", type=PORT,
+              help="rosbridge port (default 9090; with --port-base: free for 0, else N+5).")
+@click.option("--companion-auth-file", type=click.Path(dir_okay=False, path_type=Path),
+              help="Require rosbridge's auth op with the secret in this 0600 file.")
 @click.option("-v", "--verbose", is_flag=True, help="Log every safety transition to stderr.")
 def emulate(
     state_dir: Path,
@@ -66,6 +73,9 @@ def emulate(
     seed: int,
     wifi_aps: Path | None,
     as_board: bool,
+    companion: bool,
+    companion_port: int | None,
+    companion_auth_file: Path | None,
     verbose: bool,
 ) -> None:
     """Run the reference firmware on the simulated board until stopped.
@@ -96,18 +106,34 @@ def emulate(
         from rig.emulator.wifi_service import WifiService
 
         wifi = WifiService.from_files(wifi_aps, load_options(sdkconfig), seed)
+        services: list[BoardService] = [*default_services(), wifi]
+        if companion:
+            services.append(companion_service(port_base, companion_port, companion_auth_file))
         if as_board:
             from rig.bench_host.rehearsal import run_as_board
 
-            status = run_as_board(options, services=[*default_services(), wifi])
+            status = run_as_board(options, services=services)
         else:
-            status = run_emulator(options, services=[*default_services(), wifi])
+            status = run_emulator(options, services=services)
     except KeyboardInterrupt:
         # Ctrl-C before the board was up (run_emulator handles it from then on): nothing
         # ran, so nothing is lost; a clean stop, not click's "Aborted!"
         print("interrupted before the emulated board was up; stopped", file=sys.stderr)
         status = 0
     sys.exit(status)
+
+
+def companion_service(
+    port_base: int | None, port: int | None, auth_file: Path | None
+) -> BoardService:
+    """The companion beside the board, on the port the options give."""
+    from rig.commands.companion import read_auth_secret
+    from rig.companion.emulated import CompanionService
+    from rig.companion.server import DEFAULT_PORT
+
+    if port is None:
+        port = DEFAULT_PORT if port_base is None else (0 if port_base == 0 else port_base + 5)
+    return CompanionService(port=port, auth_secret=read_auth_secret(auth_file))
 
 
 def build_options(

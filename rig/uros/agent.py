@@ -562,6 +562,7 @@ class BackgroundAgent:
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="uros-agent", daemon=True)
         self._latest: dict[str, tuple[float, dict[str, Any]]] = {}
+        self._sample_listeners: list[Callable[[str, dict[str, Any]], None]] = []
         self.error: BaseException | None = None
         agent.add_listener(self._on_event)
 
@@ -599,7 +600,18 @@ class BackgroundAgent:
             sample = mt.decode(event.data)
         except (MessageValueError, ValueError):
             return
-        self._latest[ros_name_from_topic(event.topic_name)] = (time.monotonic(), sample)
+        name = ros_name_from_topic(event.topic_name)
+        self._latest[name] = (time.monotonic(), sample)
+        for listener in list(self._sample_listeners):
+            listener(name, sample)
+
+    def add_sample_listener(
+        self, listener: Callable[[str, dict[str, Any]], None]
+    ) -> Callable[[], None]:
+        """Call ``listener(ros_topic, sample)`` on the agent's thread with every decoded
+        sample the client writes (the companion forwards them); returns its remover."""
+        self._sample_listeners.append(listener)
+        return lambda: self._sample_listeners.remove(listener)
 
     def latest(self, ros_topic: str) -> tuple[float, dict[str, Any]] | None:
         """(monotonic time it arrived, decoded sample) of the newest sample, or None."""
@@ -623,6 +635,10 @@ class BackgroundAgent:
     def topics(self) -> list[TopicEntry]:
         with self._lock:
             return self.agent.topics()
+
+    def services(self) -> list[ServiceEntry]:
+        with self._lock:
+            return self.agent.services()
 
     def publish(self, ros_topic: str, value: Mapping[str, Any], timeout_s: float = 1.0) -> int:
         with self._lock:
