@@ -52,6 +52,7 @@ UDP = "firmware_ref/net/udp_plain.py"
 NVS_SETTINGS = "firmware_ref/nvs/settings_store.py"
 UROS_NODE = "firmware_ref/uros/node.py"
 WIFI_MANAGER = "firmware_ref/wifi/manager.py"
+ROSBRIDGE = "rig/companion/rosbridge.py"
 PROV_KEYS = "provisioning/keys.py"
 PROV_IDENTITY = "provisioning/identity.py"
 PROV_IMAGE = "provisioning/image.py"
@@ -163,6 +164,12 @@ MUTATIONS: tuple[Mutation, ...] = (
       "        if not self.allow_plaintext_ctrl:", "        if False:"),
     M("NET-UDP", "shorter", "telemetry period 40 ms (25 Hz)", KCONFIG,
       "range 1 100\n        default 20\n", "range 1 100\n        default 25\n"),
+    # NET-ROSBRIDGE
+    M("NET-ROSBRIDGE", "logic", "rosbridge auth secret ignored", ROSBRIDGE,
+      "        self.authenticated = auth_secret is None\n",
+      "        self.authenticated = True\n"),
+    M("NET-ROSBRIDGE", "logic", "board samples not forwarded to subscribers", ROSBRIDGE,
+      "        sub.queue.append(dict(value))\n", "        pass\n"),
     # PROV-PSK
     M("PROV-PSK", "shorter", "15-byte key accepted", PROV_KEYS,
       "MIN_KEY_BYTES = 16", "MIN_KEY_BYTES = 15"),

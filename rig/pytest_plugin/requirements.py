@@ -27,6 +27,8 @@ REQUIREMENTS: dict[str, str] = {
     "NET-ALLOWLIST": "only allow-listed PSK identities may claim authority",
     "NET-UDP": "telemetry out on 9999; 8888 dropped unless plaintext enabled, then still "
     "safety-limited",
+    "NET-ROSBRIDGE": "rosbridge on the companion (port 9090, no auth by default): same clamp, "
+    "timeout and E-stop as every channel",
     "PROV-PSK": "identity robot-<MAC>, key >= 16 random bytes in NVS security/dtls_psk; "
     "rotation = re-provision",
     "PROV-WIFI": "wifi namespace credentials; captive portal AP on first boot",

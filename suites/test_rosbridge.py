@@ -1,0 +1,194 @@
+"""NET-ROSBRIDGE, the fourth channel: a rosbridge client of the companion (micro-ROS agent on
+the board's UART plus the rosbridge WebSocket) gets the same safety as every other channel:
+/cmd_vel clamped at the motors, the 500 ms cmd_vel timeout when it stops publishing or its
+socket drops, E-stop state changes delivered to its subscription, and with the optional auth
+on, nothing moves before a valid MAC."""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable, Iterator
+from typing import Any
+
+import pytest
+from websockets.sync.client import ClientConnection, connect
+
+from rig.companion.rosbridge import auth_mac
+from rig.companion.server import CompanionThread
+from rig.uros.agent import DEFAULT_BAUD
+from suites.conftest import (
+    CMD_COUNTERS,
+    CONTROL_PERIOD_MS,
+    DEFAULT_LIMIT_MPS,
+    FULL_DUTY_RIM_MPS,
+    board_time_when,
+    drive,
+    now_us,
+    safety,
+)
+
+pytestmark = [pytest.mark.req("NET-ROSBRIDGE"), pytest.mark.needs_uart]
+CMD_VEL_TIMEOUT_MS = 500.0
+DEADLINE_S = 30.0  # wall time for anything that crosses the pty on a busy host
+SECRET = "bench-shared-secret"
+
+
+class Bridge:
+    """A plain rosbridge client (JSON over a WebSocket) that keeps board time moving while
+    it waits, as a browser's messages arrive while the robot's clock runs."""
+
+    def __init__(self, target: Any, url: str) -> None:
+        self.target = target
+        self.ws: ClientConnection = connect(url, open_timeout=DEADLINE_S, proxy=None,
+                                            legacy=True)
+        self.inbox: list[dict[str, Any]] = []
+
+    def send(self, **msg: Any) -> None:
+        self.ws.send(json.dumps(msg))
+
+    def _read(self) -> None:
+        try:
+            frame = self.ws.recv(timeout=0.002)
+        except TimeoutError:
+            return
+        self.inbox.append(json.loads(frame))
+
+    def until(self, done: Callable[[], bool], what: str) -> None:
+        deadline = time.monotonic() + DEADLINE_S
+        while not done():
+            if time.monotonic() > deadline:
+                raise AssertionError(f"{what} within {DEADLINE_S:g} s")
+            self._read()
+            self.target.wait(5)
+
+    def take(self, op: str, what: str, **match: Any) -> dict[str, Any]:
+        def found() -> dict[str, Any] | None:
+            return next((m for m in self.inbox if m.get("op") == op
+                         and all(m.get(k) == v for k, v in match.items())), None)
+
+        self.until(lambda: found() is not None, f"no {what}")
+        got = found()
+        assert got is not None
+        self.inbox.remove(got)
+        return got
+
+    def call(self, service: str, **args: Any) -> dict[str, Any]:
+        call_id = f"call:{service}:{time.monotonic_ns()}"
+        self.send(op="call_service", id=call_id, service=service, args=args)
+        return self.take("service_response", f"reply from {service}", id=call_id)
+
+    def wait_graph(self) -> None:
+        def ready() -> bool:
+            topics = self.call("/rosapi/topics")["values"]["topics"]
+            return "/cmd_vel" in topics and "/emergency_stop_state" in topics
+
+        self.until(ready, "the board's graph did not reach the companion")
+
+    def cmd_vel(self, vx: float) -> int:
+        """One /cmd_vel over rosbridge; steps board time until the firmware took it and
+        returns the board time it did (known to one 5 ms step)."""
+
+        def taken() -> int:
+            counters = safety(self.target)["counters"]
+            return sum(int(counters[k]) for k in CMD_COUNTERS)
+
+        before = taken()
+        self.send(op="publish", topic="/cmd_vel", msg={"linear": {"x": vx}})
+        self.until(lambda: taken() != before, "the rosbridge /cmd_vel never reached the firmware")
+        return now_us(self.target)
+
+    def close(self) -> None:
+        self.ws.close()
+
+
+def _companion(target: Any, auth_secret: str | None = None) -> Iterator[tuple[Bridge, Any]]:
+    thread = CompanionThread(target.info.uart, DEFAULT_BAUD, auth_secret=auth_secret)
+    url = thread.start()
+    bridge = Bridge(target, url)
+    try:
+        yield bridge, thread
+    finally:
+        bridge.close()
+        thread.stop()
+
+
+@pytest.fixture
+def bridge(target: Any) -> Iterator[Bridge]:
+    for b, _ in _companion(target):
+        b.wait_graph()
+        yield b
+
+
+@pytest.mark.req("SAFE-CLAMP")
+def test_rosbridge_cmd_vel_above_limit_is_clamped(target: Any, bridge: Bridge,
+                                                  measure: Any) -> None:
+    bridge.cmd_vel(3.0)
+    target.wait(20)
+    rim = drive(target) * FULL_DUTY_RIM_MPS
+    measure("rosbridge rim speed for a 3.0 m/s /cmd_vel", rim, DEFAULT_LIMIT_MPS, "m/s", 0.005)
+    assert rim == pytest.approx(DEFAULT_LIMIT_MPS, abs=0.005)
+
+
+def _stopped_after(target: Any, t_cmd: int) -> float:
+    target.wait(CMD_VEL_TIMEOUT_MS - 20)
+    assert drive(target) > 0, "motors stopped before the cmd_vel timeout"
+    waited = board_time_when(target, lambda: drive(target) == 0, t_cmd, CMD_VEL_TIMEOUT_MS + 80)
+    assert waited is not None, "motors still running 580 ms after the last /cmd_vel"
+    return waited
+
+
+@pytest.mark.req("SAFE-CMDVEL-TIMEOUT")
+def test_rosbridge_client_that_stops_publishing_stops_the_robot(
+    target: Any, bridge: Bridge, measure: Any
+) -> None:
+    t_cmd = bridge.cmd_vel(0.4)
+    waited = _stopped_after(target, t_cmd)
+    measure("last rosbridge /cmd_vel -> motors stopped", waited, CMD_VEL_TIMEOUT_MS, "ms",
+            CONTROL_PERIOD_MS + 5)
+    assert CMD_VEL_TIMEOUT_MS - 5 <= waited <= CMD_VEL_TIMEOUT_MS + CONTROL_PERIOD_MS
+
+
+@pytest.mark.req("SAFE-CMDVEL-TIMEOUT")
+def test_rosbridge_socket_drop_stops_the_robot(target: Any, bridge: Bridge) -> None:
+    t_cmd = bridge.cmd_vel(0.4)
+    bridge.ws.socket.close()  # the browser tab dies: no close handshake
+    waited = _stopped_after(target, t_cmd)
+    assert CMD_VEL_TIMEOUT_MS - 5 <= waited <= CMD_VEL_TIMEOUT_MS + CONTROL_PERIOD_MS
+
+
+@pytest.mark.req("SAFE-ESTOP")
+def test_estop_state_changes_reach_a_rosbridge_subscriber(target: Any, bridge: Bridge) -> None:
+    bridge.send(op="subscribe", id="estop", topic="/emergency_stop_state")
+    first = bridge.take("publish", "E-stop state sample", topic="/emergency_stop_state")
+    assert first["msg"] == {"data": False}
+    target.actions.estop_press()
+    try:
+        bridge.until(lambda: any(m.get("msg") == {"data": True} for m in bridge.inbox),
+                     "no E-stop state true after the button press")
+    finally:
+        target.actions.estop_release()
+    target.wait(100)  # the button's debounce sees it up
+    bridge.inbox.clear()
+    # the release armed the recovery: the confirm over rosbridge completes it, and the
+    # subscriber sees the state clear
+    assert bridge.call("/safety/confirm_reset")["values"]["success"] is True
+    bridge.until(lambda: any(m.get("msg") == {"data": False} for m in bridge.inbox),
+                 "no E-stop state false after the recovery")
+
+
+def test_with_auth_on_nothing_moves_before_a_valid_mac(target: Any) -> None:
+    for b, _ in _companion(target, auth_secret=SECRET):
+        b.send(op="publish", id="early", topic="/cmd_vel", msg={"linear": {"x": 0.4}})
+        refused = b.take("status", "refusal of the unauthenticated publish", id="early")
+        assert "authenticate first" in refused["msg"]
+        target.wait(50)
+        assert drive(target) == 0
+        now = int(time.time())
+        mac = auth_mac(SECRET, "client", "companion", "r1", now, "user", now + 60)
+        b.send(op="auth", mac=mac, client="client", dest="companion", rand="r1", t=now,
+               level="user", end=now + 60)
+        b.wait_graph()
+        b.cmd_vel(0.4)
+        target.wait(20)
+        assert drive(target) > 0
