@@ -113,7 +113,8 @@ def test_bad_input_gets_a_status_naming_the_problem(raw: str, words: str) -> Non
 
 
 def test_a_huge_frame_is_refused_unread() -> None:
-    big = json.dumps({"op": "publish", "topic": "/cmd_vel", "msg": {}, "pad": "x" * MAX_FRAME_BYTES})
+    pad = "x" * MAX_FRAME_BYTES
+    big = json.dumps({"op": "publish", "topic": "/cmd_vel", "msg": {}, "pad": pad})
     assert "limit is" in status(client().receive(big, 0))
     assert "binary frame" in status(client().receive(b"\xff\xfe", 0))
 
@@ -244,6 +245,10 @@ def test_set_level_filters_statuses() -> None:
     assert send(c, {"op": "teleport"}) == []
 
 
+def authenticated(c: RosbridgeClient) -> bool:
+    return c.authenticated
+
+
 def test_auth_is_required_when_a_secret_is_set() -> None:
     c = client(auth_secret="s3cret", wall_s=lambda: 1000.0)
     assert "authenticate first" in status(send(c, {"op": "publish", "topic": "/cmd_vel",
@@ -257,7 +262,7 @@ def test_auth_is_required_when_a_secret_is_set() -> None:
     (expired,) = send(client(auth_secret="s3cret", wall_s=lambda: 3000.0), {**good, "mac": mac})
     assert isinstance(expired, Close)
     assert send(c, {**good, "mac": mac}) == []
-    assert c.authenticated
+    assert authenticated(c)
     (p,) = send(c, {"op": "publish", "topic": "/cmd_vel", "msg": {}})
     assert isinstance(p, Publish)
 
