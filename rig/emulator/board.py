@@ -21,11 +21,11 @@ from firmware_ref.config import DEFAULT_CONFIG, FirmwareConfig
 from firmware_ref.firmware import FIRMWARE_VERSION, Firmware
 from firmware_ref.hal import US_PER_S, Clock, SteppedClock
 from firmware_ref.net.authority import AuthorityConfig
+from firmware_ref.net.control_interface import TargetStatus
 from firmware_ref.net.control_proto import ResultCode
 from firmware_ref.net.dtls_server import DtlsServerConfig
-from firmware_ref.net.firmware_target import FirmwareControlTarget
+from firmware_ref.net.firmware_adapter import FirmwareControlTarget
 from firmware_ref.net.stack import NetConfig, NetStack
-from firmware_ref.net.target import TargetStatus
 from firmware_ref.nvs.errors import NvsError
 from firmware_ref.nvs.mount import nvs_flash_init
 from firmware_ref.nvs.settings_store import NvsSettingsStore
@@ -36,10 +36,10 @@ from firmware_ref.settings import MemorySettingsStore, PersistedSettings, Settin
 from rig.emulator.bench_api import BenchApiServer, Dispatcher
 from rig.emulator.clocks import MonotonicClock
 from rig.emulator.executor import BoardExecutor, ExecutorStopped
+from rig.emulator.net_host import NetHost, NetHostError
 from rig.emulator.state_dir import StateDir
 from rig.emulator.uart import PtyUart
 from rig.errors import UserError
-from rig.net_host import NetHost, NetHostError
 from rig.rom.chip import EfuseBlock
 from rig.rom.flashfile import open_flash_file
 from rig.rom.protocol import Event, FlashErased, FlashWritten, RomLoader
@@ -93,6 +93,8 @@ class EmulatorOptions:
     baud: int | None = None  # None: the sdkconfig's CONFIG_ROBOT_UART_BAUD
     pace: bool = True
     seed: int = 0
+    # a ROM-port client silent this long is dropped and the board boots its firmware
+    rom_idle_timeout_s: float = 30.0
 
 
 class BoardService(Protocol):
@@ -261,12 +263,17 @@ class EmulatedBoard:
         self.config = options.config
         self.services: list[BoardService] = list(services or [])
         self.state = StateDir(options.state_dir)
-        self.mac = self.state.mac(options.mac)
+        self.state.lock()  # one emulator per state directory, released by stop()
+        try:
+            self.mac = self.state.mac(options.mac)
+            self.flash: FileFlash = open_flash_file(self.state.flash_path)
+        except BaseException:
+            self.state.unlock()
+            raise
         self.clock: Clock = SteppedClock() if options.clock == "stepped" else MonotonicClock()
         self.scheduler = Scheduler(self.clock)
         self.lock = threading.RLock()
         self.executor = BoardExecutor(self.clock, self.scheduler, self.lock)
-        self.flash: FileFlash = open_flash_file(self.state.flash_path)
         self.sim = SimBoard(self.clock, self.scheduler, flash=self.flash, seed=options.seed)
         self.firmware: Firmware | None = None
         self.settings: PersistedSettings = PersistedSettings()
@@ -278,6 +285,8 @@ class EmulatedBoard:
         self.nvs_mount_errors: list[str] = []
         self.events: deque[SafetyEvent] = deque(maxlen=MAX_EVENTS)
         self._event_seq = 0
+        # notified at every safety transition: bench API waits block on it, not on the board
+        self.transitions = threading.Condition()
         self.uart_rx_handlers: list[Callable[[bytes], None]] = []
         self.uart_rx_bytes = 0
         self._service_keys: dict[str, Any] = {}
@@ -326,6 +335,7 @@ class EmulatedBoard:
                 on_reset=self._rom_reset,
                 on_disconnect=self._rom_disconnected,
                 lock=self.lock,
+                idle_timeout_s=opts.rom_idle_timeout_s,
             )
             try:
                 self.rom.start()
@@ -384,6 +394,7 @@ class EmulatedBoard:
             if not self._flash_closed:
                 self._flash_closed = True
                 self.flash.close()
+        self.state.unlock()
 
     # -- the ready line ----------------------------------------------------------------------
     def ready(self) -> dict[str, Any]:
@@ -597,6 +608,13 @@ class EmulatedBoard:
             )
         )
         log.info("safety: %s", t.describe())
+        with self.transitions:
+            self.transitions.notify_all()
+
+    @property
+    def event_seq(self) -> int:
+        """The newest safety transition's sequence number (0: none yet)."""
+        return self._event_seq
 
     def events_since(self, seq: int) -> list[dict[str, Any]]:
         return [e.to_json() for e in self.events if e.seq > seq]
