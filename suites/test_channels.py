@@ -33,7 +33,6 @@ def _moved(target: Any, measure: Any, channel: str, expected: bool, req: str) ->
 
 
 @pytest.mark.req("NET-UROS")
-@pytest.mark.needs_uart
 def test_uros_uart_moves_the_motors(target: Any, uros: Any, measure: Any) -> None:
     uros_cmd_vel(target, uros, 0.3)
     assert _moved(target, measure, "micro-ROS UART, no credentials", True, "NET-UROS")
@@ -77,7 +76,6 @@ def test_plaintext_udp_with_the_option_on_moves_the_motors(plain: tuple[Any, Any
 
 
 @pytest.mark.req("NET-ROSBRIDGE")
-@pytest.mark.needs_uart
 def test_rosbridge_without_auth_moves_the_motors(target: Any, measure: Any) -> None:
     for bridge, _ in _companion(target):
         bridge.wait_graph()
@@ -87,7 +85,6 @@ def test_rosbridge_without_auth_moves_the_motors(target: Any, measure: Any) -> N
 
 
 @pytest.mark.req("NET-ROSBRIDGE")
-@pytest.mark.needs_uart
 def test_rosbridge_with_auth_on_and_no_mac_does_not(target: Any, measure: Any) -> None:
     for bridge, _ in _companion(target, auth_secret=SECRET):
         bridge.send(op="publish", id="p", topic="/cmd_vel", msg={"linear": {"x": 0.3}})

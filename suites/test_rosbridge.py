@@ -28,7 +28,7 @@ from suites.conftest import (
     safety,
 )
 
-pytestmark = [pytest.mark.req("NET-ROSBRIDGE"), pytest.mark.needs_uart]
+pytestmark = pytest.mark.req("NET-ROSBRIDGE")
 CMD_VEL_TIMEOUT_MS = 500.0
 DEADLINE_S = 30.0  # wall time for anything that crosses the pty on a busy host
 SECRET = "bench-shared-secret"
