@@ -100,6 +100,16 @@ def benchmark(samples: int, skip_suite: bool, reports_dir: Path | None) -> None:
         figures["uart"] = {"output": out}
         console.print(out)
 
+    console.print("rosbridge: client publish -> motor latency, subscriber rates per topic ...")
+    out, took = _script("rosbridge_bench.py", "--samples", str(samples), "--duration", "3",
+                        "--json")
+    try:
+        figures["rosbridge"] = json.loads(out.splitlines()[-1])
+        console.print("\n".join(out.splitlines()[:-1]))
+    except (ValueError, IndexError):
+        figures["rosbridge"] = {"output": out}
+        console.print(out)
+
     console.print("provisioning vs bare esptool ...")
     out, took = _script("provision_vs_esptool.py", "--runs", "3")
     figures["provisioning"] = {"output": out, "wall_s": round(took, 1)}
