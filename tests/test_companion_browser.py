@@ -120,8 +120,13 @@ def test_the_joystick_page_drives_the_motors_and_shows_the_estop(
             page = browser.new_page()
             errors: list[str] = []
             page.on("pageerror", lambda exc: errors.append(str(exc)))
+            page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
             page.goto(f"{http_root}/index.html?url={emulator['rosbridge']}")
-            page.wait_for_selector('#estop[data-state="clear"]', timeout=DEADLINE_S * 1000)
+            try:
+                page.wait_for_selector('#estop[data-state="clear"]', timeout=DEADLINE_S * 1000)
+            except Exception as exc:
+                raise AssertionError(f"the page never showed the E-stop state: {errors} "
+                                     f"{page.locator('#link').inner_text()}") from exc
             assert errors == []
 
             def drive() -> float:
