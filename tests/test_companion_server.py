@@ -1,0 +1,153 @@
+"""The companion's WebSocket side over a fake agent: publishes and samples cross it, and it
+survives too many clients, oversized frames and a flood of garbage (127.0.0.1 only)."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import threading
+from collections.abc import Callable, Iterator, Mapping
+from typing import Any, cast
+
+import pytest
+from websockets.exceptions import ConnectionClosed
+from websockets.sync.client import ClientConnection, connect
+
+from rig.companion.rosbridge import MAX_FRAME_BYTES
+from rig.companion.server import Companion
+from rig.uros.agent import BackgroundAgent, ServiceEntry, TopicEntry
+
+DEADLINE_S = 30.0
+
+
+class FakeAgent:
+    """What Companion uses of a BackgroundAgent, with a board that has /cmd_vel and /range."""
+
+    def __init__(self) -> None:
+        self.published: list[tuple[str, dict[str, Any]]] = []
+        self.listeners: list[Callable[[str, dict[str, Any]], None]] = []
+        self.got_one = threading.Event()
+
+    def topics(self) -> list[TopicEntry]:
+        return [TopicEntry("/cmd_vel", "geometry_msgs/msg/Twist", "rt/cmd_vel", "x", 0, 1),
+                TopicEntry("/emergency_stop_state", "std_msgs/msg/Bool", "rt/e", "x", 1, 0)]
+
+    def services(self) -> list[ServiceEntry]:
+        return []
+
+    def publish(self, topic: str, value: Mapping[str, Any], timeout_s: float = 1.0) -> int:
+        self.published.append((topic, dict(value)))
+        self.got_one.set()
+        return 1
+
+    def call(self, service: str, request: Mapping[str, Any],
+             timeout_s: float = 3.0) -> dict[str, Any]:
+        raise AssertionError("no services here")
+
+    def add_sample_listener(
+        self, listener: Callable[[str, dict[str, Any]], None]
+    ) -> Callable[[], None]:
+        self.listeners.append(listener)
+        return lambda: self.listeners.remove(listener)
+
+
+@pytest.fixture
+def served() -> Iterator[tuple[str, FakeAgent, Companion]]:
+    agent = FakeAgent()
+    companion = Companion(cast(BackgroundAgent, agent), "127.0.0.1", 0, max_clients=4)
+    ready = threading.Event()
+    holder: dict[str, Any] = {}
+
+    def run() -> None:
+        async def main() -> None:
+            holder["loop"] = asyncio.get_running_loop()
+            holder["stop"] = asyncio.Event()
+            await companion.serve(holder["stop"], lambda url: ready.set())
+
+        asyncio.run(main())
+
+    thread = threading.Thread(target=run, daemon=True)
+    thread.start()
+    assert ready.wait(DEADLINE_S)
+    try:
+        yield companion.url, agent, companion
+    finally:
+        holder["loop"].call_soon_threadsafe(holder["stop"].set)
+        thread.join(DEADLINE_S)
+
+
+def client(url: str) -> ClientConnection:
+    return connect(url, proxy=None, open_timeout=DEADLINE_S, legacy=True)
+
+
+def roundtrip(ws: ClientConnection) -> dict[str, Any]:
+    ws.send(json.dumps({"op": "call_service", "id": "q", "service": "/rosapi/nodes"}))
+    reply: dict[str, Any] = json.loads(ws.recv(timeout=DEADLINE_S))
+    return reply
+
+
+def test_publish_reaches_the_agent_and_samples_reach_the_subscriber(
+    served: tuple[str, FakeAgent, Companion]
+) -> None:
+    url, agent, _ = served
+    with client(url) as ws:
+        ws.send(json.dumps({"op": "subscribe", "topic": "/emergency_stop_state"}))
+        ws.send(json.dumps({"op": "publish", "topic": "/cmd_vel", "msg": {"linear": {"x": 3}}}))
+        assert agent.got_one.wait(DEADLINE_S)
+        assert agent.published[0][1]["linear"] == {"x": 3.0, "y": 0.0, "z": 0.0}
+        roundtrip(ws)  # the subscribe was handled before this answer
+        for listener in agent.listeners:
+            listener("/emergency_stop_state", {"data": True})
+        assert json.loads(ws.recv(timeout=DEADLINE_S)) == {
+            "op": "publish", "topic": "/emergency_stop_state", "msg": {"data": True}}
+
+
+def test_a_client_over_the_limit_is_closed_and_the_others_are_served(
+    served: tuple[str, FakeAgent, Companion]
+) -> None:
+    url, _, companion = served
+    clients = [client(url) for _ in range(4)]
+    try:
+        for ws in clients:
+            assert roundtrip(ws)["result"] is True
+        extra = client(url)
+        with pytest.raises(ConnectionClosed) as closed:
+            extra.recv(timeout=DEADLINE_S)
+        assert closed.value.rcvd is not None and closed.value.rcvd.code == 1013
+        assert companion.refused_clients == 1
+        assert roundtrip(clients[0])["result"] is True
+    finally:
+        for ws in clients:
+            ws.close()
+
+
+def test_oversized_frames_and_a_garbage_flood_change_nothing(
+    served: tuple[str, FakeAgent, Companion]
+) -> None:
+    url, agent, companion = served
+    with client(url) as ws:
+        ws.send(json.dumps({"op": "publish", "topic": "/cmd_vel", "msg": {},
+                            "pad": "x" * MAX_FRAME_BYTES}))
+        status = json.loads(ws.recv(timeout=DEADLINE_S))
+        assert status["op"] == "status" and "limit is" in status["msg"]
+        for i in range(2000):
+            ws.send("{garbage" if i % 2 else json.dumps({"op": "publish", "topic": "/cmd_vel",
+                                                          "msg": {"linear": {"x": "fast"}}}))
+        errors = []
+        with contextlib.suppress(TimeoutError):  # read until the server has said all it will
+            while True:
+                errors.append(json.loads(ws.recv(timeout=5)))
+        assert roundtrip(ws)["result"] is True
+        assert all(e["op"] == "status" and e["level"] == "error" for e in errors)
+        # what a client that does not read cannot take is dropped and counted, not queued
+        (info,) = companion.clients_json()
+        assert len(errors) + info["dropped"] == 2000
+        assert agent.published == []
+    with client(url) as ws:
+        with pytest.raises(ConnectionClosed) as closed:
+            ws.send("x" * (2 * MAX_FRAME_BYTES + 1))  # over the WebSocket layer's limit
+            ws.recv(timeout=DEADLINE_S)
+        assert closed.value.rcvd is not None and closed.value.rcvd.code == 1009
+    with client(url) as ws:
+        assert roundtrip(ws)["result"] is True
