@@ -151,8 +151,12 @@ MUTATIONS: tuple[Mutation, ...] = (
     M("NET-AUTH", "longer", "idle release 40 s", KCONFIG,
       "range 1000 600000\n        default 30000", "range 1000 600000\n        default 40000"),
     M("NET-AUTH", "logic", "second client granted while authority is held", AUTHORITY,
+      "            holder.last_command_us = now\n"
+      "            return AuthorityDecision.HELD\n"
       "        self.counters.refused_not_authority += 1\n"
       "        return AuthorityDecision.NOT_AUTHORITY",
+      "            holder.last_command_us = now\n"
+      "            return AuthorityDecision.HELD\n"
       "        return AuthorityDecision.HELD"),
     # NET-ALLOWLIST
     M("NET-ALLOWLIST", "logic", "allow-list ignored", AUTHORITY,

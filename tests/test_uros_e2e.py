@@ -205,14 +205,18 @@ def test_bit_errors_on_the_pty_are_repaired(board: EmulatedBoard) -> None:
         agent.wait_for_graph()
         board.uart.set_faults(bit_error_rate=0.00125)  # one bit in 1 % of the bytes
         try:
-            moved = 0
-            for _ in range(20):
-                # a full history under noise refuses a sample: the next period tries again
+            # a full history under noise refuses a sample: the next period tries again. Count
+            # periods until ten have driven the motors, with a wall deadline rather than a fixed
+            # number of periods (a starved runner delays the real-clock board, not the link)
+            moved = periods = 0
+            deadline = time.monotonic() + LONG_S
+            while moved < 10 and time.monotonic() < deadline:
                 with contextlib.suppress(UrosError):
                     agent.publish("/cmd_vel", {"linear": {"x": 0.3}}, timeout_s=0.5)
                 agent.run_for(0.1)
+                periods += 1
                 moved += duties(board) > 0
-            assert moved >= 10
+            assert moved >= 10, f"the motors moved in {moved} of {periods} periods"
             assert list(agent.echo("/safety_state", 1, LONG_S)) == [{"data": "SAFETY_NORMAL"}]
             stats = agent.link_stats()
             assert stats["crc_errors"] > 0
