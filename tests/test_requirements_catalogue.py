@@ -31,7 +31,7 @@ def _pytest(tmp: Path, *args: str) -> subprocess.CompletedProcess[str]:
 
 
 def test_built_in_catalogue_has_every_rule_with_its_section_and_specs() -> None:
-    assert len(REQUIREMENTS) == 16 and "SAFE-ESTOP" in REQUIREMENTS
+    assert len(REQUIREMENTS) == 17 and "SAFE-ESTOP" in REQUIREMENTS
     for req in BUILT_IN.requirements.values():
         assert req.rule and req.section and req.source == "built-in catalogue.toml"
         if req.spec is not None:
