@@ -70,7 +70,7 @@ class MissingCapability(TargetError):
 
 @dataclass(frozen=True)
 class ReadyInfo:
-    """The emulator's ready line (**contract**, DESIGN.md), or a real board's equivalent."""
+    """The emulator's ready line (**contract**, docs/emulator.md), or a real board's equivalent."""
 
     mac: str
     uart: str
