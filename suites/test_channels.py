@@ -24,47 +24,51 @@ from suites.conftest import drive, uros_cmd_vel
 from suites.test_rosbridge import SECRET, _companion
 
 
-def _moved(target: Any, measure: Any, channel: str, expected: bool, req: str) -> bool:
-    target.wait(20)
-    moved = drive(target) > 0
+def _moved(board: Any, measure: Any, channel: str, expected: bool, req: str) -> bool:
+    board.wait(20)
+    moved = drive(board) > 0
     measure(f"{channel}: motors moved", 1.0 if moved else 0.0, 1.0 if expected else 0.0,
             "yes=1", 0.0, req)
     return moved
 
 
+# each channel's answer is read at the motors from the emulator's ground truth
+pytestmark = pytest.mark.needs("ground_truth")
+
+
 @pytest.mark.req("NET-UROS")
-def test_uros_uart_moves_the_motors(target: Any, uros: Any, measure: Any) -> None:
-    uros_cmd_vel(target, uros, 0.3)
-    assert _moved(target, measure, "micro-ROS UART, no credentials", True, "NET-UROS")
+def test_uros_uart_moves_the_motors(board: Any, uros: Any, measure: Any) -> None:
+    uros_cmd_vel(board, uros, 0.3)
+    assert _moved(board, measure, "micro-ROS UART, no credentials", True, "NET-UROS")
 
 
 @pytest.mark.req("NET-DTLS")
-def test_dtls_with_credentials_moves_the_motors(target: Any, operator: Any,
+def test_dtls_with_credentials_moves_the_motors(board: Any, operator: Any,
                                                 measure: Any) -> None:
     operator.velocity(0.3)
-    assert _moved(target, measure, "DTLS with a provisioned PSK", True, "NET-DTLS")
+    assert _moved(board, measure, "DTLS with a provisioned PSK", True, "NET-DTLS")
 
 
 @pytest.mark.req("NET-DTLS")
-def test_dtls_without_credentials_does_not(target: Any, measure: Any) -> None:
+def test_dtls_without_credentials_does_not(board: Any, measure: Any) -> None:
     cred = Credential("op-mallory", b"m" * 32, "operator")
-    client = DtlsControlClient(target.info.host, target.info.dtls_port, cred, timeout_s=1.5)
+    client = DtlsControlClient(board.info.host, board.info.dtls_port, cred, timeout_s=1.5)
     try:
         with pytest.raises(DtlsLinkError):
             client.connect()
     finally:
         client.close()
-    assert not _moved(target, measure, "DTLS with an unknown PSK", False, "NET-DTLS")
+    assert not _moved(board, measure, "DTLS with an unknown PSK", False, "NET-DTLS")
 
 
 @pytest.mark.req("NET-UDP")
-def test_plaintext_udp_with_the_option_off_does_not(target: Any, measure: Any) -> None:
-    sock = PlaintextControl(target.info.host, target.info.command_port, timeout_s=0.5)
+def test_plaintext_udp_with_the_option_off_does_not(board: Any, measure: Any) -> None:
+    sock = PlaintextControl(board.info.host, board.info.command_port, timeout_s=0.5)
     try:
         assert sock.velocity(0.3) is None
     finally:
         sock.close()
-    assert not _moved(target, measure, "plaintext UDP, option off (default)", False, "NET-UDP")
+    assert not _moved(board, measure, "plaintext UDP, option off (default)", False, "NET-UDP")
 
 
 @pytest.mark.req("NET-UDP")
@@ -76,18 +80,18 @@ def test_plaintext_udp_with_the_option_on_moves_the_motors(plain: tuple[Any, Any
 
 
 @pytest.mark.req("NET-ROSBRIDGE")
-def test_rosbridge_without_auth_moves_the_motors(target: Any, measure: Any) -> None:
-    for bridge, _ in _companion(target):
+def test_rosbridge_without_auth_moves_the_motors(board: Any, measure: Any) -> None:
+    for bridge, _ in _companion(board):
         bridge.wait_graph()
         bridge.cmd_vel(0.3)
-        assert _moved(target, measure, "rosbridge, auth off (default), no credentials", True,
+        assert _moved(board, measure, "rosbridge, auth off (default), no credentials", True,
                       "NET-ROSBRIDGE")
 
 
 @pytest.mark.req("NET-ROSBRIDGE")
-def test_rosbridge_with_auth_on_and_no_mac_does_not(target: Any, measure: Any) -> None:
-    for bridge, _ in _companion(target, auth_secret=SECRET):
+def test_rosbridge_with_auth_on_and_no_mac_does_not(board: Any, measure: Any) -> None:
+    for bridge, _ in _companion(board, auth_secret=SECRET):
         bridge.send(op="publish", id="p", topic="/cmd_vel", msg={"linear": {"x": 0.3}})
         bridge.take("status", "refusal of the unauthenticated publish", id="p")
-        assert not _moved(target, measure, "rosbridge, auth on, no MAC", False,
+        assert not _moved(board, measure, "rosbridge, auth on, no MAC", False,
                           "NET-ROSBRIDGE")

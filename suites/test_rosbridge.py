@@ -28,7 +28,8 @@ from suites.conftest import (
     safety,
 )
 
-pytestmark = pytest.mark.req("NET-ROSBRIDGE")
+# the motors and board time are read from the emulator (ground truth, stepped clock)
+pytestmark = [pytest.mark.req("NET-ROSBRIDGE"), pytest.mark.needs("ground_truth")]
 CMD_VEL_TIMEOUT_MS = 500.0
 DEADLINE_S = 30.0  # wall time for anything that crosses the pty on a busy host
 SECRET = "bench-shared-secret"
@@ -38,8 +39,8 @@ class Bridge:
     """A plain rosbridge client (JSON over a WebSocket) that keeps board time moving while
     it waits, as a browser's messages arrive while the robot's clock runs."""
 
-    def __init__(self, target: Any, url: str) -> None:
-        self.target = target
+    def __init__(self, board: Any, url: str) -> None:
+        self.target = board
         self.ws: ClientConnection = connect(url, open_timeout=DEADLINE_S, proxy=None,
                                             legacy=True)
         self.inbox: list[dict[str, Any]] = []
@@ -102,10 +103,10 @@ class Bridge:
         self.ws.close()
 
 
-def _companion(target: Any, auth_secret: str | None = None) -> Iterator[tuple[Bridge, Any]]:
-    thread = CompanionThread(target.info.uart, DEFAULT_BAUD, auth_secret=auth_secret)
+def _companion(board: Any, auth_secret: str | None = None) -> Iterator[tuple[Bridge, Any]]:
+    thread = CompanionThread(board.info.uart, DEFAULT_BAUD, auth_secret=auth_secret)
     url = thread.start()
-    bridge = Bridge(target, url)
+    bridge = Bridge(board, url)
     try:
         yield bridge, thread
     finally:
@@ -114,61 +115,61 @@ def _companion(target: Any, auth_secret: str | None = None) -> Iterator[tuple[Br
 
 
 @pytest.fixture
-def bridge(target: Any) -> Iterator[Bridge]:
-    for b, _ in _companion(target):
+def bridge(board: Any) -> Iterator[Bridge]:
+    for b, _ in _companion(board):
         b.wait_graph()
         yield b
 
 
 @pytest.mark.req("SAFE-CLAMP")
-def test_rosbridge_cmd_vel_above_limit_is_clamped(target: Any, bridge: Bridge,
+def test_rosbridge_cmd_vel_above_limit_is_clamped(board: Any, bridge: Bridge,
                                                   measure: Any) -> None:
     bridge.cmd_vel(3.0)
-    target.wait(20)
-    rim = drive(target) * FULL_DUTY_RIM_MPS
+    board.wait(20)
+    rim = drive(board) * FULL_DUTY_RIM_MPS
     measure("rosbridge rim speed for a 3.0 m/s /cmd_vel", rim, DEFAULT_LIMIT_MPS, "m/s", 0.005)
     assert rim == pytest.approx(DEFAULT_LIMIT_MPS, abs=0.005)
 
 
-def _stopped_after(target: Any, t_cmd: int) -> float:
-    target.wait(CMD_VEL_TIMEOUT_MS - 20)
-    assert drive(target) > 0, "motors stopped before the cmd_vel timeout"
-    waited = board_time_when(target, lambda: drive(target) == 0, t_cmd, CMD_VEL_TIMEOUT_MS + 80)
+def _stopped_after(board: Any, t_cmd: int) -> float:
+    board.wait(CMD_VEL_TIMEOUT_MS - 20)
+    assert drive(board) > 0, "motors stopped before the cmd_vel timeout"
+    waited = board_time_when(board, lambda: drive(board) == 0, t_cmd, CMD_VEL_TIMEOUT_MS + 80)
     assert waited is not None, "motors still running 580 ms after the last /cmd_vel"
     return waited
 
 
 @pytest.mark.req("SAFE-CMDVEL-TIMEOUT")
 def test_rosbridge_client_that_stops_publishing_stops_the_robot(
-    target: Any, bridge: Bridge, measure: Any
+    board: Any, bridge: Bridge, measure: Any
 ) -> None:
     t_cmd = bridge.cmd_vel(0.4)
-    waited = _stopped_after(target, t_cmd)
+    waited = _stopped_after(board, t_cmd)
     measure("last rosbridge /cmd_vel -> motors stopped", waited, CMD_VEL_TIMEOUT_MS, "ms",
             CONTROL_PERIOD_MS + 5)
     assert CMD_VEL_TIMEOUT_MS - 5 <= waited <= CMD_VEL_TIMEOUT_MS + CONTROL_PERIOD_MS
 
 
 @pytest.mark.req("SAFE-CMDVEL-TIMEOUT")
-def test_rosbridge_socket_drop_stops_the_robot(target: Any, bridge: Bridge) -> None:
+def test_rosbridge_socket_drop_stops_the_robot(board: Any, bridge: Bridge) -> None:
     t_cmd = bridge.cmd_vel(0.4)
     bridge.ws.socket.close()  # the browser tab dies: no close handshake
-    waited = _stopped_after(target, t_cmd)
+    waited = _stopped_after(board, t_cmd)
     assert CMD_VEL_TIMEOUT_MS - 5 <= waited <= CMD_VEL_TIMEOUT_MS + CONTROL_PERIOD_MS
 
 
 @pytest.mark.req("SAFE-ESTOP")
-def test_estop_state_changes_reach_a_rosbridge_subscriber(target: Any, bridge: Bridge) -> None:
+def test_estop_state_changes_reach_a_rosbridge_subscriber(board: Any, bridge: Bridge) -> None:
     bridge.send(op="subscribe", id="estop", topic="/emergency_stop_state")
     first = bridge.take("publish", "E-stop state sample", topic="/emergency_stop_state")
     assert first["msg"] == {"data": False}
-    target.actions.estop_press()
+    board.actions.estop_press()
     try:
         bridge.until(lambda: any(m.get("msg") == {"data": True} for m in bridge.inbox),
                      "no E-stop state true after the button press")
     finally:
-        target.actions.estop_release()
-    target.wait(100)  # the button's debounce sees it up
+        board.actions.estop_release()
+    board.wait(100)  # the button's debounce sees it up
     bridge.inbox.clear()
     # the release armed the recovery: the confirm over rosbridge completes it, and the
     # subscriber sees the state clear
@@ -177,18 +178,18 @@ def test_estop_state_changes_reach_a_rosbridge_subscriber(target: Any, bridge: B
                  "no E-stop state false after the recovery")
 
 
-def test_with_auth_on_nothing_moves_before_a_valid_mac(target: Any) -> None:
-    for b, _ in _companion(target, auth_secret=SECRET):
+def test_with_auth_on_nothing_moves_before_a_valid_mac(board: Any) -> None:
+    for b, _ in _companion(board, auth_secret=SECRET):
         b.send(op="publish", id="early", topic="/cmd_vel", msg={"linear": {"x": 0.4}})
         refused = b.take("status", "refusal of the unauthenticated publish", id="early")
         assert "authenticate first" in refused["msg"]
-        target.wait(50)
-        assert drive(target) == 0
+        board.wait(50)
+        assert drive(board) == 0
         now = int(time.time())
         mac = auth_mac(SECRET, "client", "companion", "r1", now, "user", now + 60)
         b.send(op="auth", mac=mac, client="client", dest="companion", rand="r1", t=now,
                level="user", end=now + 60)
         b.wait_graph()
         b.cmd_vel(0.4)
-        target.wait(20)
-        assert drive(target) > 0
+        board.wait(20)
+        assert drive(board) > 0
