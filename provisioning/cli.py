@@ -17,6 +17,7 @@ from typing import Any
 import click
 
 from firmware_ref.partitions import DEFAULT_NVS_SIZE
+from provisioning import ledger as ledger_mod
 from provisioning.errors import ProvisioningError, ValidationError
 from provisioning.flasher import AFTER_MODES, BEFORE_MODES, EsptoolBoard
 from provisioning.flow import (
@@ -26,6 +27,7 @@ from provisioning.flow import (
     Reporter,
     check_rotate_alone,
     dry_run,
+    ledger_entry,
     provision_board,
 )
 from provisioning.identity import MacAddress, robot_identity
@@ -213,6 +215,9 @@ CONTEXT = {"help_option_names": ["-h", "--help"], "max_content_width": 100}
               help="esptool reset before connecting (default-reset for auto-reset boards).")
 @click.option("--after", type=click.Choice(AFTER_MODES), default="no-reset", show_default=True,
               help="esptool reset after provisioning (hard-reset boots the new settings).")
+@click.option("--ledger", type=click.Path(dir_okay=False, path_type=Path),
+              help="Append this provisioning to the ledger FILE (JSON lines, hash-chained; key "
+                   "fingerprints and the SSID, never a key or the password).")
 @click.option("--quiet", "-q", is_flag=True, help="Only the final summary and errors.")
 @click.option("--verbose", "-v", is_flag=True, help="Also show esptool's own messages.")
 @click.pass_context
@@ -300,6 +305,7 @@ def run_provision(**opts: Any) -> None:
         result = dry_run(request, MacAddress.parse(mac_text), image_out, opts["nvs_size"])
         click.echo(_summary(result, dry=True))
         click.echo(f"image: {image_out} (mode 0600; it holds the keys)")
+        _record(opts["ledger"], result, request, offline=True)
         return
     assert port is not None
     request.check()  # refuse bad input before the port is even opened
@@ -327,6 +333,20 @@ def run_provision(**opts: Any) -> None:
         except InterruptedRunFound as found:
             result = _finish_interrupted(found, board, request, reporter, port)
     click.echo(_summary(result, dry=False))
+    _record(opts["ledger"], result, request, offline=False)
+
+
+def _record(path: Path | None, result: ProvisionResult, request: ProvisionRequest,
+            offline: bool) -> None:
+    """One ledger record after the board verified (or the offline image was written)."""
+    if path is None:
+        return
+    try:
+        doc = ledger_mod.append(path, ledger_entry(result, request, offline))
+    except ledger_mod.LedgerError as exc:
+        state = "the image file was written" if offline else "the board is provisioned"
+        raise ProvisioningError(f"{exc} ({state}; add its record by hand)") from None
+    click.echo(f"ledger: record {doc['seq']} in {path} ({doc['action']})")
 
 
 def _finish_interrupted(
@@ -413,6 +433,45 @@ def _read_board(port: str, baud: int | None, stub: bool, before: str) -> Source:
     with EsptoolBoard(port, baud, stub=stub, before=before) as board:
         part, data = read_nvs_partition(board, SilentReporter())
     return Source(f"{port} (MAC {board.mac}, nvs at {part.offset:#x}, {part.size:#x} bytes)", data)
+
+
+@cli.group("ledger", context_settings=CONTEXT)
+def ledger_group() -> None:
+    """Read a provisioning ledger written with --ledger FILE."""
+
+
+@ledger_group.command("verify", context_settings=CONTEXT)
+@click.argument("path", metavar="FILE", type=click.Path(dir_okay=False, path_type=Path))
+@click.option("--head", metavar="HASH",
+              help="The last record's hash noted earlier: also catches a cut-off tail.")
+def ledger_verify(path: Path, head: str | None) -> None:
+    """Check every record's hash and chain; exit 1 naming each edited, removed or moved one."""
+    verdict = ledger_mod.verify(path, head)
+    if verdict.ok:
+        click.echo(f"{path}: {verdict.records} records, chain intact; head {verdict.head}")
+        return
+    for problem in verdict.problems:
+        click.echo(f"{path}: {problem}", err=True)
+    raise ProvisioningError(
+        f"{path}: {len(verdict.problems)} problem(s) in {verdict.records} records: the ledger "
+        "was changed after it was written"
+    )
+
+
+@ledger_group.command("show", context_settings=CONTEXT)
+@click.argument("path", metavar="FILE", type=click.Path(dir_okay=False, path_type=Path))
+def ledger_show(path: Path) -> None:
+    """Print the ledger as a table (robot key fingerprints shortened to 16 hex digits)."""
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(box=None)
+    for head in ("#", "time", "action", "MAC", "identity", "robot key sha256", "encrypted",
+                 "verify", "replaces"):
+        table.add_column(head)
+    for row in ledger_mod.table_rows(ledger_mod.read_records(path)):
+        table.add_row(*row)
+    Console(width=200, soft_wrap=True).print(table)
 
 
 def main(argv: Sequence[str] | None = None) -> None:

@@ -9,6 +9,7 @@ does), and no key or password ever reaches a message.
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import os
 import time
 from collections.abc import Callable
@@ -49,6 +50,7 @@ from provisioning.image import (
     with_commit,
 )
 from provisioning.keys import DEFAULT_KEY_BYTES, RandomSource, check_key_bytes, generate_psk
+from provisioning.ledger import Entry, KeyPrint, fingerprint
 from provisioning.resume import (
     InterruptedRunFound,
     Leftover,
@@ -130,6 +132,38 @@ class ProvisionResult:
     rotated: bool
     kept_keys: tuple[str, ...]
     seconds: dict[str, float]
+    # the identities and keys the board held before (the ledger names them, as fingerprints)
+    replaced: tuple[CredentialEntry, ...] = field(default=(), repr=False)
+
+
+def ledger_entry(
+    result: ProvisionResult, request: ProvisionRequest, offline: bool = False
+) -> Entry:
+    """What the ledger records of ``result``: fingerprints, never a key or the password."""
+    if offline:
+        action = "offline"
+    elif result.rotated:
+        action = "rotate"
+    elif result.replaced:
+        action = "reprovision"
+    else:
+        action = "provision"
+    return Entry(
+        action=action,
+        mac=str(result.mac),
+        identity=result.identity,
+        keys=tuple(KeyPrint(e.identity, e.role, fingerprint(e.key))
+                   for e in result.credentials.identities),
+        operators=tuple(e.identity for e in result.credentials.identities
+                        if e.role == "operator"),
+        wifi_ssid=request.wifi_ssid,
+        speed_lim_mm_s=request.speed_lim_mm_s,
+        encrypted=False,
+        verify="offline" if offline else "passed",
+        image_sha256=hashlib.sha256(result.image).hexdigest(),
+        replaced_keys=tuple(KeyPrint(e.identity, e.role, fingerprint(e.key))
+                            for e in result.replaced),
+    )
 
 
 def _progress(reporter: Reporter, phase: str) -> ProgressFn:
@@ -202,6 +236,24 @@ def plan_rotation(
     new_security["dtls_psk"] = NvsValue("blob", key)
     layout[NS_SECURITY] = new_security
     return with_commit(layout)
+
+
+def keys_in_layout(layout: Layout | None) -> tuple[CredentialEntry, ...]:
+    """Every identity with a key in ``layout``; incomplete entries are skipped, not refused."""
+    if not layout:
+        return ()
+    out: list[CredentialEntry] = []
+    security = layout.get(NS_SECURITY, {})
+    ident, key = security.get("dtls_id"), security.get("dtls_psk")
+    if ident is not None and key is not None and isinstance(key.value, bytes):
+        out.append(CredentialEntry(str(ident.value), key.value, "robot"))
+    ops = layout.get(NS_OPERATORS, {})
+    for name, item in sorted(ops.items()):
+        if name.startswith("key") and isinstance(item.value, bytes):
+            op_id = ops.get(f"id{name[3:]}")
+            if op_id is not None:
+                out.append(CredentialEntry(str(op_id.value), item.value, "operator"))
+    return tuple(out)
 
 
 def credentials_from_layout(
@@ -424,6 +476,7 @@ def provision_board(
         rotated=request.rotate,
         kept_keys=kept,
         seconds=seconds,
+        replaced=keys_in_layout(existing),
     )
 
 
