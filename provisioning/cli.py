@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import os
 import sys
+import threading
 from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
@@ -433,6 +434,139 @@ def _read_board(port: str, baud: int | None, stub: bool, before: str) -> Source:
     with EsptoolBoard(port, baud, stub=stub, before=before) as board:
         part, data = read_nvs_partition(board, SilentReporter())
     return Source(f"{port} (MAC {board.mac}, nvs at {part.offset:#x}, {part.size:#x} bytes)", data)
+
+
+class BatchLines:
+    """The batch's progress: each board's latest step on one line of a live table (a
+    terminal), else lines prefixed with the port (a line per quarter of each phase)."""
+
+    def __init__(self, ports: Sequence[str], quiet: bool) -> None:
+        self.quiet = quiet
+        self._lock = threading.Lock()
+        self._status = {p: "waiting" for p in ports}
+        self._quarters: dict[tuple[str, str], int] = {}
+        self._live: Any = None
+        if not quiet and sys.stderr.isatty():
+            from rich.console import Console
+            from rich.live import Live
+
+            self._live = Live(self._render(), console=Console(stderr=True),
+                              refresh_per_second=4, transient=False)
+
+    def _render(self) -> Any:
+        from rich.table import Table
+
+        table = Table(box=None, show_header=False)
+        for port, status in self._status.items():
+            table.add_row(port, status)
+        return table
+
+    def __enter__(self) -> BatchLines:
+        if self._live is not None:
+            self._live.__enter__()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self._live is not None:
+            self._live.__exit__(None, None, None)
+
+    def _set(self, port: str, text: str, line: bool) -> None:
+        if self.quiet:
+            return
+        with self._lock:
+            self._status[port] = text
+            if self._live is not None:
+                self._live.update(self._render())
+            elif line:
+                click.echo(f"[{port}] {text}", err=True)
+
+    def for_port(self, port: str) -> Reporter:
+        lines = self
+
+        class _Port:
+            def step(self, message: str) -> None:
+                lines._set(port, message, True)
+
+            def progress(self, phase: str, done: int, total: int) -> None:
+                if total <= 0:
+                    return
+                pct = min(100, done * 100 // total)
+                key = (port, phase)
+                new_quarter = lines._quarters.get(key, -1) < pct // 25
+                lines._quarters[key] = max(lines._quarters.get(key, -1), pct // 25)
+                lines._set(port, f"{phase} {pct}%", new_quarter)
+
+        return _Port()
+
+
+@cli.command("batch", context_settings=CONTEXT)
+@click.option("--port", "-p", "ports", multiple=True, required=True, metavar="PORT",
+              help="A board's serial device or socket:// URL, or a glob such as '/dev/ttyUSB*'; "
+                   "repeatable. (labgrid places are not supported yet.)")
+@click.option("--operator", "operators", multiple=True, metavar="NAME",
+              help="Provision operator NAME on every board (own key per board); repeatable.")
+@click.option("--ledger", "ledger_path", required=True,
+              type=click.Path(dir_okay=False, path_type=Path),
+              help="The ledger FILE: one record per board provisioned.")
+@click.option("--credentials-dir", required=True,
+              type=click.Path(file_okay=False, path_type=Path),
+              help="One IDENTITY.json per board here (mode 0600; the folder is made 0700).")
+@click.option("--rotate", is_flag=True, help="New robot key on every (provisioned) board.")
+@click.option("--reprovision", is_flag=True,
+              help="All new keys even on boards that are already provisioned.")
+@click.option("--key-bytes", type=int, default=DEFAULT_KEY_BYTES, show_default=True,
+              help="PSK length in bytes (16..64).")
+@click.option("--baud", "-b", type=click.IntRange(9600, 5_000_000), default=None,
+              help="Switch to this baud rate after connecting.")
+@click.option("--no-stub", is_flag=True, help="ROM loader only (no flasher stub).")
+@click.option("--before", type=click.Choice(BEFORE_MODES), default="no-reset", show_default=True)
+@click.option("--after", type=click.Choice(AFTER_MODES), default="no-reset", show_default=True)
+@click.option("--quiet", "-q", is_flag=True, help="Only the final table and errors.")
+def batch_cmd(
+    ports: tuple[str, ...], operators: tuple[str, ...], ledger_path: Path,
+    credentials_dir: Path, rotate: bool, reprovision: bool, key_bytes: int,
+    baud: int | None, no_stub: bool, before: str, after: str, quiet: bool,
+) -> None:
+    """Provision several boards at once: a thread and an esptool connection per port.
+
+    A board that fails (unplugged, wrong chip, already provisioned) does not stop the others;
+    its row says what to do. Re-running the same command skips the boards already done
+    (their credentials file matches what they hold) and finishes the rest.
+    """
+    from provisioning.batch import BatchRequest, describe_failures, expand_ports, run_batch
+    from provisioning.flasher import captured_esptool_log
+
+    if rotate and reprovision:
+        raise UsageError("give --rotate or --reprovision, not both")
+    check_rotate_alone(rotate, bool(operators))
+    request = BatchRequest(
+        ports=tuple(expand_ports(ports)),
+        template=ProvisionRequest(operator_names=operators, rotate=rotate, key_bytes=key_bytes),
+        credentials_dir=credentials_dir,
+        ledger=ledger_path,
+        reprovision=reprovision,
+    )
+
+    def open_board(port: str) -> EsptoolBoard:
+        return EsptoolBoard(port, baud, stub=not no_stub, before=before, after=after)
+
+    lines = BatchLines(request.ports, quiet)
+    # esptool's logger is one global: silenced once for all the threads
+    with captured_esptool_log(None), lines:
+        rows = run_batch(request, open_board, lines.for_port)
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(box=None)
+    for head in ("port", "MAC", "identity", "result", "time", "what next"):
+        table.add_column(head)
+    for r in rows:
+        table.add_row(r.port, r.mac, r.identity, r.result, f"{r.seconds:.1f} s", r.advice)
+    Console(width=200, soft_wrap=True).print(table)
+    summary = describe_failures(rows)
+    if any(not r.ok for r in rows):
+        raise ProvisioningError(summary)
+    click.echo(summary)
 
 
 @cli.group("ledger", context_settings=CONTEXT)

@@ -81,6 +81,8 @@ class ProvisionRequest:
     host: str | None = None
     dtls_port: int | None = DTLS_PORT
     resume: bool = False  # finish an interrupted run (provisioning/resume.py); no flash write
+    # refuse a board whose store already verifies (the batch's "already provisioned")
+    fresh_only: bool = False
 
     def check(self) -> None:
         check_key_bytes(self.key_bytes)
@@ -236,6 +238,24 @@ def plan_rotation(
     new_security["dtls_psk"] = NvsValue("blob", key)
     layout[NS_SECURITY] = new_security
     return with_commit(layout)
+
+
+class AlreadyProvisioned(ProvisioningError):
+    """The board holds a complete, verified key store and the request was for fresh boards."""
+
+    def __init__(self, identity: str, keys: tuple[CredentialEntry, ...]) -> None:
+        self.identity = identity
+        self.keys = keys
+        super().__init__(
+            f"{identity} is already provisioned (its key store verifies); nothing was written"
+        )
+
+
+def _verified_store(layout: Layout) -> bool:
+    security = layout.get(NS_SECURITY, {})
+    record = security.get(COMMIT_KEY)
+    entries = [(ns, k, v.type, v.value) for ns, keys in layout.items() for k, v in keys.items()]
+    return "dtls_psk" in security and record is not None and record.value == commit_value(entries)
 
 
 def keys_in_layout(layout: Layout | None) -> tuple[CredentialEntry, ...]:
@@ -431,6 +451,8 @@ def provision_board(
             kept_keys=(),
             seconds=seconds,
         )
+    if request.fresh_only and not request.rotate and existing and _verified_store(existing):
+        raise AlreadyProvisioned(identity, keys_in_layout(existing))
     kept: tuple[str, ...] = ()
     if request.rotate:
         assert existing is not None
