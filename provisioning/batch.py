@@ -158,12 +158,11 @@ def provision_one(
             identity = robot_identity(board.mac)
             target = batch.credentials_dir / f"{identity}.json"
             fresh = not (batch.template.rotate or batch.reprovision)
-            request = replace(
-                batch.template,
-                credentials_out=target,
-                force=not fresh,
-                fresh_only=fresh,
-            )
+            # force is safe: a board that verifies is refused before anything is written
+            # (fresh_only), so an existing file is replaced only for a board that does not
+            # hold its keys (blank, or cut off mid-write)
+            request = replace(batch.template, credentials_out=target, force=True,
+                              fresh_only=fresh)
             try:
                 result = provision_board(board, request, reporter, keys)
             except AlreadyProvisioned as exc:
