@@ -182,7 +182,8 @@ def provision_one(
                    f"{exc.leftover.target} --resume")  # fmt: skip
     except BoardError as exc:
         if exc.state is BoardState.PARTIAL:
-            return row("FAILED mid-write", False, f"{exc}; {rerun}")
+            # the message already says: re-run the same command (this batch) for it
+            return row("FAILED mid-write", False, str(exc))
         return row("FAILED", False, f"{exc}; check the cable, chip and download mode, then {rerun}")
     except ledger.LedgerError as exc:
         return row("provisioned, NOT in the ledger", False, f"{exc}; add its record by hand")
