@@ -64,7 +64,8 @@ def test_one_dead_board_leaves_the_others_done_and_a_rerun_finishes_it(tmp_path:
     ports = ["p0", "p1", "p2", "p3", "wrong-chip"]
     rows = go(bench, batch(tmp_path, ports))
     assert [rows[p].ok for p in ports] == [True, True, False, True, False]
-    assert rows["p2"].result == "FAILED mid-write" and "re-run the same command" in rows["p2"].advice
+    assert rows["p2"].result == "FAILED mid-write"
+    assert "re-run the same command" in rows["p2"].advice
     assert rows["wrong-chip"].result == "FAILED" and "download mode" in rows["wrong-chip"].advice
     creds = tmp_path / "creds"
     assert creds.stat().st_mode & 0o777 == 0o700
