@@ -184,7 +184,7 @@ def provision_one(
         if exc.state is BoardState.PARTIAL:
             # the message already says: re-run the same command (this batch) for it
             return row("FAILED mid-write", False, str(exc))
-        return row("FAILED", False, f"{exc}; check the cable, chip and download mode, then {rerun}")
+        return row("FAILED", False, f"{exc}; then {rerun}")
     except ledger.LedgerError as exc:
         return row("provisioned, NOT in the ledger", False, f"{exc}; add its record by hand")
     except ProvisioningError as exc:

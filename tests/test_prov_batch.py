@@ -66,7 +66,7 @@ def test_one_dead_board_leaves_the_others_done_and_a_rerun_finishes_it(tmp_path:
     assert [rows[p].ok for p in ports] == [True, True, False, True, False]
     assert rows["p2"].result == "FAILED mid-write"
     assert "re-run the same command" in rows["p2"].advice
-    assert rows["wrong-chip"].result == "FAILED" and "download mode" in rows["wrong-chip"].advice
+    assert rows["wrong-chip"].result == "FAILED" and "ESP32-S3" in rows["wrong-chip"].advice
     creds = tmp_path / "creds"
     assert creds.stat().st_mode & 0o777 == 0o700
     files = sorted(p.name for p in creds.iterdir() if not p.name.startswith("."))
