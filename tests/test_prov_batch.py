@@ -138,3 +138,10 @@ def test_a_credentials_dir_open_to_others_is_refused(tmp_path: Path) -> None:
     (tmp_path / "creds").chmod(0o755)
     with pytest.raises(ValidationError, match="open to other users"):
         run_batch(batch(tmp_path, ["p0"]), Bench(1).open, lambda _p: SilentReporter())
+
+
+def test_a_ledger_that_cannot_be_written_is_said_per_board(tmp_path: Path) -> None:
+    (tmp_path / "ledger.jsonl").mkdir()  # a folder where the ledger file should be
+    rows = go(Bench(1), batch(tmp_path, ["p0"]))
+    assert rows["p0"].result == "provisioned, NOT in the ledger"
+    assert "add its record by hand" in rows["p0"].advice
