@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 from firmware_ref.net import control_proto as cp
 from firmware_ref.net.authority import AuthorityDecision, AuthorityManager
-from firmware_ref.net.target import ControlTarget, TestHookTarget
+from firmware_ref.net.control_interface import ControlTarget, TestHookTarget
 
 
 @dataclass
@@ -106,7 +106,12 @@ class ControlDispatcher:
             case cp.TestHook() if source.startswith("udp:"):
                 # test hooks only over an authenticated channel, never plaintext
                 return cp.ResultCode.REFUSED, 0
-        decision = self.authority.request(session, identity)
+        if isinstance(request, cp.RecoveryRequest):
+            # not authority-bearing: only the holder may ask while authority is held, but a
+            # request (refused or not) never makes its sender the holder
+            decision = self.authority.permit(session, identity)
+        else:
+            decision = self.authority.request(session, identity)
         if decision is AuthorityDecision.NOT_OPERATOR:
             self.counters.refused_authority += 1
             return cp.ResultCode.NOT_OPERATOR, 0
