@@ -190,7 +190,7 @@ def check_partition_size(size: int) -> None:
         )
 
 
-def generate_image(csv_text: str, size: int) -> bytes:
+def generate_image(csv_text: str, size: int, xts_key: bytes | None = None) -> bytes:
     """Run Espressif's generator over ``csv_text`` for a ``size``-byte partition (version 2).
 
     Reads the CSV as the generator's ``generate`` command does (``#`` lines skipped,
@@ -203,7 +203,9 @@ def generate_image(csv_text: str, size: int) -> bytes:
     )
     try:
         # The generator keeps its last page free for NVS's own relocation, like `generate`.
-        with nvs_gen.nvs_open(out, size - PAGE_SIZE, nvs_gen.Page.VERSION2) as nvs:
+        # xts_key (eky + tky, 64 bytes): the generator's own encrypt mode, entries in XTS-AES
+        with nvs_gen.nvs_open(out, size - PAGE_SIZE, nvs_gen.Page.VERSION2,
+                              is_encrypt=xts_key is not None, key=xts_key) as nvs:
             for row in reader:
                 if len(row["key"]) > KEY_MAX_CHARS:
                     raise ImageBuildError(f"NVS key {row['key']!r} is longer than 15 characters")
