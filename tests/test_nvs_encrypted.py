@@ -5,15 +5,24 @@ from __future__ import annotations
 
 import pytest
 
+from firmware_ref.hal import FlashError
 from firmware_ref.nvs.encrypted import (
+    EncryptedFlash,
     NvsKeysError,
     NvsSecurityKeys,
     decrypt_partition,
     encrypt_partition,
     parse_keys_partition,
 )
+from firmware_ref.nvs.mount import nvs_flash_init
+from firmware_ref.partitions import (
+    DEFAULT_NVS_OFFSET,
+    DEFAULT_PARTITION_TABLE,
+    write_partition_table,
+)
 from provisioning.errors import ImageBuildError
 from provisioning.image import NvsValue, generate_image, read_layout, render_csv, with_commit
+from rig.sim.flash import MemoryFlash
 
 SIZE = 0x6000
 KEYS = NvsSecurityKeys(bytes(range(32)), bytes(range(100, 132)))
@@ -66,3 +75,22 @@ def test_keys_partition_round_trip_and_refusals() -> None:
     with pytest.raises(NvsKeysError, match="CRC"):
         parse_keys_partition(bytes(damaged))
     assert str(KEYS.eky) not in repr(KEYS) and str(KEYS.tky) not in repr(KEYS)
+
+
+def test_the_unchanged_store_mounts_and_writes_an_encrypted_partition() -> None:
+    flash = MemoryFlash(4 * 1024 * 1024)
+    write_partition_table(flash, DEFAULT_PARTITION_TABLE)
+    image = generate_image(render_csv(layout()), SIZE, KEYS.xts_key)
+    flash.write(DEFAULT_NVS_OFFSET, image)
+    nvs = nvs_flash_init(flash, keys=KEYS, erase_if_unusable=False)
+    assert nvs.get_blob("security", "dtls_psk") == PSK
+    assert nvs.get_str("wifi", "password") == "s3cret-pass"
+    new_key = bytes.fromhex("5eed" * 16)
+    nvs.set_blob("security", "dtls_psk", new_key)
+    raw = flash.read(DEFAULT_NVS_OFFSET, SIZE)
+    assert new_key not in raw and PSK not in raw
+    assert nvs_flash_init(flash, keys=KEYS).get_blob("security", "dtls_psk") == new_key
+    # what the port wrote is what nvs_flash (and the generator's layout) reads
+    assert read_layout(decrypt_partition(raw, KEYS))["security"]["dtls_psk"].value == new_key
+    with pytest.raises(FlashError, match="whole 32-byte"):
+        EncryptedFlash(flash, KEYS).write(64 + 8, b"\0" * 32)

@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 
 from cryptography.hazmat.primitives.ciphers import Cipher, algorithms, modes
 
+from firmware_ref.hal import Flash, FlashError
 from firmware_ref.nvs.format import (
     BITMAP_OFFSET,
     BITMAP_SIZE,
@@ -111,3 +112,63 @@ def decrypt_partition(image: bytes, keys: NvsSecurityKeys) -> bytes:
 def encrypt_partition(image: bytes, keys: NvsSecurityKeys) -> bytes:
     """The inverse, as nvs_flash writes entries (used by tests and the emulator)."""
     return _transform(image, keys, encrypt=True)
+
+
+_ERASED_ENTRY = b"\xff" * ENTRY_SIZE
+
+
+class EncryptedFlash:
+    """A :class:`~firmware_ref.hal.Flash` window onto an encrypted NVS partition.
+
+    Offsets are relative to the partition (the tweak is the offset). In a page, bytes 0..63
+    (header and bitmap) pass through raw; entry bytes are read and written as whole 32-byte
+    XTS units, as nvs_flash does. An erased (all 0xFF) entry reads back erased: NVS tells a
+    free entry by that, and a real ciphertext of all 0xFF has odds of 2**-256. A write cut by
+    a power loss leaves a partial ciphertext, which decrypts to noise and fails the entry's
+    CRC, exactly as a partial plaintext entry would.
+    """
+
+    def __init__(self, flash: Flash, keys: NvsSecurityKeys) -> None:
+        self._flash = flash
+        self._keys = keys
+        self.SECTOR_SIZE = flash.SECTOR_SIZE
+
+    @property
+    def size(self) -> int:
+        return self._flash.size
+
+    def erase(self, offset: int, length: int) -> None:
+        self._flash.erase(offset, length)
+
+    def read(self, offset: int, length: int) -> bytes:
+        out = bytearray()
+        at, stop = offset, offset + length
+        while at < stop:
+            in_page = at % PAGE_SIZE
+            if in_page < FIRST_ENTRY_OFFSET:
+                n = min(stop, at - in_page + FIRST_ENTRY_OFFSET) - at
+                out += self._flash.read(at, n)
+                at += n
+                continue
+            unit = at - (in_page - FIRST_ENTRY_OFFSET) % ENTRY_SIZE
+            raw = self._flash.read(unit, ENTRY_SIZE)
+            plain = raw if raw == _ERASED_ENTRY else _crypt_entry(self._keys, unit, raw, False)
+            n = min(stop, unit + ENTRY_SIZE) - at
+            out += plain[at - unit : at - unit + n]
+            at += n
+        return bytes(out)
+
+    def write(self, offset: int, data: bytes) -> None:
+        in_page = offset % PAGE_SIZE
+        if in_page < FIRST_ENTRY_OFFSET:
+            if in_page + len(data) > FIRST_ENTRY_OFFSET:
+                raise FlashError("an encrypted NVS write spans the header and the entries")
+            self._flash.write(offset, data)
+            return
+        if (in_page - FIRST_ENTRY_OFFSET) % ENTRY_SIZE or len(data) % ENTRY_SIZE:
+            raise FlashError("encrypted NVS entries are written as whole 32-byte units")
+        cipher = b"".join(
+            _crypt_entry(self._keys, offset + i, data[i : i + ENTRY_SIZE], True)
+            for i in range(0, len(data), ENTRY_SIZE)
+        )
+        self._flash.write(offset, cipher)
