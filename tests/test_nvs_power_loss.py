@@ -8,12 +8,14 @@ again (as at boot) and must hold the old or the new value, with every other key 
 from __future__ import annotations
 
 import random
+import sys
 from collections.abc import Callable
 from dataclasses import dataclass
 
 import pytest
 
 from firmware_ref.nvs import Nvs, NvsError, NvsNoSpace, NvsNotFound
+from firmware_ref.nvs.encrypted import EncryptedFlash, NvsSecurityKeys
 from firmware_ref.nvs.format import ENTRY_COUNT, PAGE_SIZE, PageState
 from rig.sim.flash import MemoryFlash, PowerCut
 
@@ -40,6 +42,15 @@ def write(nvs: Nvs, key: Key, value: Value) -> None:
         nvs.set(namespace, name, type_name, value)
 
 
+# None: plain NVS; keys: the same cuts on an encrypted partition (firmware_ref.nvs.encrypted)
+CIPHER: NvsSecurityKeys | None = None
+KEYS = NvsSecurityKeys(bytes(range(64, 96)), bytes(range(96, 128)))
+
+
+def mount(flash: MemoryFlash) -> Nvs:
+    return Nvs(EncryptedFlash(flash, CIPHER)) if CIPHER is not None else Nvs(flash)
+
+
 def ops(flash: MemoryFlash) -> int:
     return flash.words_written + flash.sectors_erased
 
@@ -62,7 +73,7 @@ def assert_store(
     where: str,
     thorough: bool = True,
 ) -> None:
-    nvs = Nvs(flash)  # boot: must load whatever the cut left
+    nvs = mount(flash)  # boot: must load whatever the cut left
     got = read(nvs, key)
     allowed = (new,) if completed else (old, new)
     assert got in allowed, f"{where}: {key} is {got!r}, expected one of {allowed!r}"
@@ -72,20 +83,20 @@ def assert_store(
     if not thorough:
         return
     # Loading again changes nothing, and the store still takes writes.
-    again = Nvs(flash)
+    again = mount(flash)
     assert read(again, key) == got
     again.set_u8("probe", "after", 1)
-    assert Nvs(flash).get_u8("probe", "after") == 1
+    assert mount(flash).get_u8("probe", "after") == 1
 
 
 def run_every_cut(scenario: Scenario, capsys: pytest.CaptureFixture[str]) -> int:
     base = MemoryFlash(PAGES * PAGE_SIZE)
-    expected = scenario.setup(Nvs(base))
+    expected = scenario.setup(mount(base))
     snapshot = base.snapshot()
     old = next((v for k, v in expected.items() if k[:2] == scenario.key[:2]), None)
 
     dry = MemoryFlash(PAGES * PAGE_SIZE, snapshot)
-    nvs = Nvs(dry)
+    nvs = mount(dry)
     start = ops(dry)
     write(nvs, scenario.key, scenario.new)
     total = ops(dry) - start
@@ -93,7 +104,7 @@ def run_every_cut(scenario: Scenario, capsys: pytest.CaptureFixture[str]) -> int
 
     for k in range(total + 1):
         flash = MemoryFlash(PAGES * PAGE_SIZE, snapshot)
-        nvs = Nvs(flash)
+        nvs = mount(flash)
         flash.fail_after(k)
         completed = True
         try:
@@ -205,6 +216,23 @@ SCENARIOS = [
 def test_every_cut_point_leaves_old_or_new(
     scenario: Scenario, capsys: pytest.CaptureFixture[str]
 ) -> None:
+    tried = run_every_cut(scenario, capsys)
+    assert tried > 1
+
+
+ENCRYPTED = [s for s in SCENARIOS if s.name in (
+    "integer update", "multi-page blob update", "new key in a new namespace",
+)]  # fmt: skip
+
+
+@pytest.mark.parametrize("scenario", ENCRYPTED, ids=[s.name for s in ENCRYPTED])
+def test_every_cut_point_leaves_old_or_new_on_encrypted_pages(
+    scenario: Scenario, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr(sys.modules[__name__], "CIPHER", KEYS)
+    base = MemoryFlash(PAGES * PAGE_SIZE)
+    scenario.setup(mount(base))
+    assert bytes(range(32)) not in base.snapshot()  # the bystander PSK is ciphertext on flash
     tried = run_every_cut(scenario, capsys)
     assert tried > 1
 

@@ -16,6 +16,7 @@ reads it. What is NOT here yet: the HMAC-derived keys, and decrypting on every r
 
 from __future__ import annotations
 
+import functools
 import struct
 import zlib
 from dataclasses import dataclass, field
@@ -82,6 +83,9 @@ def _tweak(address: int) -> bytes:
     return address.to_bytes(16, "little")
 
 
+# Mounting reads every entry of every page; the same units come back at each mount (and at
+# each of the power-loss tests' cut points), so recent results are kept in this process.
+@functools.lru_cache(maxsize=4096)
 def _crypt_entry(keys: NvsSecurityKeys, address: int, data: bytes, encrypt: bool) -> bytes:
     cipher = Cipher(algorithms.AES(keys.xts_key), modes.XTS(_tweak(address)))
     op = cipher.encryptor() if encrypt else cipher.decryptor()
