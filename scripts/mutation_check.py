@@ -52,6 +52,7 @@ UDP = "firmware_ref/net/udp_plain.py"
 NVS_SETTINGS = "firmware_ref/nvs/settings_store.py"
 UROS_NODE = "firmware_ref/uros/node.py"
 WIFI_MANAGER = "firmware_ref/wifi/manager.py"
+ROSBRIDGE = "rig/companion/rosbridge.py"
 PROV_KEYS = "provisioning/keys.py"
 PROV_IDENTITY = "provisioning/identity.py"
 PROV_IMAGE = "provisioning/image.py"
@@ -73,7 +74,7 @@ MUTATIONS: tuple[Mutation, ...] = (
     M("SAFE-CLAMP", "logic", "no clamp", CLAMP,
       "    if max_rim_speed_mps(twist, geometry) <= speed_limit_mps:", "    if True:"),
     M("SAFE-CLAMP", "logic", "hard cap not enforced", CLAMP,
-      "    if speed_limit_mps > HARD_SPEED_CAP_MPS:", "    if False:"),
+      "    if speed_limit_mps > HARD_SPEED_CAP_MPS + SPEED_CAP_F32_SLACK_MPS:", "    if False:"),
     # SAFE-ESTOP
     M("SAFE-ESTOP", "shorter", "debounce 30 ms", CONFIG,
       "estop_debounce_us: int = 50 * US_PER_MS", "estop_debounce_us: int = 30 * US_PER_MS"),
@@ -150,8 +151,12 @@ MUTATIONS: tuple[Mutation, ...] = (
     M("NET-AUTH", "longer", "idle release 40 s", KCONFIG,
       "range 1000 600000\n        default 30000", "range 1000 600000\n        default 40000"),
     M("NET-AUTH", "logic", "second client granted while authority is held", AUTHORITY,
+      "            holder.last_command_us = now\n"
+      "            return AuthorityDecision.HELD\n"
       "        self.counters.refused_not_authority += 1\n"
       "        return AuthorityDecision.NOT_AUTHORITY",
+      "            holder.last_command_us = now\n"
+      "            return AuthorityDecision.HELD\n"
       "        return AuthorityDecision.HELD"),
     # NET-ALLOWLIST
     M("NET-ALLOWLIST", "logic", "allow-list ignored", AUTHORITY,
@@ -163,6 +168,12 @@ MUTATIONS: tuple[Mutation, ...] = (
       "        if not self.allow_plaintext_ctrl:", "        if False:"),
     M("NET-UDP", "shorter", "telemetry period 40 ms (25 Hz)", KCONFIG,
       "range 1 100\n        default 20\n", "range 1 100\n        default 25\n"),
+    # NET-ROSBRIDGE
+    M("NET-ROSBRIDGE", "logic", "rosbridge auth secret ignored", ROSBRIDGE,
+      "        self.authenticated = auth_secret is None\n",
+      "        self.authenticated = True\n"),
+    M("NET-ROSBRIDGE", "logic", "board samples not forwarded to subscribers", ROSBRIDGE,
+      "        sub.queue.append(dict(value))\n", "        pass\n"),
     # PROV-PSK
     M("PROV-PSK", "shorter", "15-byte key accepted", PROV_KEYS,
       "MIN_KEY_BYTES = 16", "MIN_KEY_BYTES = 15"),

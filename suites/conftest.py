@@ -27,6 +27,15 @@ def drive(target: Any) -> float:
     return motor_drive(target.ground_truth())
 
 
+def driven(target: Any) -> bool:
+    """Whether the bench sees a motor driven: the motor supply present and a motor terminal
+    sense reading forward or reverse (target.instruments(); a bench resolves drives above
+    rig.target.DIRECTION_SENSE_MIN_DUTY), the same reading on an emulator and a board."""
+    senses = target.instruments().senses()
+    return bool(senses["motor_supply"]) and any(
+        d != "stopped" for d in senses["motors"].values())
+
+
 def safety(target: Any) -> dict[str, Any]:
     gt = target.ground_truth()
     value: dict[str, Any] = gt["safety"]
@@ -117,7 +126,8 @@ def plain_emulator(request: pytest.FixtureRequest, tmp_path_factory: pytest.Temp
     """An emulator built with CONFIG_ROBOT_ALLOW_PLAINTEXT_CTRL=y and no allow-list (with one,
     plaintext peers can never claim authority)."""
     if str(request.config.getoption("rig_target")) != "emu":
-        pytest.skip("the plaintext build is an emulator the plugin starts (--target emu)")
+        pytest.skip("needs an emulator the plugin starts (--rig-target emu): the plaintext "
+                    "build is a second firmware image, not this target")
     folder = tmp_path_factory.mktemp("plain")
     emu = spawn_emulator(request.config, folder, ["CONFIG_ROBOT_ALLOW_PLAINTEXT_CTRL=y"],
                          operators=())
@@ -131,9 +141,7 @@ def plain_emulator(request: pytest.FixtureRequest, tmp_path_factory: pytest.Temp
 @pytest.fixture
 def plain(plain_emulator: Any) -> Iterator[tuple[Any, PlaintextControl]]:
     """(the plaintext-build emulator reset to NORMAL, a plaintext control socket to it)."""
-    from rig.pytest_plugin import reset_to_baseline
-
-    reset_to_baseline(plain_emulator, None)
+    plain_emulator.strategy().to_normal(None)
     sock = PlaintextControl("127.0.0.1", plain_emulator.info.command_port)
     try:
         yield plain_emulator, sock
