@@ -17,8 +17,9 @@ import pytest
 from rom_wire import Host, parse_frames, request
 
 from rig.accept import GuardedListener
+from rig.emulator.api_ops import make_handlers
 from rig.emulator.bench_api import BenchClient
-from rig.emulator.board import EmulatorOptions, PortPlan
+from rig.emulator.board import EmulatedBoard, EmulatorOptions, PortPlan
 from rig.emulator.process import InProcessEmulator
 from rig.rom import protocol as p
 from rig.rom.chip import EfuseBlock
@@ -179,3 +180,34 @@ def test_accept_without_a_free_descriptor_backs_off_and_comes_back(code: int) ->
     finally:
         listener.close()
         sel.close()
+
+
+def test_a_rom_client_right_after_another_keeps_the_board_in_download_mode(
+    tmp_path: Path,
+) -> None:
+    """The first client's disconnect queues "boot from flash"; a second client that opens the
+    port before that job runs must find the board still in download mode, and stay there: the
+    firmware (and its NVS cache) must not start under the new client's flash writes. Seen as
+    a flake of the hostile campaign on a loaded runner."""
+    board = EmulatedBoard(EmulatorOptions(
+        state_dir=tmp_path / "state", mac="7C:DF:A1:00:00:45", ports=PortPlan.from_base(0),
+        pace=False,
+    ))
+    board.start(make_handlers(board))
+    try:
+        with board.lock:  # the queued reboot cannot run until both clients have come and gone
+            board._rom_connected()
+            assert board.download_mode
+            board._rom_disconnected()  # first client gone: the reboot is queued
+            board._rom_connected()  # the next client opens the port before it runs
+        board.executor.submit(lambda: None).result(timeout=30)  # the queued job has run
+        with board.lock:
+            assert board.download_mode
+            assert board.firmware is None
+        board._rom_disconnected()  # the second client goes: now the board boots
+        board.executor.submit(lambda: None).result(timeout=30)
+        with board.lock:
+            assert not board.download_mode
+            assert board.firmware is not None
+    finally:
+        board.stop()

@@ -558,22 +558,30 @@ class EmulatedBoard:
         with self.lock:
             if not self._flash_closed:
                 self.flash.flush()
+            session = self.rom_sessions
         # esptool's default --after is hard-reset (handled by _rom_reset); provision-keys
         # uses no-reset, after which the bench's operator would press EN: the emulator does
-        # that when the client goes away.
-        self._request_reboot()
+        # that when the client goes away, unless the next client has already opened the port
+        # by the time the reboot runs (it is queued): booting then would run the firmware,
+        # and its NVS cache, under the new client's flash writes.
+        self._request_reboot(unless_new_session_after=session)
 
-    def _request_reboot(self) -> None:
+    def _request_reboot(self, unless_new_session_after: int | None = None) -> None:
         if self._stopping:
             return
         with contextlib.suppress(ExecutorStopped):
-            self.executor.submit(self._reboot_from_download)
+            self.executor.submit(lambda: self._reboot_from_download(unless_new_session_after))
 
-    def _reboot_from_download(self) -> None:
-        if self.download_mode and self._started and not self._stopping:
-            log.warning("leaving download mode: booting the firmware from flash")
-            self.flash.flush()
-            self._boot_locked()
+    def _reboot_from_download(self, unless_new_session_after: int | None = None) -> None:
+        with self.lock:
+            if (unless_new_session_after is not None
+                    and self.rom_sessions != unless_new_session_after):
+                log.info("a new ROM client opened the port: the board stays in download mode")
+                return
+            if self.download_mode and self._started and not self._stopping:
+                log.warning("leaving download mode: booting the firmware from flash")
+                self.flash.flush()
+                self._boot_locked()
 
     # -- the UART ------------------------------------------------------------------------------
     def _uart_received(self, data: bytes) -> None:
