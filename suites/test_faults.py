@@ -9,16 +9,24 @@ from typing import Any
 import pytest
 
 from firmware_ref.net.control_proto import ResultCode
+from suites.board_timing import (
+    board_now_us,
+    next_telemetry,
+    nfault_pulse,
+    reply_state,
+    stepped,
+    stepped_when,
+    telemetry_state,
+    telemetry_until,
+    to_mid_period,
+)
 from suites.conftest import (
     CONTROL_PERIOD_MS,
     drive,
+    driven,
     duty_for,
-    first_transition,
-    last_seq,
-    now_us,
     safety,
     state,
-    to_mid_period,
 )
 
 RELAY_FAULT_LIMIT = 3
@@ -32,8 +40,8 @@ CRITICAL_C, CRITICAL_CLEAR_C = 85.0, 75.0
 @pytest.mark.req("SAFE-RELAY")
 @pytest.mark.parametrize("channel", ["K1", "K2"])
 @pytest.mark.parametrize("mode", ["stuck_open", "stuck_closed", "welded"])
-@pytest.mark.needs("ground_truth", "fault:relay")
-def test_relay_feedback_mismatch_stops_motors_and_counts_one_fault(
+@pytest.mark.needs("fault:relay", "instruments")
+def test_relay_feedback_mismatch_stops_motors_as_one_fault(
     board: Any, operator: Any, faults: Any, channel: str, mode: str
 ) -> None:
     assert operator.velocity(0.4).result == ResultCode.ACCEPTED
@@ -42,25 +50,29 @@ def test_relay_feedback_mismatch_stops_motors_and_counts_one_fault(
     board.wait(50)
     if mode != "stuck_open":
         # a welded / stuck-closed contact shows only once the coils are released
-        assert state(board) == "SAFETY_NORMAL"
+        assert reply_state(operator) == "SAFETY_NORMAL"
         assert operator.soft_stop().result == ResultCode.ACCEPTED
         board.wait(60)
-    s = safety(board)
-    assert s["state"] == "SAFETY_ESTOPPED", f"{channel} {mode}: state {s['state']}"
-    assert "RELAY" in s["reason"].upper()
-    assert s["relay_fault_count"] == 1 and not s["relay_fault_latched"]
-    assert drive(board) == 0
-    board.wait(500)  # a persisting mismatch is one episode, one fault
-    assert safety(board)["relay_fault_count"] == 1
+    message = next_telemetry(board)
+    assert message.state.name == "SAFETY_ESTOPPED", f"{channel} {mode}: {message.state.name}"
+    assert "RELAY" in message.reason.upper(), message.reason
+    assert not driven(board)
+    # a persisting mismatch is one episode, one fault: three would latch SAFETY_RELAY_FAULT
+    board.wait(500)
+    message = next_telemetry(board)
+    assert message.state.name == "SAFETY_ESTOPPED", message.state.name
+    assert "RELAY" in message.reason.upper(), message.reason
 
 
 @pytest.mark.req("SAFE-RELAY")
-@pytest.mark.needs("ground_truth")
-def test_healthy_relays_pass_the_boot_self_test_and_count_nothing(board: Any) -> None:
+@pytest.mark.needs("power_control", "instruments")
+def test_healthy_relays_pass_the_boot_self_test(board: Any) -> None:
     board.actions.power_cycle()
-    board.wait(300)
-    s = safety(board)
-    assert s["state"] == "SAFETY_NORMAL" and s["self_test_passed"] and s["relay_fault_count"] == 0
+    # the first state after the self-test, from the fresh boot's own telemetry
+    edge = telemetry_until(board, lambda m: m.state.name != "SAFETY_SELF_TEST")
+    assert edge.after.state.name == "SAFETY_NORMAL", (edge.after.state.name, edge.after.reason)
+    assert "SELF-TEST PASSED" in edge.after.reason.upper(), edge.after.reason
+    assert board.instruments().senses()["motor_supply"], "K1/K2 closed: the motor supply is on"
 
 
 @pytest.mark.req("SAFE-RELAY")
@@ -105,63 +117,64 @@ def test_third_fault_latches_relay_fault_across_power_cycles_until_service(
 @pytest.mark.req("SAFE-NFAULT")
 @pytest.mark.parametrize("driver", ["front", "rear"])
 @pytest.mark.parametrize("cycles", [1, 2])
-@pytest.mark.needs("ground_truth", "fault:nfault")
+@pytest.mark.needs("fault:nfault", "instruments")
 def test_nfault_glitches_shorter_than_3_cycles_are_ignored(
     board: Any, operator: Any, faults: Any, driver: str, cycles: int
 ) -> None:
     assert operator.velocity(0.4).result == ResultCode.ACCEPTED
-    # injected half a period after a tick, an N-cycle pulse is read exactly N times
-    to_mid_period(board)
-    before = safety(board)["counters"]["nfault_glitches_ignored"]
-    faults.nfault(driver, cycles=cycles)
+    if stepped(board):
+        # injected half a period after a tick, an N-cycle pulse is read exactly N times
+        to_mid_period(board)
+    # on a bench, the pulse's measured length says a control tick read it (nfault_pulse)
+    nfault_pulse(board, faults, driver, cycles)
     board.wait(100)
-    assert state(board) == "SAFETY_NORMAL"
-    assert drive(board) > 0
-    assert safety(board)["counters"]["nfault_glitches_ignored"] == before + 1, (
-        "the firmware never saw the glitch, so ignoring it proves nothing")
+    assert reply_state(operator) == "SAFETY_NORMAL"
+    assert driven(board)
 
 
 @pytest.mark.req("SAFE-NFAULT")
 @pytest.mark.parametrize("driver", ["front", "rear"])
-@pytest.mark.needs("ground_truth", "firmware_internals", "fault:nfault")
+@pytest.mark.needs("fault:nfault", "instruments")
 def test_nfault_for_3_cycles_stops_the_motors(board: Any, operator: Any, faults: Any,
-                                              driver: str, probe: Any, measure: Any) -> None:
+                                              driver: str, measure: Any) -> None:
     assert operator.velocity(0.4).result == ResultCode.ACCEPTED
-    seq = last_seq(board)
-    p = probe(f"nFAULT {driver} held 3 cycles")
-    p.step_ms = 1.0
-    to_mid_period(board)
-    t0 = now_us(board)
-    p.mark("nFAULT low")
-    faults.nfault(driver, cycles=NFAULT_CYCLES)
-    at, _ = p.until(lambda g: g["safety"]["state"] == "SAFETY_DRIVER_FAULT", 60)
-    assert at is not None, "3 cycles of nFAULT did not stop the motors"
-    p.run(20)
-    event = first_transition(board, seq, "SAFETY_DRIVER_FAULT")
-    assert event is not None and "NFAULT" in str(event["reason"]).upper()
-    delay = (int(event["t_us"]) - t0) / 1000
-    spec = NFAULT_CYCLES * CONTROL_PERIOD_MS
-    measure("nFAULT low -> SAFETY_DRIVER_FAULT", delay, spec, "ms", CONTROL_PERIOD_MS)
-    # injected mid-period, the 3rd read comes 2.5 periods later: a 2-cycle debounce would
-    # stop at 15 ms, a 4-cycle one at 35 ms
-    assert spec - CONTROL_PERIOD_MS <= delay <= spec, f"stopped {delay} ms after nFAULT"
-    assert drive(board) == 0
+    if stepped(board):
+        to_mid_period(board)
+        t0 = board_now_us(board)
+        nfault_pulse(board, faults, driver, NFAULT_CYCLES)
+        delay = stepped_when(board, lambda: reply_state(operator) == "SAFETY_DRIVER_FAULT",
+                             t0, 60)
+        assert delay is not None, "3 cycles of nFAULT did not stop the motors"
+        spec = NFAULT_CYCLES * CONTROL_PERIOD_MS
+        measure("nFAULT low -> SAFETY_DRIVER_FAULT", delay, spec, "ms", CONTROL_PERIOD_MS)
+        # injected mid-period, the 3rd read comes 2.5 periods later: a 2-cycle debounce would
+        # stop at 15 ms, a 4-cycle one at 35 ms
+        assert spec - CONTROL_PERIOD_MS <= delay <= spec, f"stopped {delay} ms after nFAULT"
+    else:
+        # a bench cannot place a pulse against the board's ticks: the contrast with the
+        # ignored 15 ms pulse above is what shows the 3-cycle debounce
+        nfault_pulse(board, faults, driver, NFAULT_CYCLES)
+    message = telemetry_state(board, "SAFETY_DRIVER_FAULT", timeout_s=10.0)
+    assert "NFAULT" in message.reason.upper(), message.reason
+    board.wait(20)
+    assert not driven(board)
 
 
 @pytest.mark.req("SAFE-NFAULT")
-@pytest.mark.needs("ground_truth", "fault:nfault")
+@pytest.mark.needs("fault:nfault", "estop_actuator", "instruments")
 def test_permanent_nfault_blocks_recovery_until_it_clears(board: Any, operator: Any,
                                                           faults: Any) -> None:
     faults.nfault("front")
     board.wait(50)
-    assert state(board) == "SAFETY_DRIVER_FAULT"
+    assert reply_state(operator) == "SAFETY_DRIVER_FAULT"
     board.actions.estop_press()
     board.wait(100)
     board.actions.estop_release()
     board.wait(100)
-    assert state(board) != "SAFETY_NORMAL"
+    assert reply_state(operator) != "SAFETY_NORMAL"
     assert operator.velocity(0.3).result != ResultCode.ACCEPTED
-    assert drive(board) == 0
+    board.wait(20)
+    assert not driven(board)
 
 
 # -- SAFE-THERMAL ----------------------------------------------------------------------------
@@ -221,22 +234,27 @@ def test_thermal_ramp_warning_then_critical_then_hysteresis_back(
 
 
 @pytest.mark.req("SAFE-THERMAL")
-@pytest.mark.needs("ground_truth", "fault:current")
+@pytest.mark.needs("fault:current", "instruments")
 def test_current_above_5_a_trips_over_current_at_once(board: Any, operator: Any,
                                                       faults: Any) -> None:
     assert operator.velocity(0.4).result == ResultCode.ACCEPTED
-    faults.current(6.0)
+    faults.current(6.0)  # on a bench: the over-current load step (~6.2 A)
     board.wait(20)
-    s = safety(board)
-    assert s["state"] == "SAFETY_DRIVER_FAULT" and "CURRENT" in s["reason"].upper()
-    assert drive(board) == 0
+    assert reply_state(operator) == "SAFETY_DRIVER_FAULT"
+    message = next_telemetry(board)
+    assert message.state.name == "SAFETY_DRIVER_FAULT"
+    assert "CURRENT" in message.reason.upper(), message.reason
+    assert not driven(board)
 
 
 @pytest.mark.req("SAFE-THERMAL")
-@pytest.mark.needs("ground_truth")
+@pytest.mark.needs("instruments")
 def test_normal_driving_current_never_warms_to_the_warning(board: Any, operator: Any) -> None:
     for _ in range(10):
         operator.velocity(1.0)
         board.wait(400)
-    s = safety(board)
-    assert not s["thermal_warning"] and s["temperature_c"] < 40
+    message = next_telemetry(board)
+    assert message.state.name == "SAFETY_NORMAL"
+    assert message.temperature_c < 40, message.temperature_c
+    # no warning: the full limit still drives (a warning would clamp 1.0 m/s to 0.5)
+    assert operator.velocity(1.0).result == ResultCode.ACCEPTED

@@ -11,17 +11,24 @@ import pytest
 
 from firmware_ref.net.control_proto import ReplyFlag, ResultCode
 from rig.links.dtls_client import Credential, DtlsControlClient, DtlsLinkError
+from suites.board_timing import (
+    board_now_us,
+    board_tolerance_ms,
+    next_telemetry,
+    reply_state,
+    stepped,
+    stepped_when,
+    telemetry_until,
+)
 from suites.conftest import (
     CONTROL_PERIOD_MS,
-    board_time_when,
+    UART_DEADLINE_S,
     drive,
     driven,
-    now_us,
-    state,
-    uros_cmd_vel,
 )
 
 AUTHORITY_IDLE_MS = 30_000.0
+CMD_VEL_TIMEOUT_S = 0.5
 
 
 # -- NET-UROS --------------------------------------------------------------------------------
@@ -48,15 +55,28 @@ def test_uros_sensor_samples_decode_and_state_reports_normal(uros: Any) -> None:
     assert "SAFETY_NORMAL" in states[-1]
 
 
+def _until_senses(board: Any, want_driven: bool) -> None:
+    """Let board time pass (5 ms at a time) until the senses read ``want_driven``: a /cmd_vel
+    sample crosses a real pty, so how long it takes depends on the host's load."""
+    deadline = time.monotonic() + UART_DEADLINE_S
+    while driven(board) != want_driven:
+        assert time.monotonic() < deadline, (
+            f"the motors were not seen {'driven' if want_driven else 'stopped'} "
+            f"{UART_DEADLINE_S:g} s after the /cmd_vel sample")
+        board.wait(5)
+
+
 @pytest.mark.req("NET-UROS")
-@pytest.mark.needs("ground_truth")
+@pytest.mark.needs("instruments")
 def test_uros_cmd_vel_drives_and_a_non_finite_one_stops(board: Any, uros: Any) -> None:
-    uros_cmd_vel(board, uros, 0.3)
-    board.wait(20)
-    assert drive(board) > 0
-    uros_cmd_vel(board, uros, float("nan"))
-    board.wait(20)
-    assert drive(board) == 0
+    uros.cmd_vel(0.3, 0.0, 0.0)
+    _until_senses(board, True)
+    # well inside the 500 ms command timeout: only the NaN sample can stop them this soon
+    uros.cmd_vel(float("nan"), 0.0, 0.0)
+    t_nan = time.monotonic()
+    _until_senses(board, False)
+    if not stepped(board):
+        assert time.monotonic() - t_nan < CMD_VEL_TIMEOUT_S, "stopped only by the timeout"
 
 
 @pytest.mark.req("NET-UROS")
@@ -153,19 +173,21 @@ def test_dtls_reconnect_within_60_s_resumes_and_keeps_authority(board: Any, dtls
 # -- NET-AUTH / NET-ALLOWLIST ----------------------------------------------------------------
 
 @pytest.mark.req("NET-AUTH")
-@pytest.mark.needs("ground_truth")
+@pytest.mark.needs("instruments")
 def test_first_sender_claims_others_get_not_authority_and_telemetry_only(
     board: Any, operator: Any, operator2: Any
 ) -> None:
     reply = operator.velocity(0.3)
     assert reply.result == ResultCode.ACCEPTED and reply.flags & ReplyFlag.HOLDS_AUTHORITY
     board.wait(20)
-    held = drive(board)
+    held = next_telemetry(board).motor_duty  # the board's own report of its duty
+    assert driven(board) and any(abs(d) > 0 for d in held)
     other = operator2.velocity(1.0)
     assert other.result == ResultCode.NOT_AUTHORITY
     assert not other.flags & ReplyFlag.HOLDS_AUTHORITY
     board.wait(20)
-    assert drive(board) == pytest.approx(held)
+    assert next_telemetry(board).motor_duty == pytest.approx(held)
+    assert next_telemetry(board).authority_holder == "op-alice"
     seen = operator2.counters.telemetry
     # telemetry goes out at 20 Hz of board time; the plugin's wait drains the clients
     deadline = time.monotonic() + 30.0
@@ -185,41 +207,49 @@ def test_explicit_release_lets_the_next_sender_claim(operator: Any, operator2: A
 
 
 @pytest.mark.req("NET-AUTH")
-@pytest.mark.needs("ground_truth")
 def test_authority_is_released_after_30_s_idle(board: Any, operator: Any, operator2: Any,
                                                measure: Any) -> None:
     assert operator.velocity(0.2).flags & ReplyFlag.HOLDS_AUTHORITY
-    t_cmd = now_us(board)  # board time stands still between the reply and this read
+    if stepped(board):
+        t_cmd = board_now_us(board)  # board time stands still between the reply and this read
 
-    # the holder's pings do not count as commands, and each reply says whether it still
-    # holds authority: probe with them every 1 s, then every 1 ms around the spec
-    def released() -> bool:
-        return not operator.ping(1).flags & ReplyFlag.HOLDS_AUTHORITY
+        # the holder's pings do not count as commands, and each reply says whether it still
+        # holds authority: probe with them every 1 s, then every 1 ms around the spec
+        def released() -> bool:
+            return not operator.ping(1).flags & ReplyFlag.HOLDS_AUTHORITY
 
-    early = AUTHORITY_IDLE_MS - CONTROL_PERIOD_MS
-    idle = board_time_when(board, released, t_cmd, early, step_ms=1000.0)
-    if idle is None:
-        idle = board_time_when(board, released, t_cmd, AUTHORITY_IDLE_MS + 3 * CONTROL_PERIOD_MS)
-    if idle is None:
-        idle = board_time_when(board, released, t_cmd, 3 * AUTHORITY_IDLE_MS, step_ms=1000.0)
-    assert idle is not None, "authority still held 90 s after the last command"
-    measure("last command -> authority idle release", idle, AUTHORITY_IDLE_MS, "ms",
-            CONTROL_PERIOD_MS)
-    assert AUTHORITY_IDLE_MS - CONTROL_PERIOD_MS <= idle <= AUTHORITY_IDLE_MS + CONTROL_PERIOD_MS
+        early = AUTHORITY_IDLE_MS - CONTROL_PERIOD_MS
+        idle = stepped_when(board, released, t_cmd, early, step_ms=1000.0)
+        assert idle is None, f"authority released {idle} ms after the last command"
+        idle = stepped_when(board, released, t_cmd, AUTHORITY_IDLE_MS + 3 * CONTROL_PERIOD_MS)
+        tol = CONTROL_PERIOD_MS
+    else:
+        # the board's telemetry names the holder and the age of its last command: the first
+        # datagram with nobody holding carries how long authority was idle
+        edge = telemetry_until(board, lambda m: not m.authority_holder,
+                               timeout_s=3 * AUTHORITY_IDLE_MS / 1000)
+        assert edge.before is not None and edge.before.authority_holder == "op-alice"
+        assert edge.before.last_cmd_age_ms < AUTHORITY_IDLE_MS + CONTROL_PERIOD_MS
+        idle = float(edge.after.last_cmd_age_ms)
+        tol = board_tolerance_ms(board, CONTROL_PERIOD_MS)
+    assert idle is not None, "authority still held 30 s after the last command"
+    measure("last command -> authority idle release", idle, AUTHORITY_IDLE_MS, "ms", tol)
+    assert AUTHORITY_IDLE_MS - CONTROL_PERIOD_MS <= idle <= AUTHORITY_IDLE_MS + tol
+    assert not operator.ping(1).flags & ReplyFlag.HOLDS_AUTHORITY
     reply = operator2.velocity(0.2)
     assert reply.result == ResultCode.ACCEPTED and reply.flags & ReplyFlag.HOLDS_AUTHORITY
 
 
 @pytest.mark.req("NET-AUTH")
-@pytest.mark.needs("ground_truth")
+@pytest.mark.needs("instruments")
 def test_soft_stop_from_a_non_holder_is_obeyed(board: Any, operator: Any,
                                                operator2: Any) -> None:
     operator.velocity(0.3)
     board.wait(20)
-    assert drive(board) > 0
+    assert driven(board)
     assert operator2.soft_stop().result == ResultCode.ACCEPTED
     board.wait(20)
-    assert drive(board) == 0 and state(board) == "SAFETY_ESTOPPED"
+    assert not driven(board) and reply_state(operator) == "SAFETY_ESTOPPED"
 
 
 @pytest.mark.req("NET-ALLOWLIST")
@@ -247,19 +277,22 @@ def test_plaintext_peer_without_allowlist_may_claim(plain: tuple[Any, Any]) -> N
 # -- NET-UDP ---------------------------------------------------------------------------------
 
 @pytest.mark.req("NET-UDP")
-@pytest.mark.needs("ground_truth")
+@pytest.mark.needs("instruments")
 def test_plaintext_datagrams_are_dropped_by_default(board: Any) -> None:
     from rig.pytest_plugin.links import PlaintextControl
 
-    before = board.actions.counters()["net"]["plaintext.dropped_disabled"]
+    before = next_telemetry(board)
     sock = PlaintextControl(board.info.host, board.info.command_port, timeout_s=0.5)
     try:
-        assert sock.velocity(0.5) is None
+        assert sock.velocity(0.5) is None  # no reply at all
     finally:
         sock.close()
     board.wait(20)
-    assert drive(board) == 0
-    assert board.actions.counters()["net"]["plaintext.dropped_disabled"] == before + 1
+    assert not driven(board)
+    # dropped unread: the board counted no command of any kind (its telemetry's counters)
+    after = next_telemetry(board)
+    assert (after.cmds_accepted, after.cmds_clamped, after.cmds_refused) == (
+        before.cmds_accepted, before.cmds_clamped, before.cmds_refused)
 
 
 @pytest.mark.req("NET-UDP")
