@@ -40,7 +40,10 @@ CRITICAL_C, CRITICAL_CLEAR_C = 85.0, 75.0
 @pytest.mark.req("SAFE-RELAY")
 @pytest.mark.parametrize("channel", ["K1", "K2"])
 @pytest.mark.parametrize("mode", ["stuck_open", "stuck_closed", "welded"])
-@pytest.mark.needs("fault:relay", "instruments")
+# firmware_internals: each relay fault is counted in NVS and only the technician's service
+# action clears the count; a bench without it would latch SAFETY_RELAY_FAULT after three
+# of these and fail everything after them
+@pytest.mark.needs("fault:relay", "instruments", "firmware_internals")
 def test_relay_feedback_mismatch_stops_motors_as_one_fault(
     board: Any, operator: Any, faults: Any, channel: str, mode: str
 ) -> None:

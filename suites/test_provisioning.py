@@ -214,3 +214,35 @@ def test_unprovisioned_board_serves_no_dtls_at_all(fresh_emulator: Any) -> None:
     counters = fresh_emulator.actions.counters()["net"]
     assert fresh_emulator.actions.hello()["provisioned"] is False
     assert counters.get("dtls.sessions", 0) == 0
+
+
+# -- the target's own provisioning (a board too) -----------------------------------------------
+
+@pytest.mark.req("PROV-PSK")
+@pytest.mark.req("PROV-OPS")
+def test_the_targets_provisioned_identities_are_what_the_board_enforces(
+    board: Any, credentials: Any
+) -> None:
+    """What this run's target was provisioned with (its credentials file) is what the board
+    enforces over its own DTLS channel: the robot's identity from its MAC, strong distinct
+    keys, the robot's identity authenticating but not an operator, each listed operator
+    claiming authority in turn."""
+    if not board.info.mac:
+        pytest.skip("needs the board's MAC in the target (mac=...) to check the robot identity")
+    robot = credentials.choose(role="robot")
+    assert robot.identity == "robot-" + board.info.mac.replace(":", "").upper()
+    keys = [c.key for c in credentials.identities]
+    assert all(len(k) >= 16 for k in keys) and len(set(keys)) == len(keys)
+    with board.dtls_client(credentials, role="robot") as robot_client:
+        robot_client.connect()
+        # asked first while authority is free, so NOT_AUTHORITY cannot stand in for it
+        assert robot_client.velocity(0.2).result == ResultCode.NOT_OPERATOR
+    operators = [c for c in credentials.identities if c.role == "operator"]
+    assert {c.identity for c in operators} >= {"op-alice", "op-bob"}
+    for op in operators:
+        with board.dtls_client(credentials, identity=op.identity) as client:
+            client.connect()
+            reply = client.velocity(0.0)
+            assert reply.result == ResultCode.ACCEPTED, (op.identity, reply.result)
+            assert reply.flags & ReplyFlag.HOLDS_AUTHORITY
+            assert client.release().result == ResultCode.ACCEPTED

@@ -1,6 +1,7 @@
 """The dress rehearsal: every HIL suite through ``rig bench --target <board_target>
---credentials FILE`` against ``rig emulate --as-board`` provisioned by the real
-``provision-keys --operator alice --operator bob``: the board's own channels and a bench host,
+--provision`` against ``rig emulate --as-board`` (the real ``provision-keys --operator alice
+--operator bob`` through its ROM port, then the credentials file it wrote, as with
+``--credentials FILE``): the board's own channels and a bench host,
 the real clock, nothing of the simulation. What runs must pass; what cannot run on a bench
 must skip naming what the bench lacks, and a run that skips this much must not pass quietly."""
 
@@ -11,6 +12,7 @@ import subprocess
 import sys
 import time
 from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -21,28 +23,24 @@ ROOT = Path(__file__).resolve().parents[1]
 READY_DEADLINE_S = 60.0  # generous: a busy 2-core runner
 
 
-@pytest.fixture
-def as_board(tmp_path: Path) -> Iterator[tuple[dict[str, Any], Path]]:
+@contextmanager
+def emulated_board(tmp_path: Path) -> Iterator[dict[str, Any]]:
+    """``rig emulate --as-board`` of a build with the firmware test hooks (a bench build
+    option: the stall suites need it), unprovisioned; its ready line."""
     ready = tmp_path / "ready.json"
+    sdkconfig = tmp_path / "sdkconfig"
+    sdkconfig.write_text("CONFIG_ROBOT_TEST_HOOKS=y\n")
     with ready.open("w") as out, (tmp_path / "emu.log").open("w") as err:
         proc = subprocess.Popen([str(BIN / "rig"), "emulate", "--state-dir", str(tmp_path / "bot"),
-                                 "--port-base", "0", "--as-board"], stdout=out, stderr=err)
+                                 "--port-base", "0", "--as-board", "--sdkconfig", str(sdkconfig)],
+                                stdout=out, stderr=err)
     try:
         deadline = time.monotonic() + READY_DEADLINE_S
         while not ready.read_text().strip():
             assert proc.poll() is None, (tmp_path / "emu.log").read_text()[-2000:]
             assert time.monotonic() < deadline, "rig emulate --as-board printed no ready line"
             time.sleep(0.1)
-        info = json.loads(ready.read_text().splitlines()[0])
-        creds = tmp_path / "creds.json"
-        prov = subprocess.run(
-            [str(BIN / "provision-keys"), "--port", info["rom"], "--credentials-out", str(creds),
-             "--force", "--host", "127.0.0.1", "--dtls-port", str(info["dtls_port"]),
-             "--operator", "alice", "--operator", "bob", "-q"],
-            capture_output=True, text=True, timeout=180,
-        )
-        assert prov.returncode == 0, prov.stderr[-2000:]
-        yield info, creds
+        yield json.loads(ready.read_text().splitlines()[0])
     finally:
         proc.terminate()
         try:
@@ -52,17 +50,44 @@ def as_board(tmp_path: Path) -> Iterator[tuple[dict[str, Any], Path]]:
             proc.wait(30)
 
 
+def test_bench_provision_refuses_an_emulator_target_and_credentials_together(
+        tmp_path: Path) -> None:
+    creds = tmp_path / "c.json"
+    creds.write_text("{}")
+    for args, says in ((["--target", "emu", "--provision"], "board target"),
+                       (["--target", "board:uart=/dev/null,host=127.0.0.1", "--provision",
+                         "--credentials", str(creds)], "not both"),
+                       (["--target", "emu", "--operator", "carol"], "go with --provision")):
+        run = subprocess.run([str(BIN / "rig"), "bench", *args, "--reports",
+                              str(tmp_path / "r")], cwd=ROOT, capture_output=True, text=True,
+                             timeout=60)
+        assert run.returncode != 0 and says in run.stdout + run.stderr, (args, run.stderr)
+        assert "Traceback" not in run.stderr
+
+
 @pytest.mark.slow
-def test_every_suite_against_the_as_board_emulator(as_board: tuple[dict[str, Any], Path],
-                                                   tmp_path: Path) -> None:
-    info, creds = as_board
+def test_every_suite_against_the_as_board_emulator_provisioned_by_rig_bench(
+        tmp_path: Path) -> None:
     reports = tmp_path / "reports"
-    run = subprocess.run(
-        [str(BIN / "rig"), "bench", "--target", info["board_target"], "--credentials",
-         str(creds), "--reports", str(reports), "--quiet"],
-        cwd=ROOT, capture_output=True, text=True, timeout=600,
-    )
+    private = tmp_path / "private"
+    private.mkdir(mode=0o700)
+    creds = private / "creds.json"
+    with emulated_board(tmp_path) as info:
+        # --provision: the real provision-keys through the board's ROM port first, alice and
+        # bob, then the suites on the credentials file it wrote
+        run = subprocess.run(
+            [str(BIN / "rig"), "bench", "--target", info["board_target"], "--provision",
+             "--operator", "alice", "--operator", "bob", "--credentials-out", str(creds),
+             "--reports", str(reports), "--quiet"],
+            cwd=ROOT, capture_output=True, text=True, timeout=900,
+        )
     out = run.stdout + run.stderr
+    assert "provisioned the board" in out and str(creds) in out, out[-3000:]
+    assert creds.stat().st_mode & 0o777 == 0o600
+    identities = json.loads(creds.read_text())["identities"]
+    assert {i["identity"] for i in identities} >= {"op-alice", "op-bob"}
+    for ident in identities:  # the keys it wrote never show in what it printed
+        assert ident["key"] not in out
     summary = json.loads((reports / "latest" / "summary.json").read_text())
     records = summary["tests"]
     failed = [r["nodeid"] for r in records if r["outcome"] in ("failed", "error")]
@@ -73,9 +98,16 @@ def test_every_suite_against_the_as_board_emulator(as_board: tuple[dict[str, Any
     # the board-observable tests run here: the DTLS handshake, cipher and identity checks,
     # the telemetry rate on the board's own clock, the micro-ROS graph
     passed = {r["nodeid"].split("::")[-1].split("[")[0] for r in ran}
+    # the board-observable tests run here: channels, timeouts measured on the board's own
+    # clock, faults from the fault board and the stall test hook
     assert {"test_dtls_handshake_uses_aes_gcm_and_carries_requests",
             "test_telemetry_arrives_on_the_telemetry_port_at_20_hz",
-            "test_uros_graph_has_sensor_topics_cmd_vel_and_safety_services"} <= passed
+            "test_uros_graph_has_sensor_topics_cmd_vel_and_safety_services",
+            "test_dtls_commands_stop_500_ms_after_the_last_one",
+            "test_stall_over_1000_ms_estops_at_1000_ms",
+            "test_nfault_for_3_cycles_stops_the_motors",
+            "test_relay_feedback_mismatch_stops_motors_as_one_fault",
+            "test_authority_is_released_after_30_s_idle"} <= passed
     # every skip says what the bench lacks, and the terminal summary lists each one
     for r in skipped:
         assert r["skip_reason"].startswith("Skipped: needs "), r
@@ -83,6 +115,10 @@ def test_every_suite_against_the_as_board_emulator(as_board: tuple[dict[str, Any
     # the report's target section: board mode, the bench host's capabilities, its resources
     target = summary["target"]
     assert target["kind"] == "board" and target["board_mode"] is True
+    # the real-clock wall time, no simulated board time, and each skip's missing capability
+    assert target["wall_time_s"] > 0 and "board_time_s" not in target
+    assert set(target["skipped_for_capability"]) == {r["nodeid"] for r in skipped}
+    assert all(target["skipped_for_capability"].values())
     assert {"instruments", "power_control", "estop_actuator", "faults"} <= set(
         target["capabilities"])
     assert "ground_truth" not in target["capabilities"]

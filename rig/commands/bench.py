@@ -96,6 +96,76 @@ def run_bench(
     return BenchRun(run_dir, summary, summary.wall_time_s or wall, proc.returncode)
 
 
+# the suites' operators (rig.pytest_plugin.DEFAULT_OPERATORS), the default of --operator
+DEFAULT_OPERATORS = ("alice", "bob")
+# how long a board may take after provision-keys to answer a DTLS handshake with the new keys
+# (it reboots into them: boot, relay self-test, Wi-Fi join), generous for a busy bench
+PROVISIONED_DEADLINE_S = 60.0
+
+
+def provision_board(spec: str, credentials_out: Path,
+                    operators: tuple[str, ...] = DEFAULT_OPERATORS,
+                    deadline_s: float = PROVISIONED_DEADLINE_S) -> float:
+    """Provision a ``board:...`` target through its ROM port with the real provision-keys,
+    as the plugin does for the emulators it starts (new robot key, these operators, the
+    board's host and DTLS port recorded), writing the credentials file (0600); then wait
+    until the board answers a DTLS handshake with the new keys. Returns the wall time."""
+    from rig.links.dtls_client import DtlsLinkError, load_credentials
+    from rig.target import TargetError, parse_board_spec
+
+    kind, _, rest = spec.partition(":")
+    if kind != "board":
+        raise UserError(f"--provision is for a board target (board:...), not {spec!r}; the "
+                        "emulators the suites start are provisioned anyway")
+    info = parse_board_spec(rest)
+    if not info.rom:
+        raise UserError("--provision goes through the board's ROM loader port: add rom=PORT "
+                        "to the board target")
+    tool = Path(sys.executable).parent / "provision-keys"
+    cmd = [str(tool) if tool.exists() else "provision-keys", "--port", info.rom,
+           "--credentials-out", str(credentials_out), "--force", "--host", info.host,
+           "--dtls-port", str(info.dtls_port), "-q"]
+    for name in operators:
+        cmd += ["--operator", name]
+    start = time.monotonic()
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, check=False)
+    if proc.returncode != 0:
+        # provision-keys never prints a key; its last lines say what went wrong
+        raise UserError(f"provision-keys failed on {info.rom} (exit {proc.returncode}): "
+                        f"{proc.stderr.strip()[-300:] or proc.stdout.strip()[-300:]}")
+    os.chmod(credentials_out, 0o600)
+    credentials = load_credentials(credentials_out)
+    target_deadline = time.monotonic() + deadline_s
+    last = "no attempt"
+    from rig.target import BoardTarget
+
+    board = BoardTarget(info, credentials=credentials)
+    try:
+        while True:
+            try:
+                with board.dtls_client(credentials, role="operator", timeout_s=2.0) as client:
+                    client.connect()
+                break
+            except (DtlsLinkError, OSError) as exc:
+                last = f"{type(exc).__name__}: {exc}"[:200]
+            if time.monotonic() > target_deadline:
+                raise TargetError(
+                    f"the board did not answer a DTLS handshake with the new keys within "
+                    f"{deadline_s:g} s of provision-keys ({last}); is it on {info.host}?")
+            time.sleep(0.5)
+    finally:
+        board.close()
+    return time.monotonic() - start
+
+
+def private_credentials_path() -> Path:
+    """Where --provision writes the credentials when not told: a fresh 0700 directory."""
+    import tempfile
+
+    folder = Path(tempfile.mkdtemp(prefix="rig-bench-credentials-"))
+    return folder / "credentials.json"
+
+
 def format_measurement(m: dict[str, Any]) -> str:
     """``54.2 ms (spec 50 +- 10)``: the tolerance beside the spec, units spaced."""
     unit = f" {m['unit']}" if m.get("unit") else ""
@@ -120,7 +190,9 @@ def print_summary(run: BenchRun, console: Console) -> None:
                       figures[:90])
     console.print(table)
     counts = ", ".join(f"{v} {k}" for k, v in sorted(run.summary.counts.items()))
-    console.print(f"tests: {counts}; wall time {run.wall_time_s:.1f} s")
+    board_time = run.summary.target.get("board_time_s")
+    stepped = f"; simulated board time {board_time:.1f} s" if board_time is not None else ""
+    console.print(f"tests: {counts}; wall time {run.wall_time_s:.1f} s (real clock){stepped}")
     skips = skipped_tests(run)
     if skips:
         console.print(f"skipped ({len(skips)}):", markup=False)
@@ -157,9 +229,19 @@ def skip_share(run: BenchRun) -> float:
 @click.option("--allow-skips", is_flag=True,
               help=f"Pass even when more than {MAX_SKIP_SHARE:.0%} of the tests skipped.")
 @click.option("--quiet", is_flag=True, help="No per-test progress, only the summary.")
+@click.option("--provision", is_flag=True,
+              help="First provision the board target through its ROM port with provision-keys "
+              "(new keys; --operator names), then run the suites with the credentials it wrote.")
+@click.option("--operator", "operators", multiple=True, metavar="NAME",
+              help="An operator for --provision (repeatable; default: alice and bob, the "
+              "suites' two operators).")
+@click.option("--credentials-out", type=click.Path(dir_okay=False, path_type=Path),
+              default=None, help="Where --provision writes the credentials (0600; default: a "
+              "new private directory, printed).")
 def bench(target: str, credentials: Path | None, clock: str, workers: int,
           reports_dir: Path | None, keyword: str | None, allow_skips: bool,
-          quiet: bool) -> None:
+          quiet: bool, provision: bool, operators: tuple[str, ...],
+          credentials_out: Path | None) -> None:
     """Run every HIL suite, write reports/<run-id>/ (HTML, JUnit XML, JSON) and print the
     verdict per requirement and every skip with its reason; exits non-zero if any requirement
     fails, or if more than 10% of the tests skipped without --allow-skips."""
@@ -172,11 +254,22 @@ def bench(target: str, credentials: Path | None, clock: str, workers: int,
         choice = resolve_auto()
         console.print(f"rig bench: --target auto: {choice.reason}", markup=False)
         target = choice.spec
+    if (operators or credentials_out) and not provision:
+        raise UserError("--operator and --credentials-out go with --provision")
+    if provision:
+        if credentials is not None:
+            raise UserError("give either --credentials FILE or --provision (which writes new "
+                            "ones), not both")
+        out = credentials_out or private_credentials_path()
+        took = provision_board(target, out, operators or DEFAULT_OPERATORS)
+        console.print(f"rig bench: provisioned the board in {took:.1f} s; credentials in "
+                      f"{out}", markup=False)
+        credentials = out
     if target.startswith("board:"):
         clock = "real"  # a board runs on its own wall clock
         if credentials is None:
             raise UserError("a board target needs its credentials: pass --credentials FILE "
-                            "(the file provision-keys wrote)")
+                            "(the file provision-keys wrote), or --provision")
     console.print(f"rig bench: suites against {target} ({clock} clock"
                   f"{f', {workers} workers' if workers else ''})", markup=False)
     run = run_bench(reports, target, clock, workers, credentials, extra, progress=not quiet)

@@ -295,6 +295,13 @@ def rig_target(request: pytest.FixtureRequest, rig_workdir: Path) -> Iterator[An
     try:
         yield target
     finally:
+        if getattr(target, "stepped", False):
+            # the simulated board time the suites stepped this target through (the report
+            # shows it beside the real-clock wall time)
+            try:
+                part.target["board_time_s"] = round(target.actions.advance_ms(0) / 1e6, 3)
+            except Exception as exc:  # a dead emulator still gets its report
+                part.target["board_time_error"] = f"{type(exc).__name__}: {exc}"[:200]
         target.close()
         log = getattr(target, "log_file", None)
         if log is not None:

@@ -10,6 +10,7 @@ import hashlib
 import io
 import json
 import os
+import re
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from importlib import resources
@@ -143,8 +144,32 @@ def build_summary(run_dir: Path) -> RunSummary:
     meta = run_dir / "session.json"
     if meta.exists():
         session = json.loads(meta.read_text())
+    if target:
+        # the target section says how long the run took on the real clock, how much board
+        # time a stepped target went through, and which tests its capabilities ruled out
+        target = {**target, "wall_time_s": session.get("wall_time_s"),
+                  "skipped_for_capability": skipped_for_capability(records)}
     return RunSummary(run_dir.name, target, rows, records, counts, session.get("wall_time_s"),
                       bool(session.get("require_all")), session.get("provenance") or {})
+
+
+_NEEDS = re.compile(r"needs ((?:'[^']+'(?:, )?)+)")
+
+
+def skipped_for_capability(records: list[dict[str, Any]]) -> dict[str, list[str]]:
+    """Node id -> what it skipped for: the capabilities of the plugin's "needs 'x', 'y': ..."
+    reason, or what a fixture's "needs ...: why" names."""
+    out: dict[str, list[str]] = {}
+    for r in records:
+        if r.get("outcome") != "skipped":
+            continue
+        reason = str(r.get("skip_reason") or "")
+        match = _NEEDS.search(reason)
+        if match:
+            out[str(r["nodeid"])] = re.findall(r"'([^']+)'", match.group(1))
+        elif "needs " in reason:  # a fixture's own words: "needs an emulator the plugin starts"
+            out[str(r["nodeid"])] = [reason.split("needs ", 1)[1].split(":", 1)[0].strip()]
+    return out
 
 
 def spec_window(timeline: dict[str, Any], spec_ms: float | None,
