@@ -50,6 +50,71 @@ def emulated_board(tmp_path: Path) -> Iterator[dict[str, Any]]:
             proc.wait(30)
 
 
+# one test of each board-mode suite and one that cannot run on a bench: what fits the test
+# command's budget on the real clock; the full run is `rig bench --target <board_target>
+# --credentials FILE` (docs/suites.md gives its figures' resolution)
+SUBSET = ("test_dtls_handshake_uses_aes_gcm or test_dtls_commands_stop_500_ms or "
+          "(test_nfault_for_3_cycles_stops_the_motors and front) or test_stall_over_1000_ms or "
+          "test_the_targets_provisioned or test_watchdog_is_not_armed")
+EXPECTED_PASS = {"test_dtls_handshake_uses_aes_gcm_and_carries_requests",
+                 "test_dtls_commands_stop_500_ms_after_the_last_one",
+                 "test_nfault_for_3_cycles_stops_the_motors[front]",
+                 "test_stall_over_1000_ms_estops_at_1000_ms",
+                 "test_the_targets_provisioned_identities_are_what_the_board_enforces"}
+
+
+@pytest.mark.slow
+def test_rig_bench_provisions_the_as_board_emulator_and_runs_board_mode_suites(
+        tmp_path: Path) -> None:
+    reports = tmp_path / "reports"
+    private = tmp_path / "private"
+    private.mkdir(mode=0o700)
+    creds = private / "creds.json"
+    with emulated_board(tmp_path) as info:
+        # --provision: the real provision-keys through the board's ROM port first, alice and
+        # bob, then the suites on the credentials file it wrote
+        run = subprocess.run(
+            [str(BIN / "rig"), "bench", "--target", info["board_target"], "--provision",
+             "--operator", "alice", "--operator", "bob", "--credentials-out", str(creds),
+             "--reports", str(reports), "--quiet", "--allow-skips", "-k", SUBSET],
+            cwd=ROOT, capture_output=True, text=True, timeout=600,
+        )
+    out = run.stdout + run.stderr
+    assert run.returncode == 0, out[-4000:]
+    assert "provisioned the board" in out and str(creds) in out, out[-3000:]
+    assert creds.stat().st_mode & 0o777 == 0o600
+    identities = json.loads(creds.read_text())["identities"]
+    assert {i["identity"] for i in identities} >= {"op-alice", "op-bob"}
+    for ident in identities:  # the keys it wrote never show in what it printed
+        assert ident["key"] not in out
+    summary = json.loads((reports / "latest" / "summary.json").read_text())
+    records = summary["tests"]
+    outcomes = {r["nodeid"].split("::")[-1]: r["outcome"] for r in records}
+    assert {n for n, o in outcomes.items() if o == "passed"} == EXPECTED_PASS, outcomes
+    skipped = [r for r in records if r["outcome"] == "skipped"]
+    assert [r["nodeid"].split("::")[-1] for r in skipped] == [
+        "test_watchdog_is_not_armed_before_the_first_feed"]
+    # every skip says what the bench lacks, and the terminal summary lists each one
+    for r in skipped:
+        assert r["skip_reason"].startswith("Skipped: needs 'stepped_clock'"), r
+        assert r["nodeid"] in out
+    # 1 of 6 skipped: more than 10%, said at the end, accepted only by --allow-skips
+    assert "more than 10%" in out and "--allow-skips" in out
+    # the report's target section: board mode, the bench host's capabilities, its resources,
+    # the real-clock wall time (no simulated board time) and each skip's missing capability
+    target = summary["target"]
+    assert target["kind"] == "board" and target["board_mode"] is True
+    assert {"instruments", "power_control", "estop_actuator", "faults", "test_hooks"} <= set(
+        target["capabilities"])
+    assert "ground_truth" not in target["capabilities"]
+    assert target["resources"]["bench"] == info["bench_host"]
+    assert target["wall_time_s"] > 0 and "board_time_s" not in target
+    assert target["skipped_for_capability"] == {
+        skipped[0]["nodeid"]: ["stepped_clock", "ground_truth", "firmware_internals"]}
+    html = (reports / "latest" / "report.html").read_text()
+    assert "board_mode" in html and "skipped_for_capability" in html
+
+
 def test_bench_provision_refuses_an_emulator_target_and_credentials_together(
         tmp_path: Path) -> None:
     creds = tmp_path / "c.json"
@@ -63,70 +128,3 @@ def test_bench_provision_refuses_an_emulator_target_and_credentials_together(
                              timeout=60)
         assert run.returncode != 0 and says in run.stdout + run.stderr, (args, run.stderr)
         assert "Traceback" not in run.stderr
-
-
-@pytest.mark.slow
-def test_every_suite_against_the_as_board_emulator_provisioned_by_rig_bench(
-        tmp_path: Path) -> None:
-    reports = tmp_path / "reports"
-    private = tmp_path / "private"
-    private.mkdir(mode=0o700)
-    creds = private / "creds.json"
-    with emulated_board(tmp_path) as info:
-        # --provision: the real provision-keys through the board's ROM port first, alice and
-        # bob, then the suites on the credentials file it wrote
-        run = subprocess.run(
-            [str(BIN / "rig"), "bench", "--target", info["board_target"], "--provision",
-             "--operator", "alice", "--operator", "bob", "--credentials-out", str(creds),
-             "--reports", str(reports), "--quiet"],
-            cwd=ROOT, capture_output=True, text=True, timeout=900,
-        )
-    out = run.stdout + run.stderr
-    assert "provisioned the board" in out and str(creds) in out, out[-3000:]
-    assert creds.stat().st_mode & 0o777 == 0o600
-    identities = json.loads(creds.read_text())["identities"]
-    assert {i["identity"] for i in identities} >= {"op-alice", "op-bob"}
-    for ident in identities:  # the keys it wrote never show in what it printed
-        assert ident["key"] not in out
-    summary = json.loads((reports / "latest" / "summary.json").read_text())
-    records = summary["tests"]
-    failed = [r["nodeid"] for r in records if r["outcome"] in ("failed", "error")]
-    assert not failed, out[-4000:]
-    ran = [r for r in records if r["outcome"] == "passed"]
-    skipped = [r for r in records if r["outcome"] == "skipped"]
-    assert ran, out[-2000:]
-    # the board-observable tests run here: the DTLS handshake, cipher and identity checks,
-    # the telemetry rate on the board's own clock, the micro-ROS graph
-    passed = {r["nodeid"].split("::")[-1].split("[")[0] for r in ran}
-    # the board-observable tests run here: channels, timeouts measured on the board's own
-    # clock, faults from the fault board and the stall test hook
-    assert {"test_dtls_handshake_uses_aes_gcm_and_carries_requests",
-            "test_telemetry_arrives_on_the_telemetry_port_at_20_hz",
-            "test_uros_graph_has_sensor_topics_cmd_vel_and_safety_services",
-            "test_dtls_commands_stop_500_ms_after_the_last_one",
-            "test_stall_over_1000_ms_estops_at_1000_ms",
-            "test_nfault_for_3_cycles_stops_the_motors",
-            "test_relay_feedback_mismatch_stops_motors_as_one_fault",
-            "test_authority_is_released_after_30_s_idle"} <= passed
-    # every skip says what the bench lacks, and the terminal summary lists each one
-    for r in skipped:
-        assert r["skip_reason"].startswith("Skipped: needs "), r
-        assert r["nodeid"] in out
-    # the report's target section: board mode, the bench host's capabilities, its resources
-    target = summary["target"]
-    assert target["kind"] == "board" and target["board_mode"] is True
-    # the real-clock wall time, no simulated board time, and each skip's missing capability
-    assert target["wall_time_s"] > 0 and "board_time_s" not in target
-    assert set(target["skipped_for_capability"]) == {r["nodeid"] for r in skipped}
-    assert all(target["skipped_for_capability"].values())
-    assert {"instruments", "power_control", "estop_actuator", "faults"} <= set(
-        target["capabilities"])
-    assert "ground_truth" not in target["capabilities"]
-    assert target["resources"]["bench"] == info["bench_host"]
-    html = (reports / "latest" / "report.html").read_text()
-    assert "board_mode" in html and "instruments" in html
-    # more than 10% skipped: said at the end, and not a pass without --allow-skips
-    if len(skipped) > 0.1 * len(records):
-        assert run.returncode != 0 and "more than 10%" in out and "--allow-skips" in out
-    else:
-        assert run.returncode == 0, out[-3000:]

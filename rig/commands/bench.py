@@ -58,6 +58,7 @@ def run_bench(
     suites: Path | None = None,
     progress: bool = True,
     env: dict[str, str] | None = None,
+    require_all: bool = True,
 ) -> BenchRun:
     """Run the suites in a pytest subprocess (so xdist and emulators stay apart from us)."""
     root = project_root()
@@ -70,7 +71,9 @@ def run_bench(
     cmd = [sys.executable, "-m", "pytest", str(suites), "-p", "no:cacheprovider",
            f"--rig-target={target}", f"--rig-clock={clock}", f"--rig-report-dir={run_dir}",
            f"--junitxml={run_dir / 'junit.xml'}", "-o", "junit_family=xunit2",
-           "--rootdir", str(root), "-q", "-rfEs", "--require-all"]
+           "--rootdir", str(root), "-q", "-rfEs"]
+    if require_all:
+        cmd += ["--require-all"]
     if credentials is not None:
         cmd += [f"--rig-credentials={credentials}"]
     if workers:
@@ -272,9 +275,17 @@ def bench(target: str, credentials: Path | None, clock: str, workers: int,
                             "(the file provision-keys wrote), or --provision")
     console.print(f"rig bench: suites against {target} ({clock} clock"
                   f"{f', {workers} workers' if workers else ''})", markup=False)
-    run = run_bench(reports, target, clock, workers, credentials, extra, progress=not quiet)
+    # a -k selection runs some rules by choice: those it leaves out are NOT RUN, said, and
+    # not a failure (the full run proves every rule: --require-all)
+    selected = keyword is not None
+    run = run_bench(reports, target, clock, workers, credentials, extra, progress=not quiet,
+                    require_all=not selected)
     print_summary(run, console)
-    failing = [r.id for r in run.summary.requirements if r.verdict in ("FAIL", "NOT RUN")]
+    unproven = ("FAIL",) if selected else ("FAIL", "NOT RUN")
+    failing = [r.id for r in run.summary.requirements if r.verdict in unproven]
+    if selected and run.summary.not_run:
+        console.print(f"rig bench: not run by -k {keyword!r}: {', '.join(run.summary.not_run)}",
+                      markup=False)
     failed = run.summary.counts.get("failed", 0) + run.summary.counts.get("error", 0)
     if failed or failing:
         raise BenchFailed(
@@ -282,7 +293,7 @@ def bench(target: str, credentials: Path | None, clock: str, workers: int,
             f"{failed}; see {run.run_dir / 'report.html'}"
         )
     share = skip_share(run)
-    partial = [r.id for r in run.summary.requirements if r.verdict != "PASS"]
+    partial = [r.id for r in run.summary.requirements if r.verdict not in ("PASS", "NOT RUN")]
     if share > MAX_SKIP_SHARE:
         msg = (f"{share:.0%} of the suite tests skipped (more than {MAX_SKIP_SHARE:.0%}): "
                f"the run proves too little; the reasons are listed above")
