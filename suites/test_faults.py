@@ -22,7 +22,6 @@ from suites.board_timing import (
 )
 from suites.conftest import (
     CONTROL_PERIOD_MS,
-    drive,
     driven,
     duty_for,
     safety,
@@ -182,58 +181,79 @@ def test_permanent_nfault_blocks_recovery_until_it_clears(board: Any, operator: 
 
 # -- SAFE-THERMAL ----------------------------------------------------------------------------
 
+PROBE_MPS = 0.6  # above the halved limit, and light enough to stay below the 5 A trip
+
+
+def _probe_duty(board: Any, operator: Any) -> tuple[ResultCode, float]:
+    """Ask for 0.6 m/s; (the reply, the largest duty the board's telemetry reports driving):
+    accepted at the full limit, clamped to 0.5 m/s while the thermal warning halves it."""
+    result = operator.velocity(PROBE_MPS).result
+    board.wait(20)
+    return result, max(abs(d) for d in next_telemetry(board).motor_duty)
+
+
+def _full_limit(board: Any, operator: Any) -> None:
+    result, duty = _probe_duty(board, operator)
+    assert result == ResultCode.ACCEPTED and duty == pytest.approx(duty_for(PROBE_MPS),
+                                                                   abs=0.005), (result, duty)
+
+
+def _halved_limit(board: Any, operator: Any) -> None:
+    result, duty = _probe_duty(board, operator)
+    assert result == ResultCode.CLAMPED and duty == pytest.approx(duty_for(0.5),
+                                                                  abs=0.005), (result, duty)
+
+
 @pytest.mark.req("SAFE-THERMAL")
-@pytest.mark.needs("ground_truth", "fault:current")
+@pytest.mark.needs("fault:current", "instruments")
 def test_thermal_ramp_warning_then_critical_then_hysteresis_back(
-    board: Any, operator: Any, faults: Any, probe: Any, measure: Any, uros: Any
+    board: Any, operator: Any, faults: Any, measure: Any, uros: Any
 ) -> None:
+    # the board's own telemetry carries its temperature estimate and state, read as it heats
+    # (a stepped clock is stepped one telemetry period at a time)
     assert operator.velocity(0.4).result == ResultCode.ACCEPTED
-    p = probe("thermal: 4.0 A load heats the drivers, then cools")
-    p.mark("4.0 A injected")
-    # below the 5 A over-current trip even with the motors' own current on top
+    # below the 5 A over-current trip even with the motors' own current on top (on a bench:
+    # the thermal_critical load step, ~4.1 A)
     faults.current(4.0)
-    at, gt = p.until(lambda g: g["safety"]["thermal_warning"], 12000)
-    assert at is not None, "no thermal warning within 12 s at 4.0 A"
-    t_warn = gt["safety"]["temperature_c"]
+    # just below the warning the full limit still drives: the threshold is bracketed
+    telemetry_until(board, lambda m: m.temperature_c >= WARNING_C - 1.5, 40.0, step_ms=50)
+    _full_limit(board, operator)
+    warm = telemetry_until(board, lambda m: m.temperature_c >= WARNING_C, 40.0, step_ms=50)
+    t_warn = warm.after.temperature_c
     measure("temperature at the warning", t_warn, WARNING_C, "C", 0.5, "SAFE-THERMAL")
     assert WARNING_C <= t_warn < WARNING_C + 0.5
-    assert gt["safety"]["effective_speed_limit_mps"] == pytest.approx(0.5)
-    assert gt["safety"]["state"] == "SAFETY_NORMAL"
-    assert operator.velocity(2.0).result == ResultCode.CLAMPED
-    board.wait(20)
-    assert drive(board) == pytest.approx(duty_for(0.5), abs=0.005)
-    p.mark("warning")
-    at, gt = p.until(lambda g: g["safety"]["state"] == "SAFETY_THERMAL_SHUTDOWN", 12000)
-    assert at is not None, "no thermal shutdown within 24 s at 4.0 A"
-    t_crit = gt["safety"]["temperature_c"]
+    assert warm.after.state.name == "SAFETY_NORMAL"
+    _halved_limit(board, operator)  # the warning halves the limit
+    crit = telemetry_until(board, lambda m: m.state.name == "SAFETY_THERMAL_SHUTDOWN", 40.0,
+                           step_ms=50)
+    t_crit = crit.after.temperature_c
     measure("temperature at the shutdown", t_crit, CRITICAL_C, "C", 0.5, "SAFE-THERMAL")
     assert CRITICAL_C <= t_crit < CRITICAL_C + 0.5
-    assert all(m["drive"] == 0 for m in gt["motors"])
-    p.mark("shutdown; load removed")
+    assert "THERMAL" in crit.after.reason.upper() or "TEMPERATURE" in crit.after.reason.upper()
+    board.wait(20)
+    assert not driven(board)
     faults.clear("current")
     # hysteresis: reset is refused until the estimate is below 75 C (it needs ~1.5 s of
     # board time to cool there from 85 C; the service call takes far less)
     assert uros.call("/safety/reset")["success"] is False, "reset accepted at >= 75 C"
-    still = safety(board)
-    assert still["temperature_c"] >= CRITICAL_CLEAR_C, still["temperature_c"]
-    assert still["state"] == "SAFETY_THERMAL_SHUTDOWN"
-    at, gt = p.until(lambda g: g["safety"]["temperature_c"] < CRITICAL_CLEAR_C, 10000)
-    assert at is not None, "never cooled below 75 C"
-    p.mark("below 75 C")
+    still = next_telemetry(board)
+    assert still.temperature_c >= CRITICAL_CLEAR_C, still.temperature_c
+    assert still.state.name == "SAFETY_THERMAL_SHUTDOWN"
+    telemetry_until(board, lambda m: m.temperature_c < CRITICAL_CLEAR_C, 40.0, step_ms=50)
     reply = uros.call("/safety/reset")
     assert reply == {"success": True, "message": "accepted"}, reply
     assert operator.confirm_recovery().result == ResultCode.ACCEPTED
     board.wait(20)
-    s = safety(board)
-    assert s["state"] == "SAFETY_NORMAL"
+    now = next_telemetry(board)
+    assert now.state.name == "SAFETY_NORMAL"
     # just below 75 C is between 60 and 75 C: the warning (and the halved limit) stays on
-    assert WARNING_CLEAR_C <= s["temperature_c"] < CRITICAL_CLEAR_C, s["temperature_c"]
-    assert s["thermal_warning"]
-    assert s["effective_speed_limit_mps"] == pytest.approx(0.5)
-    at, gt = p.until(lambda g: not g["safety"]["thermal_warning"], 15000)
-    assert at is not None, "the warning never cleared"
-    assert gt["safety"]["temperature_c"] < WARNING_CLEAR_C
-    assert gt["safety"]["effective_speed_limit_mps"] == pytest.approx(1.0)
+    assert WARNING_CLEAR_C <= now.temperature_c < CRITICAL_CLEAR_C, now.temperature_c
+    _halved_limit(board, operator)
+    cool = telemetry_until(board, lambda m: m.temperature_c < WARNING_CLEAR_C, 40.0,
+                           step_ms=50)
+    assert cool.after.state.name == "SAFETY_NORMAL"
+    board.wait(20)  # the warning clears on the next control tick
+    _full_limit(board, operator)
 
 
 @pytest.mark.req("SAFE-THERMAL")
