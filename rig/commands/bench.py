@@ -265,8 +265,9 @@ def bench(target: str, credentials: Path | None, clock: str, workers: int,
                             "ones), not both")
         out = credentials_out or private_credentials_path()
         took = provision_board(target, out, operators or DEFAULT_OPERATORS)
+        # soft_wrap: a path is not broken across lines (it is copied to --credentials later)
         console.print(f"rig bench: provisioned the board in {took:.1f} s; credentials in "
-                      f"{out}", markup=False)
+                      f"{out}", markup=False, soft_wrap=True)
         credentials = out
     if target.startswith("board:"):
         clock = "real"  # a board runs on its own wall clock
