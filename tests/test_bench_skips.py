@@ -54,3 +54,43 @@ def test_skips_are_listed_and_too_many_refused(
 def test_a_board_target_needs_credentials(tmp_path: Path) -> None:
     result = CliRunner().invoke(bench_cmd.bench, ["--target", "board:uart=/dev/null,host=h"])
     assert result.exit_code != 0 and "--credentials FILE" in str(result.exception)
+
+
+def test_a_k_selection_leaves_rules_not_run_without_failing(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    records = [{"nodeid": "suites/test_a.py::test_p", "outcome": "passed", "reqs": ["SAFE-CLAMP"]}]
+    rows = [RequirementRow("SAFE-CLAMP", "clamp", "PASS", records, []),
+            RequirementRow("SAFE-ESTOP", "estop", "NOT RUN", [], [])]
+    run = bench_cmd.BenchRun(tmp_path, RunSummary("r1", {"board_time_s": 12.5}, rows, records,
+                                                  {"passed": 1}, 3.0), 3.0, 0)
+    asked: list[bool] = []
+
+    def fake(*a: Any, require_all: bool = True, **k: Any) -> bench_cmd.BenchRun:
+        asked.append(require_all)
+        return run
+
+    monkeypatch.setattr(bench_cmd, "run_bench", fake)
+    selected = CliRunner().invoke(bench_cmd.bench, ["--target", "emu", "-k", "clamp"])
+    assert selected.exit_code == 0, selected.output
+    assert "not run by -k 'clamp': SAFE-ESTOP" in selected.output
+    # the real-clock wall time beside the stepped run's simulated board time
+    assert "wall time 3.0 s (real clock); simulated board time 12.5 s" in selected.output
+    full = CliRunner().invoke(bench_cmd.bench, ["--target", "emu"])
+    assert full.exit_code != 0 and "SAFE-ESTOP" in str(full.exception)
+    assert asked == [False, True]  # --require-all only for the full run
+
+
+def test_the_report_names_each_skips_missing_capability() -> None:
+    from rig.report.render import skipped_for_capability
+
+    records = [
+        {"nodeid": "a", "outcome": "skipped",
+         "skip_reason": "Skipped: needs 'ground_truth', 'fault:uart': the board target lacks them"},
+        {"nodeid": "b", "outcome": "skipped",
+         "skip_reason": "Skipped: needs an emulator the plugin starts (--rig-target emu): why"},
+        {"nodeid": "c", "outcome": "passed"},
+    ]
+    assert skipped_for_capability(records) == {
+        "a": ["ground_truth", "fault:uart"],
+        "b": ["an emulator the plugin starts (--rig-target emu)"]}
