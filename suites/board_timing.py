@@ -31,6 +31,8 @@ CONTROL_PERIOD_MS = 10.0
 TELEMETRY_PERIOD_MS = 50.0  # 20 Hz: what a board-mode measurement can resolve
 # How long the real-clock helpers listen at most; generous, for a busy bench host.
 LISTEN_DEADLINE_S = 30.0
+# Datagrams further apart than this around a change cannot time it (a starved board or host).
+MAX_TELEMETRY_GAP_MS = 3 * TELEMETRY_PERIOD_MS
 # A DTLS request's round trip on a busy host: what a board-mode start mark may lag the board.
 DTLS_LATENCY_MS = 100.0
 
@@ -142,27 +144,42 @@ def stepped_when(target: Any, done: Callable[[], bool], since_us: int, until_ms:
         target.wait(min(step_ms, until_ms - elapsed))
 
 
-def stop_after_command(target: Any, spec_ms: float, since_us: int | None = None) -> float:
-    """How long after the last command the motors stopped (ms of board time).
+@dataclass(frozen=True)
+class StopTime:
+    """When the motors stopped after the last command: ``at_ms`` of board time, known to
+    ``resolution_ms`` (the step on a stepped clock; on a board the spacing of the two
+    telemetry datagrams around the stop)."""
+
+    at_ms: float
+    resolution_ms: float
+
+
+def stop_after_command(target: Any, spec_ms: float, since_us: int | None = None) -> StopTime:
+    """How long after the last command the motors stopped (board time).
 
     Stepped: ``since_us`` is the board time the command was taken (the clock stands still
     between a reply and the next wait); the motors must still run 20 ms before the spec, then
     the senses are read every 1 ms. Board: the first telemetry datagram with zero commanded
-    duty carries the board's own age of the last command; the one before it must still drive
-    (so the stop lies between the two: one telemetry period)."""
+    duty carries the board's own age of the last command; the one before it must still drive,
+    so the stop lies between the two datagrams' ages (one telemetry period apart on a board
+    that keeps its 20 Hz; more on a starved one, which the resolution then says)."""
     if stepped(target):
         start = board_now_us(target) if since_us is None else since_us
         target.wait(max(0.0, spec_ms - 20 - (board_now_us(target) - start) / 1000))
         assert driven(target), "motors stopped before the command timeout"
         at = stepped_when(target, lambda: not driven(target), start, spec_ms + 100)
         assert at is not None, f"motors still running {spec_ms + 100:g} ms after the command"
-        return at
+        return StopTime(at, 1.0)
     edge = telemetry_until(target, motors_stopped)
     assert edge.before is not None and not motors_stopped(edge.before), (
         "the board's telemetry showed no drive before the stop")
+    gap = float(edge.after.last_cmd_age_ms - edge.before.last_cmd_age_ms)
+    assert gap <= MAX_TELEMETRY_GAP_MS, (
+        f"telemetry {gap:g} ms apart around the stop: too coarse to time it (a starved board "
+        f"or host; it sends every {TELEMETRY_PERIOD_MS:g} ms)")
     assert edge.before.last_cmd_age_ms < spec_ms + CONTROL_PERIOD_MS, (
         f"still driving {edge.before.last_cmd_age_ms} ms after the last command")
-    return float(edge.after.last_cmd_age_ms)
+    return StopTime(float(edge.after.last_cmd_age_ms), gap)
 
 
 def board_tolerance_ms(target: Any, spec_tolerance_ms: float) -> float:

@@ -32,6 +32,8 @@ RELAY_FAULT_LIMIT = 3
 NFAULT_CYCLES = 3
 WARNING_C, WARNING_CLEAR_C = 70.0, 60.0
 CRITICAL_C, CRITICAL_CLEAR_C = 85.0, 75.0
+# what the estimate may cool between the shutdown and the board's next telemetry datagram
+BOARD_COOLING_C = 1.0
 
 
 # -- SAFE-RELAY ------------------------------------------------------------------------------
@@ -227,8 +229,16 @@ def test_thermal_ramp_warning_then_critical_then_hysteresis_back(
     crit = telemetry_until(board, lambda m: m.state.name == "SAFETY_THERMAL_SHUTDOWN", 40.0,
                            step_ms=50)
     t_crit = crit.after.temperature_c
-    measure("temperature at the shutdown", t_crit, CRITICAL_C, "C", 0.5, "SAFE-THERMAL")
-    assert CRITICAL_C <= t_crit < CRITICAL_C + 0.5
+    if stepped(board):
+        measure("temperature at the shutdown", t_crit, CRITICAL_C, "C", 0.5, "SAFE-THERMAL")
+        assert CRITICAL_C <= t_crit < CRITICAL_C + 0.5
+    else:
+        # the shutdown opens K2 and with it the load: the estimate cools until the next
+        # datagram, so the trip lies between the last NORMAL datagram and that one
+        assert crit.before is not None and crit.before.temperature_c < CRITICAL_C + 0.5
+        measure("temperature at the shutdown", t_crit, CRITICAL_C, "C", BOARD_COOLING_C,
+                "SAFE-THERMAL")
+        assert CRITICAL_C - BOARD_COOLING_C <= t_crit < CRITICAL_C + 0.5
     assert "THERMAL" in crit.after.reason.upper() or "TEMPERATURE" in crit.after.reason.upper()
     board.wait(20)
     assert not driven(board)

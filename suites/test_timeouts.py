@@ -13,7 +13,6 @@ from suites.board_timing import (
     DTLS_LATENCY_MS,
     TELEMETRY_PERIOD_MS,
     board_now_us,
-    board_tolerance_ms,
     next_telemetry,
     reply_state,
     stepped,
@@ -57,10 +56,11 @@ def test_dtls_commands_stop_500_ms_after_the_last_one(board: Any, operator: Any,
     assert operator.velocity(0.4).result == ResultCode.ACCEPTED
     # stepped: board time stands still between the reply and this read
     t_cmd = board_now_us(board) if stepped(board) else None
-    waited = stop_after_command(board, CMD_VEL_TIMEOUT_MS, t_cmd)
-    tol = board_tolerance_ms(board, CONTROL_PERIOD_MS)
-    measure("last DTLS command -> motors stopped", waited, CMD_VEL_TIMEOUT_MS, "ms", tol)
-    assert CMD_VEL_TIMEOUT_MS <= waited <= CMD_VEL_TIMEOUT_MS + tol
+    stop = stop_after_command(board, CMD_VEL_TIMEOUT_MS, t_cmd)
+    # stepped: to the 1 ms step; board: to the telemetry datagrams around the stop
+    tol = CONTROL_PERIOD_MS + (0.0 if stepped(board) else stop.resolution_ms)
+    measure("last DTLS command -> motors stopped", stop.at_ms, CMD_VEL_TIMEOUT_MS, "ms", tol)
+    assert CMD_VEL_TIMEOUT_MS <= stop.at_ms <= CMD_VEL_TIMEOUT_MS + tol
     # a timeout is not a fault: the board stays NORMAL and the next command drives
     assert reply_state(operator) == "SAFETY_NORMAL"
     assert operator.velocity(0.4).result == ResultCode.ACCEPTED
@@ -88,11 +88,11 @@ def test_uros_cmd_vel_stops_500_ms_after_the_last_one(board: Any, uros: Any,
     # stepped: the ticker moves time while the sample travels, so t_cmd is when the senses
     # first saw it drive (up to one 5 ms step and a control period after it was applied)
     t_cmd = _uros_taken(board, uros, 0.4)
-    waited = stop_after_command(board, CMD_VEL_TIMEOUT_MS, t_cmd)
-    tol = board_tolerance_ms(board, CONTROL_PERIOD_MS + 5)
-    measure("last /cmd_vel -> motors stopped", waited, CMD_VEL_TIMEOUT_MS, "ms", tol)
+    stop = stop_after_command(board, CMD_VEL_TIMEOUT_MS, t_cmd)
+    tol = CONTROL_PERIOD_MS + (5.0 if stepped(board) else stop.resolution_ms)
+    measure("last /cmd_vel -> motors stopped", stop.at_ms, CMD_VEL_TIMEOUT_MS, "ms", tol)
     low = CMD_VEL_TIMEOUT_MS - (CONTROL_PERIOD_MS + 5 if stepped(board) else 0)
-    assert low <= waited <= CMD_VEL_TIMEOUT_MS + tol
+    assert low <= stop.at_ms <= CMD_VEL_TIMEOUT_MS + tol
 
 
 @pytest.mark.req("SAFE-CMDVEL-TIMEOUT")
