@@ -557,6 +557,12 @@ class BackgroundAgent:
     def __init__(self, agent: SerialAgent) -> None:
         self.agent = agent
         self._lock = threading.RLock()
+        # Callers waiting for the agent: the pump thread steps aside while there are any.
+        # A lock alone is not enough: CPython's locks are not fair, and a pump loop that
+        # releases and re-takes the lock every 5 ms read slice can keep a waiting caller out
+        # for many seconds on a busy host (a companion's service call never got in).
+        self._callers = 0
+        self._turns = threading.Condition(threading.Lock())
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="uros-agent", daemon=True)
         self._latest: dict[str, tuple[float, dict[str, Any]]] = {}
@@ -570,6 +576,8 @@ class BackgroundAgent:
 
     def stop(self) -> None:
         self._stop.set()
+        with self._turns:
+            self._turns.notify_all()
         self._thread.join(2)
         self.agent.close()
 
@@ -579,12 +587,27 @@ class BackgroundAgent:
     def __exit__(self, *exc: object) -> None:
         self.stop()
 
+    @contextlib.contextmanager
+    def _turn(self) -> Iterator[None]:
+        """The agent for this caller: the pump thread lets it in at its next read slice."""
+        with self._turns:
+            self._callers += 1
+        try:
+            with self._lock:
+                yield
+        finally:
+            with self._turns:
+                self._callers -= 1
+                self._turns.notify_all()
+
     def _run(self) -> None:
         try:
             while not self._stop.is_set():
+                with self._turns:
+                    while self._callers and not self._stop.is_set():
+                        self._turns.wait(0.05)
                 with self._lock:
                     self.agent.pump()
-                time.sleep(0)  # let a caller waiting for the lock in
         except BaseException as exc:  # kept for the caller; the thread ends
             self.error = exc
 
@@ -627,27 +650,27 @@ class BackgroundAgent:
         raise UrosError(f"no new sample on {ros_topic} within {timeout_s:g} s")
 
     def wait_for_graph(self, timeout_s: float = DEFAULT_WAIT_S) -> None:
-        with self._lock:
+        with self._turn():
             self.agent.wait_for_graph(timeout_s)
 
     def topics(self) -> list[TopicEntry]:
-        with self._lock:
+        with self._turn():
             return self.agent.topics()
 
     def services(self) -> list[ServiceEntry]:
-        with self._lock:
+        with self._turn():
             return self.agent.services()
 
     def publish(self, ros_topic: str, value: Mapping[str, Any], timeout_s: float = 1.0) -> int:
-        with self._lock:
+        with self._turn():
             return self.agent.publish(ros_topic, value, timeout_s)
 
     def call(
         self, service: str, request: Mapping[str, Any], timeout_s: float = 3.0
     ) -> dict[str, Any]:
-        with self._lock:
+        with self._turn():
             return self.agent.call(service, request, timeout_s)
 
     def link_stats(self) -> dict[str, Any]:
-        with self._lock:
+        with self._turn():
             return self.agent.link_stats()
