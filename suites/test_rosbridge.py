@@ -33,6 +33,8 @@ pytestmark = [pytest.mark.req("NET-ROSBRIDGE"), pytest.mark.needs("ground_truth"
 CMD_VEL_TIMEOUT_MS = 500.0
 DEADLINE_S = 30.0  # wall time for anything that crosses the pty on a busy host
 SECRET = "bench-shared-secret"
+BOARD_SERVICES = {"/safety/confirm_reset", "/safety/reset", "/safety/set_speed_limit",
+                  "/safety/get_speed_limit"}  # docs/uros.md
 
 
 class Bridge:
@@ -81,10 +83,13 @@ class Bridge:
 
     def wait_graph(self) -> None:
         def ready() -> bool:
+            # the node creates its repliers last: the graph is whole once they are there
             topics = self.call("/rosapi/topics")["values"]["topics"]
-            return "/cmd_vel" in topics and "/emergency_stop_state" in topics
+            services = self.call("/rosapi/services")["values"]["services"]
+            return ("/cmd_vel" in topics and "/emergency_stop_state" in topics
+                    and set(services) >= BOARD_SERVICES)
 
-        self.until(ready, "the board's graph did not reach the companion")
+        self.until(ready, "the board's whole graph did not reach the companion")
 
     def cmd_vel(self, vx: float) -> int:
         """One /cmd_vel over rosbridge; steps board time until the firmware took it and

@@ -23,6 +23,8 @@ pytestmark = pytest.mark.slow
 DEADLINE_S = 30.0
 FULL_DUTY_RIM_MPS = 1.35  # docs/safety.md
 CMD_COUNTERS = ("cmd_accepted", "cmd_clamped", "cmd_refused", "cmd_invalid")
+BOARD_SERVICES = {"/safety/confirm_reset", "/safety/reset", "/safety/set_speed_limit",
+                  "/safety/get_speed_limit"}  # docs/uros.md
 
 
 def until(done: Callable[[], Any], what: str, timeout_s: float = DEADLINE_S) -> Any:
@@ -67,7 +69,11 @@ def connect(url: str) -> Any:
 @pytest.fixture
 def ros(emulator: dict[str, Any]) -> Iterator[Any]:
     client = connect(emulator["rosbridge"])
-    until(lambda: "/cmd_vel" in client.get_topics(), "the board's graph on the companion")
+    # the node creates its entities one after another (topics first, repliers last): a
+    # test starts once the whole graph is on the companion, not at its first topic
+    until(lambda: "/cmd_vel" in client.get_topics()
+          and set(client.get_services()) >= BOARD_SERVICES,
+          "the board's whole graph (topics and services) on the companion")
     try:
         yield client
     finally:
