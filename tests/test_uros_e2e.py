@@ -144,16 +144,16 @@ def test_drive_timeout_estop_and_confirm_over_the_pty(board: EmulatedBoard) -> N
     with SerialAgent(board.ready()["uart"]) as agent:
         agent.wait_for_graph()
         for _ in range(5):
+            last = time.monotonic()  # the board takes this sample at this time or later
             agent.publish("/cmd_vel", {"linear": {"x": 0.4}})
             agent.run_for(0.1)
         assert duties(board) > 0.1
-        last = time.monotonic()
         timeouts = board.firmware.core.counters.cmd_vel_timeouts if board.firmware else 0
         assert agent.run_until(lambda: duties(board) == 0.0, LONG_S)
-        # not before 500 ms after the last command reached the board (it was sent 0.1 s
-        # before ``last``); how much later depends on the host's load, so only the stepped
-        # suites bound it from above
-        assert time.monotonic() - last >= 0.4
+        # not before 500 ms after the last command reached the board, which was no earlier
+        # than ``last`` (a starved run_for may have taken far more than its 0.1 s); how much
+        # later depends on the host's load, so only the stepped suites bound it from above
+        assert time.monotonic() - last >= 0.5 - 0.01
         assert board.firmware is not None
         assert board.firmware.core.counters.cmd_vel_timeouts == timeouts + 1
         with board.lock:
