@@ -151,3 +151,27 @@ def test_oversized_frames_and_a_garbage_flood_change_nothing(
         assert closed.value.rcvd is not None and closed.value.rcvd.code == 1009
     with client(url) as ws:
         assert roundtrip(ws)["result"] is True
+
+
+def test_a_slow_reader_loses_samples_and_statuses_never_its_replies() -> None:
+    from rig.companion.rosbridge import RosbridgeClient, Send
+    from rig.companion.server import MAX_OUTBOX, MAX_REPLY_BACKLOG, ClientInfo
+
+    agent = FakeAgent()
+    companion = Companion(cast(BackgroundAgent, agent), "127.0.0.1", 0)
+    loop = asyncio.new_event_loop()
+    companion._loop = loop
+    try:
+        info = ClientInfo("peer", 0.0, RosbridgeClient(companion.graph_view))
+        samples = [Send(f"sample {i}", droppable=True) for i in range(MAX_OUTBOX + 44)]
+        companion._carry_out(info, [*samples, Send("the service response")])
+        queued = [info.outbox.get_nowait() for _ in range(info.outbox.qsize())]
+        assert queued[-1] == "the service response"
+        assert len(queued) == MAX_OUTBOX + 1 and info.dropped == 44
+        # one that reads not even its replies is closed, not queued for without end
+        replies = [Send(f"reply {i}") for i in range(2 * MAX_OUTBOX + MAX_REPLY_BACKLOG)]
+        companion._carry_out(info, replies)
+        assert info.closing
+        assert info.outbox.qsize() == MAX_OUTBOX + MAX_REPLY_BACKLOG + 1  # + the close
+    finally:
+        loop.close()

@@ -72,9 +72,12 @@ class CallService:
 
 @dataclass(frozen=True)
 class Send:
-    """A frame for this client: text (JSON) or binary (CBOR)."""
+    """A frame for this client: text (JSON) or binary (CBOR). ``droppable`` frames (topic
+    samples, statuses) may be dropped for a client that reads too slowly; a service
+    response never is."""
 
     data: str | bytes
+    droppable: bool = False
 
 
 @dataclass(frozen=True)
@@ -495,7 +498,7 @@ class RosbridgeClient:
         for value in batch:
             self.received += 1
             out += self._send({"op": "publish", "topic": topic, "msg": value}, sub.compression,
-                              sub.fragment_size)
+                              sub.fragment_size, droppable=True)
         sub.last_sent_ms = now_ms
         return out
 
@@ -574,20 +577,21 @@ class RosbridgeClient:
     def _status(self, level: Level, text: str, msg_id: str | None) -> list[Action]:
         if LEVELS.index(level) < LEVELS.index(self.level):
             return []
-        return self._send({"op": "status", "level": level, "msg": text, **_id(msg_id)}, "none")
+        return self._send({"op": "status", "level": level, "msg": text, **_id(msg_id)}, "none",
+                          droppable=True)
 
     def _send(self, body: dict[str, Any], compression: str,
-              fragment_size: int | None = None) -> list[Action]:
+              fragment_size: int | None = None, *, droppable: bool = False) -> list[Action]:
         if compression == "cbor":
-            return [Send(cbor2.dumps(body))]
+            return [Send(cbor2.dumps(body), droppable)]
         text = json.dumps(json_value(body), allow_nan=False, separators=(",", ":"))
         if fragment_size is None or len(text) <= fragment_size:
-            return [Send(text)]
+            return [Send(text, droppable)]
         chunks = [text[i:i + fragment_size] for i in range(0, len(text), fragment_size)]
         frag_id = f"{body.get('op')}:{body.get('topic', '')}:{self._next_token}"
         self._next_token += 1
         return [Send(json.dumps({"op": "fragment", "id": frag_id, "data": c, "num": i,
-                                 "total": len(chunks)})) for i, c in enumerate(chunks)]
+                                 "total": len(chunks)}), droppable) for i, c in enumerate(chunks)]
 
     # -- helpers -----------------------------------------------------------------------------
     def _input_type(self, topic: str, asked: Any) -> str:

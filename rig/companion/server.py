@@ -12,6 +12,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import functools
+import logging
 import threading
 import time
 from collections.abc import Callable
@@ -36,10 +37,15 @@ from rig.companion.rosbridge import (
 from rig.errors import UserError
 from rig.uros.agent import BackgroundAgent, SerialAgent, UrosError
 
+log = logging.getLogger(__name__)
+
 DEFAULT_PORT = 9090
 MAX_CLIENTS = 16
-# frames queued for one slow client before further samples to it are dropped (counted)
+# frames queued for one slow client before further samples and statuses to it are dropped
+# (counted); service responses are still queued
 MAX_OUTBOX = 256
+# replies and statuses queued beyond that before a client that reads nothing is closed
+MAX_REPLY_BACKLOG = 256
 GRAPH_REFRESH_S = 0.25
 TICK_S = 0.01
 
@@ -62,9 +68,11 @@ class ClientInfo:
     peer: str
     connected_at: float
     protocol: RosbridgeClient
-    outbox: asyncio.Queue[str | bytes | None] = field(default_factory=lambda: asyncio.Queue(
-        MAX_OUTBOX))
+    # unbounded as a queue: _carry_out bounds it (samples beyond MAX_OUTBOX are dropped,
+    # a client that reads not even its replies is closed)
+    outbox: asyncio.Queue[str | bytes | None] = field(default_factory=asyncio.Queue)
     dropped: int = 0
+    closing: bool = False
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -143,7 +151,7 @@ class Companion:
                 for t in tasks:
                     t.cancel()
                 for info in list(self.clients):
-                    info.outbox.put_nowait(None) if not info.outbox.full() else None
+                    info.outbox.put_nowait(None)
                 server.close()
         finally:
             remove()
@@ -208,10 +216,14 @@ class Companion:
         assert self._loop is not None
         for action in actions:
             if isinstance(action, Send):
-                try:
-                    info.outbox.put_nowait(action.data)
-                except asyncio.QueueFull:
+                queued = info.outbox.qsize()
+                if action.droppable and queued >= MAX_OUTBOX:
+                    info.dropped += 1  # a slow reader loses samples, never its replies
+                elif queued >= MAX_OUTBOX + MAX_REPLY_BACKLOG:
                     info.dropped += 1
+                    self._close_slow(info)
+                else:
+                    info.outbox.put_nowait(action.data)
             elif isinstance(action, Publish):
                 published = self._loop.run_in_executor(self._pool, self._publish, action)
                 published.add_done_callback(functools.partial(self._published, info))
@@ -219,7 +231,14 @@ class Companion:
                 called = self._loop.run_in_executor(self._pool, self._call, action)
                 called.add_done_callback(functools.partial(self._called, info, action))
             elif isinstance(action, Close):
-                info.outbox.put_nowait(None) if not info.outbox.full() else None
+                info.outbox.put_nowait(None)
+
+    def _close_slow(self, info: ClientInfo) -> None:
+        if not info.closing:
+            info.closing = True
+            log.warning("rosbridge client %s reads nothing (%d frames queued): closed",
+                        info.peer, info.outbox.qsize())
+            info.outbox.put_nowait(None)
 
     def _publish(self, action: Publish) -> str | None:
         try:
@@ -231,7 +250,11 @@ class Companion:
     def _published(self, info: ClientInfo, fut: asyncio.Future[str | None]) -> None:
         if fut.cancelled():
             return
-        error = fut.result()
+        exc = fut.exception()
+        error: str | None = (f"{type(exc).__name__} in the agent" if exc is not None
+                             else fut.result())
+        if exc is not None:
+            log.error("publish to %s failed in the agent: %s", info.peer, type(exc).__name__)
         if error is not None:
             self._carry_out(info, info.protocol._status("error", f"publish: {error}", None))
 
@@ -245,7 +268,13 @@ class Companion:
                 fut: asyncio.Future[tuple[dict[str, Any] | None, str | None]]) -> None:
         if fut.cancelled():
             return
-        values, error = fut.result()
+        exc = fut.exception()
+        values: dict[str, Any] | None = None
+        error: str | None = f"{type(exc).__name__} in the agent"
+        if exc is not None:  # the client still gets an answer, never silence
+            log.error("call of %s failed in the agent: %s", action.service, type(exc).__name__)
+        else:
+            values, error = fut.result()
         self._carry_out(info, info.protocol.service_result(action.token, values, error))
 
     def clients_json(self) -> list[dict[str, Any]]:
