@@ -175,3 +175,76 @@ def test_a_slow_reader_loses_samples_and_statuses_never_its_replies() -> None:
         assert info.outbox.qsize() == MAX_OUTBOX + MAX_REPLY_BACKLOG + 1  # + the close
     finally:
         loop.close()
+
+
+def _take_publish(ws: ClientConnection, topic: str) -> dict[str, Any]:
+    while True:
+        got: dict[str, Any] = json.loads(ws.recv(timeout=DEADLINE_S))
+        if got.get("op") == "publish" and got.get("topic") == topic:
+            return got["msg"]  # type: ignore[no-any-return]
+
+
+def test_connected_clients_are_published_latched_as_rosbridge_server_does(
+    served: tuple[str, FakeAgent, Companion]
+) -> None:
+    url, _, _ = served
+    with client(url) as watcher:
+        ws_port = watcher.socket.getsockname()[1]
+        watcher.send(json.dumps({"op": "subscribe", "topic": "/connected_clients"}))
+        first = _take_publish(watcher, "/connected_clients")  # latched: at once
+        assert [c["ip_address"] for c in first["clients"]] == [f"127.0.0.1:{ws_port}"]
+        assert set(first["clients"][0]["connection_time"]) == {"sec", "nanosec"}
+        watcher.send(json.dumps({"op": "subscribe", "topic": "/client_count"}))
+        assert _take_publish(watcher, "/client_count") == {"data": 1}
+        with client(url) as other:
+            other_port = other.socket.getsockname()[1]
+            assert _take_publish(watcher, "/client_count") == {"data": 2}
+            both = _take_publish(watcher, "/connected_clients")
+            assert {c["ip_address"] for c in both["clients"]} == {
+                f"127.0.0.1:{ws_port}", f"127.0.0.1:{other_port}"}
+        assert _take_publish(watcher, "/client_count") == {"data": 1}
+        watcher.send(json.dumps({"op": "call_service", "id": "t", "service": "/rosapi/topics"}))
+        reply = json.loads(watcher.recv(timeout=DEADLINE_S))
+        while reply.get("op") != "service_response":
+            reply = json.loads(watcher.recv(timeout=DEADLINE_S))
+        topics = dict(zip(reply["values"]["topics"], reply["values"]["types"], strict=True))
+        assert topics["/connected_clients"] == "rosbridge_msgs/msg/ConnectedClients"
+        assert topics["/client_count"] == "std_msgs/msg/Int32"
+
+
+def _summary_until(watch: Any, want: Callable[[str], bool]) -> str:
+    import time
+
+    deadline = time.monotonic() + DEADLINE_S
+    while not want(got := watch.summary()):
+        assert time.monotonic() < deadline, f"the console's rosbridge line stayed {got!r}"
+        time.sleep(0.01)
+    return got
+
+
+def test_the_console_lists_the_companions_rosbridge_clients(
+    served: tuple[str, FakeAgent, Companion]
+) -> None:
+    from rich.console import Console
+
+    from rig.console.model import LinkView, View
+    from rig.console.rosbridge_watch import RosbridgeWatch
+    from rig.console.widgets.panels import LinksPanel
+
+    url, _, _ = served
+    watch = RosbridgeWatch(url).start()
+    try:
+        line = _summary_until(watch, lambda s: s.startswith("1 client:"))
+        assert line.endswith("(this console)")
+        with client(url) as browser:
+            port = browser.socket.getsockname()[1]
+            line = _summary_until(watch, lambda s: s.startswith("2 clients:"))
+            assert f"127.0.0.1:{port}" in line and "(this console)" in line
+            panel = LinksPanel(id="links", title="links")
+            text = panel.render_view(View(links=LinkView(rosbridge=line)))
+            console = Console(width=120, record=True)
+            console.print(text)
+            assert "rosbr 2 clients: " in console.export_text()
+        _summary_until(watch, lambda s: s.startswith("1 client:"))
+    finally:
+        watch.stop()

@@ -52,7 +52,11 @@ def target_factory(spec: str | None) -> tuple[Callable[[], Target], str]:
                    "console (k).")
 @click.option("--log-dir", type=click.Path(file_okay=False, path_type=Path), default=".",
               show_default=True, help="Where ctrl+s saves the event log.")
-def console(target_spec: str | None, credentials: Path | None, log_dir: Path) -> None:
+@click.option("--rosbridge", "rosbridge_url", metavar="ws://HOST:PORT",
+              help="A companion's rosbridge, whose clients the links panel lists (default: "
+                   "the emulator's ready line says, when it runs one).")
+def console(target_spec: str | None, credentials: Path | None, log_dir: Path,
+            rosbridge_url: str | None) -> None:
     """Live bench console: safety state, links, motors, sensors; drive and inject faults."""
     from rig.console.app import ConsoleApp
     from rig.console.backend import LiveBackend
@@ -63,7 +67,9 @@ def console(target_spec: str | None, credentials: Path | None, log_dir: Path) ->
         credentials = default_credentials(resolve_target(target_spec))
     creds = load_credentials(credentials) if credentials is not None else None
     factory, name = target_factory(target_spec)
-    backend = LiveBackend(factory, name, creds, credentials)
+    if rosbridge_url is not None and not rosbridge_url.startswith(("ws://", "wss://")):
+        raise click.BadParameter(f"{rosbridge_url!r} is not a ws:// URL", param_hint="--rosbridge")
+    backend = LiveBackend(factory, name, creds, credentials, rosbridge_url=rosbridge_url)
     app = ConsoleApp(backend, log_dir=log_dir)
     app.run()
     if backend.error:

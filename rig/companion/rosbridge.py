@@ -25,7 +25,9 @@ import cbor2
 from firmware_ref.xrce.types import (
     MESSAGE_TYPES,
     SERVICE_TYPES,
+    TIME,
     Array,
+    Field,
     FieldType,
     MessageType,
     MessageValueError,
@@ -44,6 +46,20 @@ MAX_QUEUE_LENGTH = 100
 LEVELS = ("info", "warning", "error", "none")
 Level = Literal["info", "warning", "error", "none"]
 ROSBRIDGE_NODE = "/rosbridge_websocket"
+
+# The companion's own topics, as rosbridge_server publishes them (latched): who is connected.
+INT32 = MessageType("std_msgs/msg/Int32", (Field("data", "int32"),))
+ROSBRIDGE_CLIENT = MessageType(
+    "rosbridge_msgs/msg/Client", (Field("ip_address", "string"), Field("connection_time", TIME)))
+CONNECTED_CLIENTS = MessageType(
+    "rosbridge_msgs/msg/ConnectedClients", (Field("clients", Sequence(ROSBRIDGE_CLIENT)),))
+TOPIC_CLIENT_COUNT = "/client_count"
+TOPIC_CONNECTED_CLIENTS = "/connected_clients"
+BRIDGE_TOPICS: dict[str, str] = {TOPIC_CLIENT_COUNT: INT32.ros_name,
+                                 TOPIC_CONNECTED_CLIENTS: CONNECTED_CLIENTS.ros_name}
+# every type a client may name: the board's, and the companion's own
+BRIDGE_TYPES: dict[str, MessageType] = {
+    **MESSAGE_TYPES, **{t.ros_name: t for t in (INT32, ROSBRIDGE_CLIENT, CONNECTED_CLIENTS)}}
 ROSAPI_NODE = "/rosapi"
 
 
@@ -101,9 +117,15 @@ class GraphView:
     board_inputs: Mapping[str, str] = field(default_factory=dict)
     services: Mapping[str, str] = field(default_factory=dict)
     board_nodes: tuple[str, ...] = ()
+    # what the rosbridge node itself publishes (BRIDGE_TOPICS on a companion)
+    bridge_topics: Mapping[str, str] = field(default_factory=dict)
 
     def topics(self) -> dict[str, str]:
-        return {**self.board_topics, **self.board_inputs}
+        return {**self.board_topics, **self.board_inputs, **self.bridge_topics}
+
+    def readable(self) -> dict[str, str]:
+        """Topics a client can subscribe to."""
+        return {**self.board_topics, **self.bridge_topics}
 
 
 def canonical_type(name: str, kind: str = "msg") -> str:
@@ -342,14 +364,15 @@ class RosbridgeClient:
     def _op_subscribe(self, m: dict[str, Any], msg_id: str | None, now_ms: float) -> list[Action]:
         topic = _name(m, "topic")
         asked = m.get("type")
-        known = self.graph().board_topics.get(topic)
+        readable = self.graph().readable()
+        known = readable.get(topic)
         if asked is not None and not isinstance(asked, str):
             raise ProtocolError("type must be a string")
         ros_type = canonical_type(asked) if asked else known
         if ros_type is None:
             raise ProtocolError(f"{topic} is not published by the board; give its type or pick "
-                                f"one of {', '.join(sorted(self.graph().board_topics)) or 'none'}")
-        if ros_type not in MESSAGE_TYPES:
+                                f"one of {', '.join(sorted(readable)) or 'none'}")
+        if ros_type not in BRIDGE_TYPES:
             raise ProtocolError(f"unknown type {ros_type}")
         if known is not None and known != ros_type:
             raise ProtocolError(f"{topic} is a {known}, not a {ros_type}")
@@ -556,12 +579,14 @@ class RosbridgeClient:
                 return {"subscribing": [], "publishing": [], "services": rosapi_services}
             if node == ROSBRIDGE_NODE:
                 return {"subscribing": sorted(g.board_topics),
-                        "publishing": sorted(g.board_inputs), "services": []}
+                        "publishing": sorted({*g.board_inputs, *g.bridge_topics}),
+                        "services": []}
             return {"subscribing": [], "publishing": [], "services": []}
         if name == "publishers":
             topic = _arg(args, "topic")
             return {"publishers": list(g.board_nodes) if topic in g.board_topics else
-                    [ROSBRIDGE_NODE] if topic in g.board_inputs else []}
+                    [ROSBRIDGE_NODE] if topic in g.board_inputs or topic in g.bridge_topics
+                    else []}
         if name == "subscribers":
             topic = _arg(args, "topic")
             return {"subscribers": list(g.board_nodes) if topic in g.board_inputs else
@@ -642,7 +667,7 @@ ROSAPI_SERVICES: dict[str, str] = {
 
 def typedefs(ros_type: str) -> list[dict[str, Any]]:
     """rosapi's message_details: the type and every nested type, fields in order."""
-    mt = MESSAGE_TYPES.get(ros_type)
+    mt = BRIDGE_TYPES.get(ros_type)
     if mt is None:
         raise ProtocolError(f"unknown type {ros_type}")
     out: list[dict[str, Any]] = []

@@ -25,7 +25,10 @@ from websockets.exceptions import ConnectionClosed
 
 from firmware_ref.xrce.types import SERVICE_TYPES
 from rig.companion.rosbridge import (
+    BRIDGE_TOPICS,
     MAX_FRAME_BYTES,
+    TOPIC_CLIENT_COUNT,
+    TOPIC_CONNECTED_CLIENTS,
     Action,
     CallService,
     Close,
@@ -73,6 +76,7 @@ class ClientInfo:
     outbox: asyncio.Queue[str | bytes | None] = field(default_factory=asyncio.Queue)
     dropped: int = 0
     closing: bool = False
+    latched: set[str] = field(default_factory=set)  # companion topics it has been given
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -126,6 +130,7 @@ class Companion:
             board_inputs={t.name: t.type for t in topics if t.subscribers},
             services=services,
             board_nodes=self.node_names,
+            bridge_topics=BRIDGE_TOPICS,
         )
 
     def graph_view(self) -> GraphView:
@@ -193,15 +198,47 @@ class Companion:
                                    wall_s=time.time, name=name)
         info = ClientInfo(name, time.time(), protocol)
         self.clients.append(info)
+        self._clients_changed()
         writer = asyncio.create_task(self._writer(ws, info))
         try:
             async for frame in ws:
                 self._carry_out(info, protocol.receive(frame, _now_ms()))
+                self._latch(info)
         except ConnectionClosed:
             pass
         finally:
             self.clients.remove(info)
             writer.cancel()
+            self._clients_changed()
+
+    # -- the companion's own topics (latched, as rosbridge_server's) --------------------------
+    def _bridge_samples(self) -> dict[str, dict[str, Any]]:
+        clients = [{"ip_address": c.peer,
+                    "connection_time": {"sec": int(c.connected_at),
+                                        "nanosec": int((c.connected_at % 1) * 1e9)}}
+                   for c in self.clients]
+        return {TOPIC_CLIENT_COUNT: {"data": len(clients)},
+                TOPIC_CONNECTED_CLIENTS: {"clients": clients}}
+
+    def _clients_changed(self) -> None:
+        now = _now_ms()
+        samples = self._bridge_samples()
+        for info in list(self.clients):
+            for topic, value in samples.items():
+                if topic in info.protocol.subscriptions:
+                    info.latched.add(topic)
+                    self._carry_out(info, info.protocol.sample(topic, value, now))
+
+    def _latch(self, info: ClientInfo) -> None:
+        """A new subscriber to a companion topic gets its current value at once."""
+        info.latched &= set(info.protocol.subscriptions)
+        fresh = [t for t in BRIDGE_TOPICS if t in info.protocol.subscriptions
+                 and t not in info.latched]
+        if fresh:
+            samples, now = self._bridge_samples(), _now_ms()
+            for topic in fresh:
+                info.latched.add(topic)
+                self._carry_out(info, info.protocol.sample(topic, samples[topic], now))
 
     async def _writer(self, ws: ServerConnection, info: ClientInfo) -> None:
         with contextlib.suppress(ConnectionClosed):

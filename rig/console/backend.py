@@ -28,6 +28,7 @@ from rig.console.model import (
     step_twist,
     words,
 )
+from rig.console.rosbridge_watch import RosbridgeWatch
 from rig.emulator.bench_api import BenchApiError
 from rig.errors import UserError
 from rig.faultboard import FaultBoard
@@ -116,8 +117,11 @@ class LiveBackend:
         credentials: Credentials | None = None,
         credentials_path: Path | None = None,
         clock: Callable[[], float] = time.monotonic,
+        rosbridge_url: str | None = None,
     ) -> None:
         self._make_target = make_target
+        self._rosbridge_url = rosbridge_url
+        self._rosbridge: RosbridgeWatch | None = None
         self._clock = clock
         self._t0 = clock()
         self.log = EventLog()
@@ -199,6 +203,11 @@ class LiveBackend:
             self._listener = target.telemetry_listener()
         except UserError as exc:
             self.note("link", f"no UDP telemetry: {exc}")
+        # a companion beside the board: its own --rosbridge, or the emulator's ready line
+        url = self._rosbridge_url or target.info.extra.get("rosbridge")
+        if isinstance(url, str) and url:
+            self._rosbridge = RosbridgeWatch(url).start()
+            self.note("link", f"watching the companion's rosbridge clients at {url}")
         self.ready.set()
         try:
             while not self._stop.is_set():
@@ -208,6 +217,10 @@ class LiveBackend:
 
     def _tick(self) -> None:
         now = self.now_s()
+        if self._rosbridge is not None:
+            summary = self._rosbridge.summary()
+            with self._lock:
+                self._builder.rosbridge = summary
         self._poll_bench(now)
         self._poll_dtls(now)
         self._poll_udp(now)
@@ -649,6 +662,8 @@ class LiveBackend:
             self._dtls = None
         if self._listener is not None:
             self._listener.close()
+        if self._rosbridge is not None:
+            self._rosbridge.stop()
         if self._uros is not None:
             with contextlib.suppress(Exception):
                 self._uros.stop()

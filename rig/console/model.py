@@ -212,6 +212,7 @@ class LinkView:
     robot_drops: int = 0
     sessions: int = 0
     bench: str = "?"
+    rosbridge: str = ""  # the companion's clients, when one runs beside the board
 
 
 @dataclass(frozen=True)
@@ -274,6 +275,7 @@ class ViewBuilder:
         self.last_authority_request_s: float | None = None
         self.uart = "?"
         self.bench = "?"
+        self.rosbridge = ""
         self.drive = Twist()
         self.busy = ""
 
@@ -356,6 +358,7 @@ class ViewBuilder:
             robot_drops=t.datagrams_dropped if t is not None else 0,
             sessions=t.sessions if t is not None else 0,
             bench=self.bench,
+            rosbridge=self.rosbridge,
         )
         range_m: float | None = None
         if gt is not None and gt.get("obstacle_m") is not None:

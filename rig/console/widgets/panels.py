@@ -115,7 +115,7 @@ class LinksPanel(Panel):
         idle = None if lk.authority_idle_left_s is None else int(lk.authority_idle_left_s)
         return (lk.uart, lk.dtls, lk.identity, lk.authority_holder, idle,
                 round(lk.telemetry_hz), lk.telemetry_source, lk.telemetry_gaps, lk.robot_drops,
-                lk.sessions, lk.bench, lk.target)
+                lk.sessions, lk.bench, lk.target, lk.rosbridge)
 
     def render_view(self, view: View) -> Text:
         lk = view.links
@@ -144,6 +144,9 @@ class LinksPanel(Panel):
         t.append(f"{lk.telemetry_hz:4.0f} Hz {lk.telemetry_source}, sessions {lk.sessions}\n")
         t.append("drops ", style="dim")
         t.append(f"robot {lk.robot_drops}, telemetry gaps {lk.telemetry_gaps}")
+        if lk.rosbridge:
+            t.append("\nrosbr ", style="dim")
+            t.append(lk.rosbridge)
         return t
 
 
