@@ -79,3 +79,25 @@ def test_a_requirement_with_passed_and_skipped_tests_is_partial_with_the_reasons
     assert relay["skipped"] == [{"nodeid": "suites/a.py::t_skip", "reason": reason}]
     html = (run / "report.html").read_text()
     assert "PARTIAL" in html and "skipped t_skip: emulator only" in html
+
+
+def test_the_channel_table_shows_which_channels_moved_the_motors(tmp_path: Path) -> None:
+    run = tmp_path / "run-channels"
+    RunPart("gw0", {}, [
+        TestRecord("suites/test_channels.py::test_dtls", ["NET-DTLS"], "passed", measurements=[
+            Measurement("DTLS with an unknown PSK: motors moved", 0.0, 0.0, "yes=1", 0.0,
+                        "NET-DTLS")]),
+        TestRecord("suites/test_channels.py::test_udp", ["NET-UDP"], "failed", measurements=[
+            Measurement("plaintext UDP, option off (default): motors moved", 1.0, 0.0,
+                        "yes=1", 0.0, "NET-UDP")]),
+        TestRecord("suites/x.py::t", ["SAFE-CLAMP"], "passed",
+                   measurements=[Measurement("rim speed", 1.0, 1.0, "m/s", 0.005)]),
+    ]).write(run / "parts")
+    render_run(run)
+    html = (run / "report.html").read_text()
+    table = html[html.index('id="channels"'):html.index("<h2>Timelines")]
+    rows = table.split("<tr>")[2:]
+    assert len(rows) == 2 and "rim speed" not in table
+    assert "DTLS with an unknown PSK" in rows[0] and 'class="passed"><b>no</b>' in rows[0]
+    # an unauthenticated path that moved the motors when it should not stands out
+    assert "option off (default)" in rows[1] and 'class="failed"><b>yes</b>' in rows[1]

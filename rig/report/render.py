@@ -198,6 +198,26 @@ def timeline_svg(timeline: dict[str, Any],
     return svg[svg.find("<svg"):]
 
 
+CHANNEL_SUFFIX = ": motors moved"  # suites/test_channels.py's measurement names
+
+
+def channel_table(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The "who can move the motors" rows: every measurement named ``<channel>: motors
+    moved`` (1 = moved, spec = what the robot's table says), one row per channel tried."""
+    rows = []
+    for rec in records:
+        for m in rec["measurements"]:
+            name = str(m.get("name", ""))
+            if not name.endswith(CHANNEL_SUFFIX):
+                continue
+            moved = bool(m["value"])
+            expected = None if m.get("spec") is None else bool(m["spec"])
+            rows.append({"channel": name.removesuffix(CHANNEL_SUFFIX), "moved": moved,
+                         "expected": expected, "as_expected": expected in (None, moved),
+                         "req": m.get("req"), "nodeid": rec["nodeid"]})
+    return rows
+
+
 def render_html(summary: RunSummary) -> str:
     env = jinja2.Environment(
         loader=jinja2.FunctionLoader(_template), autoescape=True,
@@ -215,6 +235,7 @@ def render_html(summary: RunSummary) -> str:
     failures = [r for r in summary.records if r["outcome"] in ("failed", "error")]
     return env.get_template("report.html.j2").render(
         s=summary, plots=plots, failures=failures, anchor=anchor,
+        channels=channel_table(summary.records),
         plots_of={p["nodeid"]: [q for q in plots if q["nodeid"] == p["nodeid"]] for p in plots},
         generated=datetime.now(UTC).strftime("%Y-%m-%d %H:%M:%S UTC"),
     )
