@@ -9,7 +9,9 @@ Three chips (docs/bench-wiring.md has the wiring table a technician builds from)
 * an MCP23017 at 0x21 whose inputs sense the DUT from outside, independent of its firmware:
   motor supply present after K1 and after K2, each motor's driven direction at its terminals,
   the E-stop loop's continuity and the DUT's supply;
-* an INA219 at 0x40 on a 10 mohm shunt in the DUT's supply: current and voltage.
+* an INA219 at 0x40 on a 10 mohm shunt in the DUT's supply: current and voltage;
+* two ADS1115 ADCs at 0x48 and 0x49 measuring each motor's terminal voltage (OUT1 - OUT2)
+  through a divider and an RC low-pass: the PWM average, so signed duty = that / supply.
 
 It knows the wiring and smbus2's method names and errors, nothing of the DUT's firmware.
 Every output change is computed as whole latch bytes and written so that an I2C error leaves
@@ -37,6 +39,21 @@ GPPUA, GPPUB, GPIOA, GPIOB, OLATA, OLATB = 0x0C, 0x0D, 0x12, 0x13, 0x14, 0x15
 INA_CONFIG, INA_SHUNT, INA_BUS = 0x00, 0x01, 0x02
 INA_CONFIG_VALUE = 0x399F  # 32 V range, +-320 mV PGA, 12-bit, continuous shunt and bus
 MONITOR_SHUNT_OHMS = 0.010
+# ADS1115 duty meters: 0x48 (ADDR to GND) reads FL on AIN0-AIN1 and FR on AIN2-AIN3, 0x49
+# (ADDR to VDD) RL and RR; each terminal through 30 k / 10 k (x0.25) with 0.1 uF across the
+# 10 k (tau 0.75 ms: settled within 4 ms of a duty change)
+DUTY_ADC_ADDRS = (0x48, 0x49)
+DUTY_ADC_MOTORS = ((0, 1), (2, 3))
+DUTY_DIVIDER_RATIO = 10.0 / (30.0 + 10.0)
+ADS_CONVERSION, ADS_CONFIG = 0x00, 0x01
+ADS_OS = 0x8000
+ADS_MUX_PAIRS = (0b000, 0b011)  # AIN0-AIN1, AIN2-AIN3
+ADS_PGA_FS_V = 2.048  # PGA 010: the divided 7.4 V supply is 1.85 V (clips at 8.19 V terminal)
+# single-shot, +-2.048 V, 860 SPS (1.16 ms a conversion), comparator off
+ADS_CONFIG_BASE = (0b010 << 9) | (1 << 8) | (0b111 << 5) | 0b11
+ADS_CONVERSION_DEADLINE_S = 0.05  # ~40 conversion times: the chip is not converting
+# a terminal voltage below this (V) counts as 0 when the supply reads too low to divide by
+DUTY_MIN_SUPPLY_V = 1.0
 
 # -- outputs, chip 0x20 port A: each drives a small N-MOSFET or analog switch ----------------
 NFAULT_FRONT = 0  # pulls DRV8833 #1 nFAULT low (fault active)
@@ -189,6 +206,7 @@ class FaultBoard:
         address: int = FAULTBOARD_ADDR,
         sense_address: int | None = SENSE_ADDR,
         monitor_address: int | None = MONITOR_ADDR,
+        duty_addresses: tuple[int, int] | None = DUTY_ADC_ADDRS,
         sleep: Callable[[float], None] = time.sleep,
         monotonic: Callable[[], float] = time.monotonic,
     ) -> None:
@@ -196,6 +214,7 @@ class FaultBoard:
         self.address = address
         self.sense_address = sense_address
         self.monitor_address = monitor_address
+        self.duty_addresses = duty_addresses
         self._sleep = sleep
         self._monotonic = monotonic
         self._lock = threading.RLock()
@@ -218,6 +237,9 @@ class FaultBoard:
                     self._checked_write(sense_address, reg, value, "sense inputs")
             if monitor_address is not None:
                 self._write_word(monitor_address, INA_CONFIG, INA_CONFIG_VALUE, "current monitor")
+            for adc in duty_addresses or ():
+                # the base configuration without OS: answers, stays powered down
+                self._write_word(adc, ADS_CONFIG, ADS_CONFIG_BASE, "duty ADC")
         except FaultBoardError:
             self._best_effort_release()
             raise
@@ -514,6 +536,56 @@ class FaultBoard:
             "bus_v": round((bus >> 3) * 4e-3, 3),
             "overflow": bool(bus & 1),
         }
+
+    def _terminal_v(self, adc: int, mux: int) -> float:
+        """One single-shot conversion of a motor's OUT1 - OUT2, in volts at the terminals."""
+        self._write_word(adc, ADS_CONFIG, ADS_OS | mux << 12 | ADS_CONFIG_BASE, "duty ADC")
+        deadline = self._monotonic() + ADS_CONVERSION_DEADLINE_S
+        while not self._read_word(adc, ADS_CONFIG, "duty ADC") & ADS_OS:
+            if self._monotonic() > deadline:
+                raise FaultBoardError(
+                    f"duty ADC at I2C 0x{adc:02X} did not finish a conversion in "
+                    f"{ADS_CONVERSION_DEADLINE_S * 1000:g} ms (a hung chip?)"
+                )
+            self._sleep(0.0005)
+        code = self._read_word(adc, ADS_CONVERSION, "duty ADC")
+        signed = code - 0x10000 if code & 0x8000 else code
+        return signed * ADS_PGA_FS_V / 32768 / DUTY_DIVIDER_RATIO
+
+    @staticmethod
+    def duty_resolution(supply_v: float) -> float:
+        """The duty meter's worst-case resolution at ``supply_v``: one ADC LSB at the
+        terminals plus one INA219 bus LSB (at full duty), relative to the supply."""
+        terminal_lsb = ADS_PGA_FS_V / 32768 / DUTY_DIVIDER_RATIO
+        return (terminal_lsb + 4e-3) / max(supply_v, DUTY_MIN_SUPPLY_V)
+
+    def duty(self) -> dict[str, Any]:
+        """Each motor's signed duty from outside: its terminals' PWM average over the motor
+        supply (the INA219's bus voltage); + is forward (OUT1 above OUT2)."""
+        if self.duty_addresses is None:
+            raise FaultBoardError("this bench has no duty ADCs (ADS1115 at 0x48/0x49)")
+        if self.monitor_address is None:
+            raise FaultBoardError("the duty meter divides by the supply voltage: this bench "
+                                  "has no current monitor (INA219 at 0x40)")
+        with self._lock:
+            volts: dict[str, float] = {}
+            for adc, motors in zip(self.duty_addresses, DUTY_ADC_MOTORS, strict=True):
+                for motor, mux in zip(motors, ADS_MUX_PAIRS, strict=True):
+                    volts[MOTOR_NAMES[motor]] = self._terminal_v(adc, mux)
+            supply_v = self.supply()["bus_v"]
+        resolution = self.duty_resolution(supply_v)
+        if supply_v < DUTY_MIN_SUPPLY_V:
+            live = {m: v for m, v in volts.items() if abs(v) > 0.05}
+            if live:
+                raise FaultBoardError(
+                    f"motor terminals read {live} V but the supply reads {supply_v} V: check "
+                    "the duty meter's dividers and the monitor's VBUS wire"
+                )
+            duties = dict.fromkeys(volts, 0.0)
+        else:
+            duties = {m: round(v / supply_v, 5) for m, v in volts.items()}
+        return {"duty": duties, "terminal_v": {m: round(v, 4) for m, v in volts.items()},
+                "supply_v": supply_v, "resolution": round(resolution, 6)}
 
     def state(self) -> dict[str, Any]:
         """The outputs as names (what this board is doing to the DUT)."""

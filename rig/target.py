@@ -41,6 +41,7 @@ GROUND_TRUTH = "ground_truth"  # the simulation's own state (motor drive, relay 
 FIRMWARE_INTERNALS = "firmware_internals"  # safety events, counters, service action, wait_state
 SIMULATED_RADIO = "simulated_radio"  # access points the rig makes up
 INSTRUMENTS = "instruments"  # senses and supply current, seen from outside the DUT
+DUTY_METER = "duty_meter"  # each motor's signed duty measured at its terminals (ADS1115s)
 FAULTS = "faults"  # physical fault injection (see Target.fault_kinds for which)
 ESTOP_ACTUATOR = "estop_actuator"  # the rig can press and release the E-stop
 POWER_CONTROL = "power_control"  # the rig can cut and restore the DUT's supply
@@ -121,6 +122,7 @@ class Target:
     def __init__(self, info: ReadyInfo) -> None:
         self.info = info
         self._bench: BenchClient | None = None
+        self._listener: TelemetryListener | None = None
 
     @property
     def is_emulator(self) -> bool:
@@ -136,8 +138,8 @@ class Target:
         if self.info.rom:
             caps.add(PROVISIONING)
         if self.is_emulator:
-            caps |= {GROUND_TRUTH, FIRMWARE_INTERNALS, SIMULATED_RADIO, INSTRUMENTS, FAULTS,
-                     ESTOP_ACTUATOR, POWER_CONTROL}
+            caps |= {GROUND_TRUTH, FIRMWARE_INTERNALS, SIMULATED_RADIO, INSTRUMENTS, DUTY_METER,
+                     FAULTS, ESTOP_ACTUATOR, POWER_CONTROL}
             if self.stepped:
                 caps.add(STEPPED_CLOCK)
         return frozenset(caps)
@@ -226,14 +228,21 @@ class Target:
         )
 
     def telemetry_listener(self) -> TelemetryListener:
-        """Bound to the UDP port this target sends telemetry to."""
-        return TelemetryListener("127.0.0.1" if self.is_emulator else "0.0.0.0",
-                                 self.info.telemetry_port)
+        """The one listener on the UDP port this target sends telemetry to (a second socket
+        on the same port would get none, or half, of the datagrams): shared by the suites,
+        the plugin's fixture and this target's own state waits, opened again if closed."""
+        if self._listener is None or self._listener.closed:
+            self._listener = TelemetryListener("127.0.0.1" if self.is_emulator else "0.0.0.0",
+                                               self.info.telemetry_port)
+        return self._listener
 
     def close(self) -> None:
         if self._bench is not None:
             self._bench.close()
             self._bench = None
+        if self._listener is not None:
+            self._listener.close()
+            self._listener = None
 
     def __enter__(self) -> Target:
         return self
@@ -445,9 +454,13 @@ class Instruments(Protocol):
 
     def supply(self) -> dict[str, Any]: ...
 
+    def duty(self) -> dict[str, Any]:
+        """``{"duty": {motor: signed duty}, "supply_v", "resolution", ...}``."""
+        ...
+
 
 class BenchHostInstruments:
-    """Senses and the current monitor of a bench host (docs/bench-host.md)."""
+    """Senses, the current monitor and the duty meter of a bench host (docs/bench-host.md)."""
 
     def __init__(self, client: BenchCaller) -> None:
         self.client = client
@@ -458,6 +471,10 @@ class BenchHostInstruments:
 
     def supply(self) -> dict[str, Any]:
         result: dict[str, Any] = self.client.call("supply")
+        return result
+
+    def duty(self) -> dict[str, Any]:
+        result: dict[str, Any] = self.client.call("duty")
         return result
 
 
@@ -491,6 +508,23 @@ class EmulatorInstruments:
         gt = self.actions.ground_truth()
         return {"current_a": gt["ina219_true_current_a"], "bus_v": gt["battery_v"],
                 "overflow": False}
+
+    def duty(self) -> dict[str, Any]:
+        """What the bench's duty meter would read: each terminal voltage to one ADS1115 LSB,
+        over the supply to one INA219 LSB (rig/faultboard.py's arithmetic)."""
+        from rig import faultboard as fb
+
+        gt = self.actions.ground_truth()
+        supply_v = round(float(gt["battery_v"]) / 4e-3) * 4e-3
+        lsb = fb.ADS_PGA_FS_V / 32768 / fb.DUTY_DIVIDER_RATIO
+        powered = bool(gt["motor_power"])
+        duties: dict[str, float] = {}
+        for m in gt["motors"]:
+            volts = float(m["drive"]) * float(gt["battery_v"]) if powered else 0.0
+            terminal = round(volts / lsb) * lsb
+            duties[str(m["name"])] = round(terminal / supply_v, 5) if supply_v else 0.0
+        return {"duty": duties, "supply_v": round(supply_v, 3),
+                "resolution": round(fb.FaultBoard.duty_resolution(supply_v), 6)}
 
 
 class BoardActions:
@@ -726,7 +760,6 @@ class BoardTarget(Target):
         self.credentials = credentials
         self._caller: BenchCaller | None = None
         self._hello: dict[str, Any] | None = None
-        self._listener: TelemetryListener | None = None
 
     @property
     def bench_configured(self) -> bool:
@@ -803,14 +836,6 @@ class BoardTarget(Target):
         time.sleep(ms / 1000)
 
     # -- the board's own channels --------------------------------------------------------------
-    def telemetry_listener(self) -> TelemetryListener:
-        """The one listener on the board's telemetry port (a second socket on the same UDP
-        port would get none, or half, of the datagrams): shared by the suites and this
-        target's own state waits, opened again if someone closed it."""
-        if self._listener is None or self._listener.closed:
-            self._listener = super().telemetry_listener()
-        return self._listener
-
     def telemetry_state(self, timeout_s: float = 2.0) -> str | None:
         """The safety state in the board's next UDP telemetry datagram (None: none came)."""
         listener = self.telemetry_listener()
@@ -863,9 +888,6 @@ class BoardTarget(Target):
         if self._caller is not None:
             self._caller.close()
             self._caller = None
-        if self._listener is not None:
-            self._listener.close()
-            self._listener = None
         super().close()
 
 

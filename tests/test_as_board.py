@@ -71,6 +71,20 @@ def test_fault_injection_observed_through_instruments_and_dtls(
         assert start["state"] == "SAFETY_NORMAL" and start["provisioned"] is True
         instruments = target.instruments()
         assert instruments.senses()["motor_supply"] is True
+        assert {"duty_meter"} <= target.capabilities
+
+        # the duty meter (ADS1115s through the same driver) sees a DTLS velocity at the motors
+        with target.dtls_client(load_credentials(creds), identity="op-alice") as client:
+            client.connect()
+            assert client.velocity(0.5).result is cp.ResultCode.ACCEPTED
+            until(lambda: min(instruments.duty()["duty"].values()) > 0.3,
+                  what="the duty meter to see the motors driven")
+            reading = instruments.duty()
+            assert reading["duty"]["fl"] == pytest.approx(0.5 / 1.35, abs=0.005)
+            assert 0 < reading["resolution"] < 0.001
+            client.release()
+        # the 500 ms command timeout stops them; the meter reads exactly 0 again
+        until(lambda: set(instruments.duty()["duty"].values()) == {0.0}, what="motors stopped")
 
         target.actions.estop_press()
         until(lambda: not instruments.senses()["motor_supply"], what="motor supply to drop")

@@ -14,8 +14,8 @@ from rig.sim.bench_board import SimBenchBoard
 from rig.sim.runner import SimRunner
 
 # the contract of docs/bench-host.md
-SERVED = ["estop", "fault", "fault_clear", "hello", "instruments", "load", "outputs", "power",
-          "power_cycle", "release_all", "senses", "supply"]
+SERVED = ["duty", "estop", "fault", "fault_clear", "hello", "instruments", "load", "outputs",
+          "power", "power_cycle", "release_all", "senses", "supply"]
 
 
 @pytest.fixture
@@ -92,6 +92,30 @@ def test_rig_bench_host_without_a_bus_is_a_one_line_error() -> None:
     assert proc.stderr.strip().splitlines() == [
         "error: cannot open /dev/i2c-250: No such file or directory (is the I2C interface "
         "enabled and the user in the i2c group?)"]
+
+
+def test_duty_op_measures_the_motors_and_instruments_carry_it() -> None:
+    runner = SimRunner(button_bounce=False)
+    bench = SimBenchBoard(runner.board)
+    runner.boot()
+    runner.run_for_ms(300)
+    host = BenchHost(FaultBoard(bench.smbus(), sleep=lambda s: runner.run_for_us(
+        max(1, round(s * 1e6))), monotonic=lambda: runner.clock.now_us() / 1e6))
+    hello = call(host, "hello")["result"]
+    assert isinstance(hello, dict) and "duty_meter" in hello["capabilities"]
+    runner.firmware.cmd_vel_callback("test", -0.4, 0.0, 0.0)
+    runner.run_for_ms(50)
+    reply = call(host, "duty")["result"]
+    assert isinstance(reply, dict)
+    truth = runner.board.motor_output(0).drive
+    assert truth < -0.2 and reply["duty"]["fl"] == pytest.approx(truth, abs=reply["resolution"])
+    both = call(host, "instruments")["result"]
+    assert isinstance(both, dict) and set(both["duty"]["duty"]) == {"fl", "fr", "rl", "rr"}
+    # without the ADCs: no duty meter, and the op says what is missing
+    bare = BenchHost(FaultBoard(SimBenchBoard(SimRunner().board).smbus(), duty_addresses=None))
+    hello = call(bare, "hello")["result"]
+    assert isinstance(hello, dict) and "duty_meter" not in hello["capabilities"]
+    assert "no duty ADCs" in str(call(bare, "duty")["error"])
 
 
 def test_a_bench_without_senses_offers_no_instruments() -> None:

@@ -13,6 +13,10 @@ import pytest
 from firmware_ref.board import MCP_PIN_NFAULT_DRV0, MCP_PIN_RELAY_FB_K1
 from firmware_ref.safety import SafetyState
 from rig.faultboard import (
+    ADS_CONFIG,
+    ADS_CONVERSION,
+    ADS_OS,
+    DUTY_ADC_ADDRS,
     FAULTBOARD_ADDR,
     IODIRA,
     IODIRB,
@@ -181,6 +185,50 @@ def test_close_releases_everything(bench: Bench) -> None:
     assert info.value.errno == errno.EBADF
 
 
+def _true_duties(bench: Bench) -> dict[str, float]:
+    sim = bench.runner.board
+    return {name: sim.motor_output(i).drive if sim.motor_power_present else 0.0
+            for i, name in enumerate(("fl", "fr", "rl", "rr"))}
+
+
+@pytest.mark.parametrize(("vx", "wz"), [(0.5, 0.0), (-0.3, 0.0), (0.2, 1.5), (0.0, -2.0)])
+def test_duty_meter_reads_each_motors_signed_duty_at_its_terminals(
+    bench: Bench, vx: float, wz: float
+) -> None:
+    for _ in range(3):
+        bench.runner.firmware.cmd_vel_callback("test", vx, 0.0, wz)
+        bench.runner.run_for_ms(100)
+    truth = _true_duties(bench)
+    got = bench.board.duty()
+    resolution = got["resolution"]
+    assert 0 < resolution < 0.001
+    assert got["supply_v"] == pytest.approx(bench.runner.board.battery_voltage_v, abs=0.004)
+    assert any(abs(d) > 0.1 for d in truth.values())
+    for motor, duty in truth.items():
+        assert got["duty"][motor] == pytest.approx(duty, abs=resolution), motor
+    if wz:
+        assert {d > 0 for d in got["duty"].values()} == {True, False}  # a turn: both signs
+
+
+def test_duty_meter_reads_zero_once_the_motor_supply_is_cut(bench: Bench) -> None:
+    bench.drive(0.5, 300)
+    assert min(bench.board.duty()["duty"].values()) > 0.3
+    bench.board.estop_press()
+    bench.runner.run_for_ms(100)
+    assert set(bench.board.duty()["duty"].values()) == {0.0}
+    bench.board.power_off()
+    assert set(bench.board.duty()["duty"].values()) == {0.0}
+
+
+def test_duty_meter_uses_single_shot_conversions_on_both_adcs(bench: Bench) -> None:
+    before = [adc.conversions for adc in bench.sim_bench.duty_adcs]
+    t0 = bench.runner.clock.now_us()
+    bench.board.duty()
+    assert [adc.conversions - b for adc, b in zip(bench.sim_bench.duty_adcs, before,
+                                                  strict=True)] == [2, 2]
+    assert bench.runner.clock.now_us() - t0 >= 4 * 1163  # four 860 SPS conversions, in turn
+
+
 def test_a_nack_from_the_simulated_chip_is_a_clear_error(bench: Bench) -> None:
     bench.sim_bench.bus.inject_nack(SENSE_ADDR)
     with pytest.raises(FaultBoardError, match=r"sense inputs at I2C 0x21.*EREMOTEIO"):
@@ -212,7 +260,11 @@ class FakeSMBus:
 
     def __init__(self, present: set[int] | None = None) -> None:
         self.regs: dict[tuple[int, int], int] = {}
-        self.present = {FAULTBOARD_ADDR, SENSE_ADDR, MONITOR_ADDR} if present is None else present
+        # 16-bit registers (INA219, ADS1115); an ADS1115 config written with OS=1 reads back
+        # OS=1: "conversion done" at once
+        self.words: dict[tuple[int, int], int] = {}
+        self.present = ({FAULTBOARD_ADDR, SENSE_ADDR, MONITOR_ADDR, *DUTY_ADC_ADDRS}
+                        if present is None else present)
         self.fail: Callable[[int, int, int | None], int | None] = lambda a, r, v: None
         self.closed = False
 
@@ -233,10 +285,12 @@ class FakeSMBus:
 
     def read_i2c_block_data(self, addr: int, reg: int, length: int) -> list[int]:
         self._check(addr, reg, None)
-        return [0] * length
+        word = self.words.get((addr, reg), 0)
+        return [word >> 8 & 0xFF, word & 0xFF][:length]
 
     def write_i2c_block_data(self, addr: int, reg: int, data: list[int]) -> None:
         self._check(addr, reg, None)
+        self.words[(addr, reg)] = data[0] << 8 | data[1]
 
     def close(self) -> None:
         self.closed = True
@@ -267,7 +321,7 @@ def test_missing_or_hung_board_is_a_one_line_error(code: int, name: str) -> None
 
 
 def test_missing_sense_chip_is_named_and_the_outputs_stay_released() -> None:
-    bus = FakeSMBus(present={FAULTBOARD_ADDR, MONITOR_ADDR})
+    bus = FakeSMBus(present={FAULTBOARD_ADDR, MONITOR_ADDR, *DUTY_ADC_ADDRS})
     with pytest.raises(FaultBoardError, match=r"sense inputs at I2C 0x21.*EREMOTEIO"):
         FaultBoard(bus)
     assert bus.latches() == (0, 0)
@@ -370,3 +424,82 @@ def test_estop_actuator_keeps_the_other_outputs() -> None:
     board.estop_press()
     board.close()
     assert board.outputs() == (0, 0) and bus.closed
+
+
+def test_duty_from_the_adc_codes_and_the_bus_voltage() -> None:
+    bus = FakeSMBus()
+    board = FaultBoard(bus)
+    bus.words[(MONITOR_ADDR, 0x02)] = round(7.4 / 4e-3) << 3
+    # 0x48 AIN0-AIN1 (FL): +0.925 V at the ADC = 3.7 V at the terminals = duty +0.5
+    bus.words[(DUTY_ADC_ADDRS[0], ADS_CONVERSION)] = round(0.925 / 2.048 * 32768)
+    bus.words[(DUTY_ADC_ADDRS[1], ADS_CONVERSION)] = 0x10000 - round(0.4625 / 2.048 * 32768)
+    got = board.duty()
+    assert got["duty"]["fl"] == pytest.approx(0.5, abs=got["resolution"])
+    assert got["duty"]["rl"] == pytest.approx(-0.25, abs=got["resolution"])
+    # the last config written to each ADC: single-shot, OS set, its second pair (AIN2-AIN3)
+    for adc in DUTY_ADC_ADDRS:
+        assert bus.words[(adc, ADS_CONFIG)] & 0xF100 == ADS_OS | 0b011 << 12 | 0x100
+
+
+@pytest.mark.parametrize(("code", "name"), [
+    (errno.EREMOTEIO, "EREMOTEIO: no ACK"), (errno.ETIMEDOUT, "ETIMEDOUT: bus timeout"),
+    (errno.EIO, "EIO: I/O error"),
+])
+def test_a_duty_adc_error_is_one_line_and_leaves_the_outputs(code: int, name: str) -> None:
+    bus = FakeSMBus()
+    board = FaultBoard(bus)
+    board.nfault("front")
+    board.estop_press()
+    before = bus.latches()
+    bus.fail = lambda a, r, v: code if a == DUTY_ADC_ADDRS[1] else None
+    with pytest.raises(FaultBoardError) as info:
+        board.duty()
+    assert "duty ADC at I2C 0x49" in str(info.value) and name in str(info.value)
+    assert "\n" not in str(info.value)
+    assert bus.latches() == before and board.state()["latches"] == list(before)
+    bus.fail = lambda a, r, v: None
+    assert set(board.duty()["duty"]) == {"fl", "fr", "rl", "rr"}  # the bus works again
+
+
+def test_a_conversion_that_never_finishes_is_a_clear_error() -> None:
+    bus = FakeSMBus()
+    now = {"t": 0.0}
+
+    def sleep(s: float) -> None:
+        now["t"] += s
+
+    board = FaultBoard(bus, sleep=sleep, monotonic=lambda: now["t"])
+    real_read = bus.read_i2c_block_data
+
+    def hung(addr: int, reg: int, length: int) -> list[int]:
+        if addr in DUTY_ADC_ADDRS and reg == ADS_CONFIG:
+            return [0x05, 0xE3]  # OS = 0: converting, forever
+        return real_read(addr, reg, length)
+
+    bus.read_i2c_block_data = hung  # type: ignore[method-assign]
+    with pytest.raises(FaultBoardError, match=r"duty ADC at I2C 0x48 did not finish"):
+        board.duty()
+    assert 0.05 <= now["t"] < 0.1
+
+
+def test_missing_duty_adcs_are_named_and_a_board_without_them_is_told() -> None:
+    bus = FakeSMBus(present={FAULTBOARD_ADDR, SENSE_ADDR, MONITOR_ADDR, DUTY_ADC_ADDRS[0]})
+    with pytest.raises(FaultBoardError, match=r"duty ADC at I2C 0x49.*EREMOTEIO"):
+        FaultBoard(bus)
+    assert bus.latches() == (0, 0)
+    board = FaultBoard(bus, duty_addresses=None)
+    with pytest.raises(FaultBoardError, match="no duty ADCs"):
+        board.duty()
+    no_monitor = FaultBoard(FakeSMBus(), monitor_address=None)
+    with pytest.raises(FaultBoardError, match="divides by the supply voltage"):
+        no_monitor.duty()
+
+
+def test_terminals_live_while_the_supply_reads_zero_is_a_wiring_error() -> None:
+    bus = FakeSMBus()
+    board = FaultBoard(bus)
+    bus.words[(DUTY_ADC_ADDRS[0], ADS_CONVERSION)] = 8000
+    with pytest.raises(FaultBoardError, match="check the duty meter's dividers"):
+        board.duty()
+    bus.words[(DUTY_ADC_ADDRS[0], ADS_CONVERSION)] = 0
+    assert set(board.duty()["duty"].values()) == {0.0}

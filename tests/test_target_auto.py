@@ -150,6 +150,9 @@ def test_emulator_instruments_read_like_the_benchs(tmp_path: Path) -> None:
             assert senses["motor_supply"] and senses["estop_loop_closed"]
             assert set(senses["motors"].values()) == {"stopped"}
             assert instruments.supply()["bus_v"] == pytest.approx(7.4, abs=0.1)
+            duty = instruments.duty()
+            assert duty["duty"] == {"fl": 0.0, "fr": 0.0, "rl": 0.0, "rr": 0.0}
+            assert 0 < duty["resolution"] < 0.001
             target.actions.estop_press()
             target.wait(100)
             senses = target.instruments().senses()

@@ -17,13 +17,13 @@ from rig.faultboard import LOAD_STEPS, FaultBoard, FaultBoardError
 Handler = Callable[[dict[str, Any]], Any]
 
 # What a bench host offers, as target capabilities (rig/target.py uses the same names).
-CAPABILITIES = ("estop_actuator", "faults", "instruments", "power_control")
+CAPABILITIES = ("duty_meter", "estop_actuator", "faults", "instruments", "power_control")
 FAULT_KINDS = ("relay", "nfault", "current")
 # Ops of the emulator's bench API a real bench host refuses: op -> (capability, what instead)
 REFUSED_OPS: dict[str, tuple[str, str]] = {
     "status": ("ground_truth", "read the instruments op and the board's telemetry"),
     "ground_truth": ("ground_truth", "read the instruments op and the board's telemetry"),
-    "motors": ("ground_truth", "read the senses op (each motor's driven direction)"),
+    "motors": ("ground_truth", "read the duty op (each motor's signed duty at its terminals)"),
     "advance": ("stepped_clock", "a real bench runs on the wall clock: wait instead"),
     "wait_state": ("firmware_internals", "watch the safety state in the board's telemetry"),
     "events": ("firmware_internals", "watch the board's telemetry and DTLS replies"),
@@ -92,6 +92,7 @@ class BenchHostOps:
             "load": self.load,
             "senses": self.senses,
             "supply": self.supply,
+            "duty": self.duty,
             "instruments": self.instruments,
             "outputs": self.outputs,
             "power": self.power,
@@ -122,10 +123,14 @@ class BenchHostOps:
 
     @property
     def capabilities(self) -> list[str]:
-        """What this bench offers; no instruments without the sense chip and the monitor."""
+        """What this bench offers; no instruments without the sense chip and the monitor, no
+        duty meter without its ADCs (and the monitor it divides by)."""
         board = self.board
         has_instruments = board.sense_address is not None and board.monitor_address is not None
-        return [c for c in CAPABILITIES if c != "instruments" or has_instruments]
+        has_duty = board.duty_addresses is not None and board.monitor_address is not None
+        lacking = {c for c, have in (("instruments", has_instruments), ("duty_meter", has_duty))
+                   if not have}
+        return [c for c in CAPABILITIES if c not in lacking]
 
     @property
     def served_ops(self) -> list[str]:
@@ -146,6 +151,7 @@ class BenchHostOps:
                            for s in LOAD_STEPS.values()},
             "senses": board.sense_address is not None,
             "monitor": board.monitor_address is not None,
+            "duty_meter": board.duty_addresses is not None,
         }
 
     def senses(self, args: dict[str, Any]) -> dict[str, Any]:
@@ -153,6 +159,9 @@ class BenchHostOps:
 
     def supply(self, args: dict[str, Any]) -> dict[str, Any]:
         return self.board.supply()
+
+    def duty(self, args: dict[str, Any]) -> dict[str, Any]:
+        return self.board.duty()
 
     def outputs(self, args: dict[str, Any]) -> dict[str, Any]:
         return self.board.state()
@@ -164,6 +173,8 @@ class BenchHostOps:
             body["senses"] = self.board.senses()
         if self.board.monitor_address is not None:
             body["supply"] = self.board.supply()
+            if self.board.duty_addresses is not None:
+                body["duty"] = self.board.duty()
         return body
 
     # -- act -------------------------------------------------------------------------------------

@@ -9,7 +9,7 @@ import sys
 
 import click
 
-from rig.faultboard import FAULTBOARD_ADDR, MONITOR_ADDR, SENSE_ADDR, FaultBoard
+from rig.faultboard import DUTY_ADC_ADDRS, FAULTBOARD_ADDR, MONITOR_ADDR, SENSE_ADDR, FaultBoard
 
 
 @click.command("bench-host")
@@ -22,7 +22,9 @@ from rig.faultboard import FAULTBOARD_ADDR, MONITOR_ADDR, SENSE_ADDR, FaultBoard
               help="TCP port of the bench API (0: a free one; the ready line has it).")
 @click.option("--no-senses", is_flag=True, help="The board has no sense MCP23017 at 0x21.")
 @click.option("--no-monitor", is_flag=True, help="The board has no INA219 at 0x40.")
-def bench_host(bus: str, listen: str, port: int, no_senses: bool, no_monitor: bool) -> None:
+@click.option("--no-duty", is_flag=True, help="The board has no ADS1115 duty ADCs at 0x48/0x49.")
+def bench_host(bus: str, listen: str, port: int, no_senses: bool, no_monitor: bool,
+               no_duty: bool) -> None:
     """Serve the bench API (JSON lines) from the fault and instrument board until SIGTERM.
 
     Prints one JSON ready line ({"bench_host": "HOST:PORT", "ops": [...], ...}); at exit
@@ -32,5 +34,6 @@ def bench_host(bus: str, listen: str, port: int, no_senses: bool, no_monitor: bo
 
     board = FaultBoard.open(bus, FAULTBOARD_ADDR,
                             sense_address=None if no_senses else SENSE_ADDR,
-                            monitor_address=None if no_monitor else MONITOR_ADDR)
+                            monitor_address=None if no_monitor else MONITOR_ADDR,
+                            duty_addresses=None if no_duty else DUTY_ADC_ADDRS)
     sys.exit(run_bench_host(board, listen, port, {"i2c": bus}))

@@ -1,9 +1,11 @@
-"""The bench's fault and instrument board, simulated: its two MCP23017s and its INA219 on a
-bench-side I2C bus, wired to a SimBoard's signals as docs/bench-wiring.md wires the real one.
+"""The bench's fault and instrument board, simulated: its two MCP23017s, its INA219 and its two
+ADS1115 duty meters on a bench-side I2C bus, wired to a SimBoard's signals as
+docs/bench-wiring.md wires the real one.
 
 The output chip's latches pull the DUT's nFAULT lines, force its relay-mirror loops, switch
 load resistors onto its motor supply, open its E-stop loop and switch its supply off; the
-sense chip and the current monitor read the DUT from outside. Lines are evaluated when they
+sense chip, the current monitor and the duty ADCs (each motor's terminals through a divider
+and an RC low-pass) read the DUT from outside. Lines are evaluated when they
 are read, so they are exact at any instant. It knows the wiring and the chips' pins, nothing
 of the fault board's driver (rig/faultboard.py drives it through :class:`SimSMBus`).
 """
@@ -19,6 +21,7 @@ from firmware_ref.board import (
     MCP_PIN_RELAY_FB_K2,
 )
 from rig import faultboard as fb
+from rig.sim.ads1115 import SimAds1115
 from rig.sim.board import SimBoard
 from rig.sim.i2c_bus import SimI2CBus
 from rig.sim.ina219 import SimIna219
@@ -80,6 +83,13 @@ class SimBenchBoard:
         self.bus.attach(fb.FAULTBOARD_ADDR, self.outputs)
         self.bus.attach(fb.SENSE_ADDR, self.senses)
         self.bus.attach(fb.MONITOR_ADDR, self.monitor)
+        self.duty_adcs = tuple(
+            SimAds1115(sim.clock, [self._terminal_input(motor, terminal)
+                                   for motor in motors for terminal in (1, 2)])
+            for motors in fb.DUTY_ADC_MOTORS
+        )
+        for address, adc in zip(fb.DUTY_ADC_ADDRS, self.duty_adcs, strict=True):
+            self.bus.attach(address, adc)
         self._wire_dut_lines()
         self._wire_senses()
         sim.add_supply_load(self._load_current_a)
@@ -168,3 +178,23 @@ class SimBenchBoard:
 
     def _supply_voltage_v(self) -> float:
         return self.sim.battery_voltage_v if self.supply_on else BENCH_SUPPLY_V
+
+    def terminal_average_v(self, motor: int, terminal: int) -> float:
+        """The PWM average of one motor terminal (OUT1 or OUT2) to GND: the DRV8833 drives
+        OUT1 for forward and OUT2 for reverse at the bridge's duty, from VM (the pack's
+        terminal voltage under load, when K1 and K2 are closed)."""
+        sim = self.sim
+        if not self.supply_on or not sim.motor_power_present:
+            return 0.0
+        drive = sim.motor_output(motor).drive
+        share = drive if terminal == 1 else -drive
+        return max(0.0, share) * sim.battery_voltage_v
+
+    def _terminal_input(self, motor: int, terminal: int) -> Callable[[], float]:
+        """The ADC pin's voltage: the terminal through the divider (its RC settles in
+        ~4 ms, not modelled: readings come tens of ms after a command)."""
+
+        def volts() -> float:
+            return self.terminal_average_v(motor, terminal) * fb.DUTY_DIVIDER_RATIO
+
+        return volts
