@@ -1,19 +1,23 @@
-"""Helpers shared by the HIL suites: reading the bench's ground truth and event log, the
-documented duty map, and the plaintext-build emulator.
+"""Helpers shared by the HIL suites: observing the board from outside (the bench's duty meter
+and senses, the board's telemetry and DTLS replies, conditions waited on with a deadline in
+board time), the older ground-truth readers, the documented duty map, and the plaintext-build
+emulator.
 
 Suites see the target only through the plugin's fixtures (bench API, links); they never
-import the firmware port.
+import the firmware port. The observation helpers work the same on a stepped emulator (time
+moves only as they wait) and on a board (the wall clock).
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+import time
+from collections.abc import Callable, Iterator
 from typing import Any
 
 import pytest
 
 from rig.pytest_plugin import spawn_emulator
-from rig.pytest_plugin.links import PlaintextControl, motor_drive
+from rig.pytest_plugin.links import PlaintextControl
 
 # docs/safety.md: duty = rim speed / 1.35 m/s (full-duty rim speed on the nominal pack)
 FULL_DUTY_RIM_MPS = 1.35
@@ -22,9 +26,187 @@ DEFAULT_LIMIT_MPS = 1.0
 HARD_CAP_MPS = 1.2
 
 
+# How much later than its spec a timing may be seen on a real-clock target: a DTLS ping's
+# round trip, the polling step and the scheduling of a busy bench host (docs/suites.md).
+BOARD_TIMING_SLACK_MS = 25.0
+# Wall time any wait for the board's own channels may take on a busy host.
+CHANNEL_DEADLINE_S = 30.0
+
+
+def duties(target: Any) -> dict[str, float]:
+    """Each motor's signed duty, measured at its terminals by the bench's duty meter
+    (target.instruments().duty(): ADS1115s on a bench, the same arithmetic on an emulator)."""
+    reading: dict[str, float] = target.instruments().duty()["duty"]
+    return reading
+
+
 def drive(target: Any) -> float:
-    """Largest |duty| on the four motors right now (0 when motor power is cut)."""
-    return motor_drive(target.ground_truth())
+    """Largest |duty| on the four motors right now (0 when motor power is cut), from the
+    bench's duty meter."""
+    return max(abs(d) for d in duties(target).values())
+
+
+def timing_slack_ms(target: Any) -> float:
+    """Extra tolerance for a timing measured on ``target``: none on a stepped clock (board
+    time is exact), BOARD_TIMING_SLACK_MS on the wall clock."""
+    return 0.0 if target.stepped else BOARD_TIMING_SLACK_MS
+
+
+def _advanced_ms(target: Any) -> float:
+    """Board time a stepped target has been advanced through its ``wait`` since the wrapper
+    went in (every advance goes through it: the suites', the micro-ROS ticker's)."""
+    current = target.wait
+    counter: dict[str, float] | None = getattr(current, "advanced", None)
+    if counter is None:
+        counter = {"ms": 0.0}
+
+        def counted(ms: float) -> None:
+            current(ms)
+            counter["ms"] += ms
+
+        counted.advanced = counter  # type: ignore[attr-defined]
+        target.wait = counted
+    return counter["ms"]
+
+
+class Stopwatch:
+    """Board time since it started: the stepped clock's advances on a stepped target (exact,
+    whoever advanced it), the wall clock on a real-clock one (the board's time runs with it)."""
+
+    def __init__(self, target: Any) -> None:
+        self.target = target
+        self._start_ms = _advanced_ms(target) if target.stepped else time.monotonic() * 1000
+
+    def wait(self, ms: float) -> None:
+        self.target.wait(ms)
+
+    @property
+    def elapsed_ms(self) -> float:
+        if self.target.stepped:
+            return _advanced_ms(self.target) - self._start_ms
+        return time.monotonic() * 1000 - self._start_ms
+
+
+def wait_until(target: Any, done: Callable[[], bool], within_ms: float, step_ms: float = 1.0,
+               clock: Stopwatch | None = None) -> float | None:
+    """Board time in ms (from ``clock``, or from now) at which ``done()`` first held, checked
+    now and then every ``step_ms``, up to ``within_ms``; None if it never did. On a stepped
+    target each step advances its clock; on a board it sleeps (and a wall deadline bounds
+    ``done()`` calls that block)."""
+    watch = clock or Stopwatch(target)
+    give_up = time.monotonic() + within_ms / 1000 + CHANNEL_DEADLINE_S
+    while True:
+        if done():
+            return watch.elapsed_ms
+        left = within_ms - watch.elapsed_ms
+        if left <= 0 or time.monotonic() > give_up:
+            return None
+        watch.wait(min(step_ms, left))
+
+
+def telemetry_now(target: Any, listener: Any | None = None) -> Any:
+    """The board's next telemetry datagram sent after this call (UDP 9999: state, counters,
+    uptime, speed limit): what was queued is dropped and so is the first one after (it may
+    have left the board before the call); on a stepped target board time moves in 5 ms steps
+    while waiting."""
+    source = listener if listener is not None else _listener(target)
+    source.drain()
+    deadline = time.monotonic() + CHANNEL_DEADLINE_S
+    skipped = False
+    while time.monotonic() < deadline:
+        message = source.receive(0.0 if target.stepped else 0.5)
+        if message is None:
+            if target.stepped:
+                target.wait(5)
+            continue
+        if skipped:
+            return message
+        skipped = True
+    raise AssertionError(f"no telemetry from the board on UDP {target.info.telemetry_port} "
+                         f"within {CHANNEL_DEADLINE_S:g} s")
+
+
+def _listener(target: Any) -> Any:
+    """The target's one telemetry listener (shared with the plugin's ``telemetry`` fixture)."""
+    return target.telemetry_listener()
+
+
+def board_state(target: Any, client: Any | None = None) -> str:
+    """The safety state as the board itself reports it: the ``state`` of a DTLS ping reply
+    when ``client`` is given (no authority needed, exact to the reply), else its telemetry."""
+    if client is not None:
+        return str(client.ping().state.name)
+    return str(telemetry_now(target).state.name)
+
+
+def state_within(target: Any, client: Any, wanted: str, within_ms: float,
+                 step_ms: float = 1.0, clock: Stopwatch | None = None) -> float | None:
+    """Board time (ms) at which the board's DTLS replies first say ``wanted``; None if not
+    within ``within_ms``."""
+    return wait_until(target, lambda: board_state(target, client) == wanted, within_ms,
+                      step_ms, clock)
+
+
+# How long after a command the suites look for its effect at the motors: the firmware applies
+# it on its next 10 ms control tick; a busy real-clock host may run that tick late.
+APPLY_WITHIN_MS = 200.0
+# Power cycle: off this long, then the board must report NORMAL within BOOT_WITHIN_S.
+POWER_OFF_MS = 500.0
+BOOT_WITHIN_S = 20.0
+
+
+def applied_drive(target: Any) -> float:
+    """The largest |duty| once a command took effect: wait (in 5 ms steps, up to
+    APPLY_WITHIN_MS) for a motor to be driven, then two more control periods so every wheel
+    has its new duty, then read the duty meter; 0 if nothing was driven in that time."""
+    if wait_until(target, lambda: drive(target) > 0, APPLY_WITHIN_MS, step_ms=5.0) is None:
+        return 0.0
+    target.wait(2 * CONTROL_PERIOD_MS)
+    return drive(target)
+
+
+def stopped_within(target: Any, within_ms: float, step_ms: float = 1.0) -> float | None:
+    """Board time (ms) until the duty meter reads every motor at 0; None if not in time."""
+    return wait_until(target, lambda: drive(target) == 0, within_ms, step_ms)
+
+
+def power_cycled(target: Any) -> None:
+    """Cut and restore the board's supply, then wait for its telemetry to say NORMAL (on a
+    stepped emulator: 300 ms of board time, past the relay self-test)."""
+    target.actions.power_cycle()
+    if target.stepped:
+        target.wait(300)
+        return
+    watch = Stopwatch(target)
+    deadline_ms = BOOT_WITHIN_S * 1000
+    reached = wait_until(target, lambda: telemetry_now(target).state.name == "SAFETY_NORMAL",
+                         deadline_ms, step_ms=50.0, clock=watch)
+    assert reached is not None, f"the board did not report SAFETY_NORMAL {BOOT_WITHIN_S:g} s " \
+                                "after a power cycle"
+
+
+def telemetry_speed_limit(target: Any) -> float:
+    """The speed limit (m/s) the board's telemetry reports."""
+    return float(telemetry_now(target).speed_limit_mps)
+
+
+def cmd_counters(target: Any) -> int:
+    """Commands the firmware has taken (accepted + clamped + refused), from its telemetry."""
+    t = telemetry_now(target)
+    return int(t.cmds_accepted) + int(t.cmds_clamped) + int(t.cmds_refused)
+
+
+def uros_cmd_vel_seen(target: Any, uros: Any, vx: float, vy: float = 0.0,
+                      wz: float = 0.0) -> None:
+    """Publish one /cmd_vel and wait until the board's telemetry counts it taken (accepted,
+    clamped or refused); the sample crosses a real UART or pty."""
+    before = cmd_counters(target)
+    uros.cmd_vel(vx, vy, wz)
+    deadline = time.monotonic() + UART_DEADLINE_S
+    while cmd_counters(target) == before:
+        if time.monotonic() > deadline:
+            raise AssertionError(f"the /cmd_vel sample never reached the firmware in "
+                                 f"{UART_DEADLINE_S:g} s")
 
 
 def driven(target: Any) -> bool:
@@ -75,8 +257,6 @@ def uros_cmd_vel(target: Any, uros: Any, vx: float, vy: float = 0.0, wz: float =
     """Publish one /cmd_vel and step board time (5 ms at a time) until the firmware has
     taken it (any of its command counters moved); returns the board time it was taken at.
     The sample crosses a real pty, so how long that takes depends on the host's load."""
-    import time
-
     def taken() -> int:
         counters = safety(target)["counters"]
         return sum(int(counters[k]) for k in CMD_COUNTERS)

@@ -20,25 +20,26 @@ import pytest
 
 from rig.links.dtls_client import Credential, DtlsControlClient, DtlsLinkError
 from rig.pytest_plugin.links import PlaintextControl
-from suites.conftest import drive, uros_cmd_vel
+from suites.conftest import APPLY_WITHIN_MS, drive, uros_cmd_vel_seen, wait_until
 from suites.test_rosbridge import SECRET, _companion
 
 
 def _moved(board: Any, measure: Any, channel: str, expected: bool, req: str) -> bool:
-    board.wait(20)
-    moved = drive(board) > 0
+    # a motor driven at any time in the window (read every 5 ms): the same window whether
+    # the channel should move the motors or not
+    moved = wait_until(board, lambda: drive(board) > 0, APPLY_WITHIN_MS, step_ms=5.0) is not None
     measure(f"{channel}: motors moved", 1.0 if moved else 0.0, 1.0 if expected else 0.0,
             "yes=1", 0.0, req)
     return moved
 
 
-# each channel's answer is read at the motors from the emulator's ground truth
-pytestmark = pytest.mark.needs("ground_truth")
+# each channel's answer is read at the motor terminals by the bench's duty meter
+pytestmark = pytest.mark.needs("duty_meter")
 
 
 @pytest.mark.req("NET-UROS")
 def test_uros_uart_moves_the_motors(board: Any, uros: Any, measure: Any) -> None:
-    uros_cmd_vel(board, uros, 0.3)
+    uros_cmd_vel_seen(board, uros, 0.3)
     assert _moved(board, measure, "micro-ROS UART, no credentials", True, "NET-UROS")
 
 

@@ -1,6 +1,12 @@
 """SAFE-ESTOP and SAFE-RECOVERY: the button's 50 ms debounce, nothing re-enabling the motors
 while it is held, and the two-step recovery (confirm in time, too late, from a non-authority
-client) over DTLS and micro-ROS, and the operator's RECOVERY_REQUEST after a software stop."""
+client) over DTLS and micro-ROS, and the operator's RECOVERY_REQUEST after a software stop.
+
+Observed from outside: the duty at the motor terminals and the motor-supply sense (the
+bench's instruments), the safety state in the board's DTLS ping replies (exact to the reply)
+or its telemetry, and the channels' own replies. Timings are board time on a stepped emulator
+(exact to its 1 ms steps) and wall time on a board, where a ping round trip, the duty meter's
+~6 ms read and the host's scheduling add up to BOARD_TIMING_SLACK_MS (docs/suites.md)."""
 
 from __future__ import annotations
 
@@ -9,81 +15,96 @@ from typing import Any
 import pytest
 
 from firmware_ref.net.control_proto import ResultCode
+from rig.links.control_codec import TelemetryFlag
 from suites.conftest import (
+    APPLY_WITHIN_MS,
     CONTROL_PERIOD_MS,
+    Stopwatch,
+    board_state,
     drive,
-    first_transition,
-    last_seq,
-    now_us,
-    state,
-    uros_cmd_vel,
+    state_within,
+    telemetry_now,
+    timing_slack_ms,
+    uros_cmd_vel_seen,
+    wait_until,
 )
 
 ESTOP_DEBOUNCE_MS = 50.0
 RECOVERY_TIMEOUT_MS = 10_000.0
 
+# every test here presses the button; most read the motors' duty too
+pytestmark = pytest.mark.needs("estop_actuator")
+needs_duty = pytest.mark.needs("duty_meter")
+
 
 def _driving(board: Any, client: Any) -> None:
     assert client.velocity(0.4).result == ResultCode.ACCEPTED
-    board.wait(20)
-    assert drive(board) > 0
+    moved = wait_until(board, lambda: drive(board) > 0, APPLY_WITHIN_MS, step_ms=5.0)
+    assert moved is not None, "the motors did not move on an accepted velocity"
 
 
-def _press(board: Any, probe: Any) -> dict[str, Any]:
-    seq = last_seq(board)
-    t_press = now_us(board)
-    probe.mark("button pressed")
+def _press(board: Any, client: Any | None) -> float:
+    """Press the button; board time (ms) until the board says SAFETY_ESTOPPED (its DTLS
+    replies with a client, 1 ms steps; else its telemetry)."""
+    watch = Stopwatch(board)
     board.actions.estop_press()
-    at_ms, _ = probe.until(lambda gt: gt["safety"]["state"] == "SAFETY_ESTOPPED", 200)
-    assert at_ms is not None, "no SAFETY_ESTOPPED within 200 ms of the press"
-    event = first_transition(board, seq, "SAFETY_ESTOPPED")
-    assert event is not None
-    return {"delay_ms": (int(event["t_us"]) - t_press) / 1000, "event": event}
+    within = 200 + timing_slack_ms(board)
+    if client is not None:
+        delay = state_within(board, client, "SAFETY_ESTOPPED", within, clock=watch)
+    else:
+        delay = wait_until(board, lambda: board_state(board) == "SAFETY_ESTOPPED", within,
+                           step_ms=5.0, clock=watch)
+    assert delay is not None, f"no SAFETY_ESTOPPED within {within:g} ms of the press"
+    return delay
 
 
 @pytest.mark.req("SAFE-ESTOP")
-@pytest.mark.needs("ground_truth")
+@needs_duty
 def test_button_press_estops_after_the_debounce_and_stops_motors(
-    board: Any, operator: Any, probe: Any, measure: Any
+    board: Any, operator: Any, measure: Any
 ) -> None:
     _driving(board, operator)
-    p = probe("E-stop press: debounce then SAFETY_ESTOPPED")
-    p.run(30)
-    got = _press(board, p)
-    p.run(60)
-    measure("button press -> SAFETY_ESTOPPED", got["delay_ms"], ESTOP_DEBOUNCE_MS, "ms",
-            CONTROL_PERIOD_MS)
-    assert abs(got["delay_ms"] - ESTOP_DEBOUNCE_MS) <= CONTROL_PERIOD_MS
+    board.wait(30)
+    delay = _press(board, operator)
+    tolerance = CONTROL_PERIOD_MS + timing_slack_ms(board)
+    measure("button press -> SAFETY_ESTOPPED", delay, ESTOP_DEBOUNCE_MS, "ms", tolerance)
+    assert abs(delay - ESTOP_DEBOUNCE_MS) <= tolerance
     assert drive(board) == 0
-    gt = board.ground_truth()
-    assert not gt["motor_power"] and gt["safety"]["estop_active"]
+    senses = board.instruments().senses()
+    assert not senses["motor_supply"] and not senses["estop_loop_closed"]
+    assert telemetry_now(board).flags & TelemetryFlag.ESTOP_ACTIVE
 
 
 @pytest.mark.req("SAFE-ESTOP")
-@pytest.mark.needs("ground_truth")
+@needs_duty
 def test_a_bounce_shorter_than_the_debounce_is_ignored(board: Any, operator: Any) -> None:
     _driving(board, operator)
     board.actions.estop_press()
     board.wait(20)
     board.actions.estop_release()
     board.wait(100)
-    assert state(board) == "SAFETY_NORMAL"
+    assert board_state(board, operator) == "SAFETY_NORMAL"
 
 
 @pytest.mark.req("SAFE-ESTOP")
-@pytest.mark.needs("ground_truth")
-def test_while_pressed_no_channel_reenables_motors(board: Any, operator: Any, uros: Any,
-                                                   plain: Any, probe: Any) -> None:
+@needs_duty
+def test_while_pressed_no_channel_reenables_motors(board: Any, operator: Any,
+                                                   uros: Any) -> None:
     _driving(board, operator)
-    _press(board, probe("E-stop held"))
+    _press(board, operator)
     assert any(uros.next_sample("/emergency_stop_state")["data"] for _ in range(4))
     assert operator.velocity(0.5).result == ResultCode.ESTOPPED
     assert operator.confirm_recovery().result != ResultCode.ACCEPTED
-    uros_cmd_vel(board, uros, 0.5)
+    uros_cmd_vel_seen(board, uros, 0.5)
     assert uros.call("/safety/reset")["success"] is False
     assert uros.call("/safety/confirm_reset")["success"] is False
     board.wait(100)
-    assert drive(board) == 0 and state(board) == "SAFETY_ESTOPPED"
+    assert drive(board) == 0 and board_state(board, operator) == "SAFETY_ESTOPPED"
+    assert not board.instruments().senses()["motor_supply"]
+
+
+@pytest.mark.req("SAFE-ESTOP")
+def test_while_pressed_plaintext_velocity_is_estopped(plain: Any) -> None:
     emu, sock = plain
     emu.actions.estop_press()
     emu.wait(80)
@@ -94,79 +115,79 @@ def test_while_pressed_no_channel_reenables_motors(board: Any, operator: Any, ur
     emu.actions.estop_release()
 
 
-def _estop_and_release(board: Any, probe: Any) -> Any:
-    p = probe("E-stop, release, recovery window")
-    _press(board, p)
+def _estop_and_release(board: Any, client: Any | None) -> Stopwatch:
+    """Press, release; a stopwatch started when the board first said RECOVERY_PENDING."""
+    _press(board, client)
     board.actions.estop_release()
-    at, _ = p.until(lambda gt: gt["safety"]["state"] == "SAFETY_RECOVERY_PENDING", 500)
+    within = 500 + timing_slack_ms(board)
+    if client is not None:
+        at = state_within(board, client, "SAFETY_RECOVERY_PENDING", within)
+    else:
+        at = wait_until(board, lambda: board_state(board) == "SAFETY_RECOVERY_PENDING",
+                        within, step_ms=5.0)
     assert at is not None, "release did not lead to SAFETY_RECOVERY_PENDING"
-    return p
+    return Stopwatch(board)
 
 
 @pytest.mark.req("SAFE-RECOVERY")
-@pytest.mark.needs("ground_truth")
-def test_release_then_confirm_in_time_returns_to_normal(board: Any, operator: Any,
-                                                        probe: Any) -> None:
+@needs_duty
+def test_release_then_confirm_in_time_returns_to_normal(board: Any, operator: Any) -> None:
     _driving(board, operator)
-    p = _estop_and_release(board, probe)
+    pending = _estop_and_release(board, operator)
     assert operator.velocity(0.4).result == ResultCode.NOT_NORMAL
-    p.run(RECOVERY_TIMEOUT_MS - 200)
-    assert drive(board) == 0 and state(board) == "SAFETY_RECOVERY_PENDING"
-    p.mark("confirm")
+    board.wait(RECOVERY_TIMEOUT_MS - 200 - pending.elapsed_ms)
+    assert drive(board) == 0 and board_state(board, operator) == "SAFETY_RECOVERY_PENDING"
     assert operator.confirm_recovery().result == ResultCode.ACCEPTED
-    p.run(20)
-    assert state(board) == "SAFETY_NORMAL" and drive(board) == 0  # needs a fresh command
+    board.wait(20)
+    assert board_state(board, operator) == "SAFETY_NORMAL"
+    assert drive(board) == 0  # needs a fresh command
     _driving(board, operator)
 
 
 @pytest.mark.req("SAFE-RECOVERY")
-@pytest.mark.needs("ground_truth", "firmware_internals")
-def test_no_confirm_within_10_s_falls_back_to_estopped(board: Any, operator: Any, probe: Any,
+@needs_duty
+def test_no_confirm_within_10_s_falls_back_to_estopped(board: Any, operator: Any,
                                                        measure: Any) -> None:
     _driving(board, operator)
-    seq = last_seq(board)
-    p = _estop_and_release(board, probe)
-    pending = first_transition(board, seq, "SAFETY_RECOVERY_PENDING")
-    assert pending is not None
-    at, _ = p.until(lambda gt: gt["safety"]["state"] == "SAFETY_ESTOPPED",
-                    RECOVERY_TIMEOUT_MS + 200)
-    assert at is not None, "recovery never timed out"
-    back = first_transition(board, int(pending["seq"]), "SAFETY_ESTOPPED")
-    assert back is not None
-    waited = (int(back["t_us"]) - int(pending["t_us"])) / 1000
+    pending = _estop_and_release(board, operator)
+    board.wait(RECOVERY_TIMEOUT_MS - 100 - pending.elapsed_ms)
+    assert board_state(board, operator) == "SAFETY_RECOVERY_PENDING"
+    waited = state_within(board, operator, "SAFETY_ESTOPPED", RECOVERY_TIMEOUT_MS + 200,
+                          clock=pending)
+    assert waited is not None, "recovery never timed out"
+    tolerance = CONTROL_PERIOD_MS + timing_slack_ms(board)
     measure("RECOVERY_PENDING -> ESTOPPED without confirm", waited, RECOVERY_TIMEOUT_MS, "ms",
-            CONTROL_PERIOD_MS)
-    assert abs(waited - RECOVERY_TIMEOUT_MS) <= CONTROL_PERIOD_MS
+            tolerance)
+    assert abs(waited - RECOVERY_TIMEOUT_MS) <= tolerance
     reply = operator.confirm_recovery()
     assert reply.result != ResultCode.ACCEPTED
     board.wait(20)
-    assert state(board) == "SAFETY_ESTOPPED" and drive(board) == 0
+    assert board_state(board, operator) == "SAFETY_ESTOPPED" and drive(board) == 0
 
 
 @pytest.mark.req("SAFE-RECOVERY")
 @pytest.mark.req("NET-AUTH")
-@pytest.mark.needs("ground_truth")
+@needs_duty
 def test_confirm_from_a_non_authority_client_is_refused(board: Any, operator: Any,
-                                                        operator2: Any, unlisted: Any,
-                                                        probe: Any) -> None:
+                                                        operator2: Any, unlisted: Any) -> None:
     _driving(board, operator)  # alice holds authority
-    _estop_and_release(board, probe)
+    _estop_and_release(board, operator)
     assert operator2.confirm_recovery().result == ResultCode.NOT_AUTHORITY
     assert unlisted.confirm_recovery().result == ResultCode.NOT_OPERATOR
     board.wait(20)
-    assert state(board) == "SAFETY_RECOVERY_PENDING"
+    assert board_state(board, operator) == "SAFETY_RECOVERY_PENDING"
     assert operator.confirm_recovery().result == ResultCode.ACCEPTED
     board.wait(20)
-    assert state(board) == "SAFETY_NORMAL"
+    assert board_state(board, operator) == "SAFETY_NORMAL"
 
 
 @pytest.mark.req("SAFE-RECOVERY")
-@pytest.mark.needs("ground_truth")
-def test_uros_confirm_service_completes_recovery(board: Any, uros: Any, probe: Any) -> None:
-    _estop_and_release(board, probe)
+def test_uros_confirm_service_completes_recovery(board: Any, uros: Any) -> None:
+    _estop_and_release(board, None)
     assert uros.call("/safety/confirm_reset")["success"] is True
-    board.wait(20)
-    assert state(board) == "SAFETY_NORMAL"
+    at = wait_until(board, lambda: board_state(board) == "SAFETY_NORMAL",
+                    100 + timing_slack_ms(board), step_ms=5.0)
+    assert at is not None, "the micro-ROS confirm did not bring the board back to NORMAL"
 
 
 # -- RECOVERY_REQUEST (0x07) over DTLS: the operator's safety_reset() -------------------------
@@ -175,11 +196,13 @@ def _soft_stopped(board: Any, client: Any) -> None:
     _driving(board, client)  # the client now holds authority
     assert client.soft_stop().result == ResultCode.ACCEPTED
     board.wait(20)
-    assert state(board) == "SAFETY_ESTOPPED" and drive(board) == 0
+    assert board_state(board, client) == "SAFETY_ESTOPPED"
+    assert wait_until(board, lambda: drive(board) == 0,
+                      CONTROL_PERIOD_MS + timing_slack_ms(board)) is not None
 
 
 @pytest.mark.req("SAFE-RECOVERY")
-@pytest.mark.needs("ground_truth")
+@needs_duty
 def test_after_a_soft_stop_the_holder_recovers_with_request_then_confirm(
     board: Any, operator: Any
 ) -> None:
@@ -188,20 +211,21 @@ def test_after_a_soft_stop_the_holder_recovers_with_request_then_confirm(
     # confirming before asking is not a shortcut: the stop needs the request first
     assert operator.confirm_recovery().result != ResultCode.ACCEPTED
     board.wait(20)
-    assert state(board) == "SAFETY_ESTOPPED"
+    assert board_state(board, operator) == "SAFETY_ESTOPPED"
     assert operator.request_recovery().result == ResultCode.ACCEPTED
     board.wait(20)
-    assert state(board) == "SAFETY_RECOVERY_PENDING" and drive(board) == 0
+    assert board_state(board, operator) == "SAFETY_RECOVERY_PENDING" and drive(board) == 0
     assert operator.velocity(0.4).result == ResultCode.NOT_NORMAL
     assert operator.confirm_recovery().result == ResultCode.ACCEPTED
     board.wait(20)
-    assert state(board) == "SAFETY_NORMAL" and drive(board) == 0  # needs a fresh command
+    assert board_state(board, operator) == "SAFETY_NORMAL"
+    assert drive(board) == 0  # needs a fresh command
     _driving(board, operator)
 
 
 @pytest.mark.req("SAFE-RECOVERY")
 @pytest.mark.req("NET-AUTH")
-@pytest.mark.needs("ground_truth")
+@needs_duty
 def test_a_recovery_request_from_a_non_holder_is_refused(
     board: Any, operator: Any, operator2: Any, unlisted: Any
 ) -> None:
@@ -209,21 +233,21 @@ def test_a_recovery_request_from_a_non_holder_is_refused(
     assert operator2.request_recovery().result == ResultCode.NOT_AUTHORITY
     assert unlisted.request_recovery().result == ResultCode.NOT_OPERATOR
     board.wait(20)
-    assert state(board) == "SAFETY_ESTOPPED"
+    assert board_state(board, operator) == "SAFETY_ESTOPPED"
     assert operator.request_recovery().result == ResultCode.ACCEPTED
     board.wait(20)
-    assert state(board) == "SAFETY_RECOVERY_PENDING"
+    assert board_state(board, operator) == "SAFETY_RECOVERY_PENDING"
 
 
 @pytest.mark.req("SAFE-ESTOP")
 @pytest.mark.req("SAFE-RECOVERY")
-@pytest.mark.needs("ground_truth")
+@needs_duty
 def test_a_recovery_request_while_the_button_is_held_is_estopped(
-    board: Any, operator: Any, probe: Any
+    board: Any, operator: Any
 ) -> None:
     _driving(board, operator)
-    _press(board, probe("E-stop held: RECOVERY_REQUEST refused"))
+    _press(board, operator)
     assert operator.request_recovery().result == ResultCode.ESTOPPED
     assert operator.confirm_recovery().result != ResultCode.ACCEPTED
     board.wait(100)
-    assert state(board) == "SAFETY_ESTOPPED" and drive(board) == 0
+    assert board_state(board, operator) == "SAFETY_ESTOPPED" and drive(board) == 0

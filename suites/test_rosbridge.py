@@ -2,7 +2,11 @@
 the board's UART plus the rosbridge WebSocket) gets the same safety as every other channel:
 /cmd_vel clamped at the motors, the 500 ms cmd_vel timeout when it stops publishing or its
 socket drops, E-stop state changes delivered to its subscription, and with the optional auth
-on, nothing moves before a valid MAC."""
+on, nothing moves before a valid MAC.
+
+Observed from outside: the duty at the motor terminals (the bench's duty meter) and the
+rosbridge replies; timings from when the duty meter first saw the command applied, in board
+time on a stepped emulator and wall time on a board."""
 
 from __future__ import annotations
 
@@ -18,18 +22,19 @@ from rig.companion.rosbridge import auth_mac
 from rig.companion.server import CompanionThread
 from rig.uros.agent import DEFAULT_BAUD
 from suites.conftest import (
-    CMD_COUNTERS,
     CONTROL_PERIOD_MS,
     DEFAULT_LIMIT_MPS,
     FULL_DUTY_RIM_MPS,
-    board_time_when,
+    Stopwatch,
+    applied_drive,
     drive,
-    now_us,
-    safety,
+    timing_slack_ms,
+    wait_until,
 )
 
-# the motors and board time are read from the emulator (ground truth, stepped clock)
-pytestmark = [pytest.mark.req("NET-ROSBRIDGE"), pytest.mark.needs("ground_truth")]
+pytestmark = pytest.mark.req("NET-ROSBRIDGE")
+# the motors are read at their terminals by the bench's duty meter
+needs_duty = pytest.mark.needs("duty_meter")
 CMD_VEL_TIMEOUT_MS = 500.0
 DEADLINE_S = 30.0  # wall time for anything that crosses the pty on a busy host
 SECRET = "bench-shared-secret"
@@ -86,18 +91,13 @@ class Bridge:
 
         self.until(ready, "the board's graph did not reach the companion")
 
-    def cmd_vel(self, vx: float) -> int:
-        """One /cmd_vel over rosbridge; steps board time until the firmware took it and
-        returns the board time it did (known to one 5 ms step)."""
-
-        def taken() -> int:
-            counters = safety(self.target)["counters"]
-            return sum(int(counters[k]) for k in CMD_COUNTERS)
-
-        before = taken()
+    def cmd_vel(self, vx: float) -> Stopwatch:
+        """One moving /cmd_vel over rosbridge; keeps time moving until the duty meter sees a
+        motor driven, and returns a stopwatch started then (known to one 5 ms step)."""
         self.send(op="publish", topic="/cmd_vel", msg={"linear": {"x": vx}})
-        self.until(lambda: taken() != before, "the rosbridge /cmd_vel never reached the firmware")
-        return now_us(self.target)
+        self.until(lambda: drive(self.target) > 0,
+                   "the rosbridge /cmd_vel never moved the motors")
+        return Stopwatch(self.target)
 
     def close(self) -> None:
         self.ws.close()
@@ -122,43 +122,58 @@ def bridge(board: Any) -> Iterator[Bridge]:
 
 
 @pytest.mark.req("SAFE-CLAMP")
+@needs_duty
 def test_rosbridge_cmd_vel_above_limit_is_clamped(board: Any, bridge: Bridge,
                                                   measure: Any) -> None:
     bridge.cmd_vel(3.0)
-    board.wait(20)
-    rim = drive(board) * FULL_DUTY_RIM_MPS
+    rim = applied_drive(board) * FULL_DUTY_RIM_MPS
     measure("rosbridge rim speed for a 3.0 m/s /cmd_vel", rim, DEFAULT_LIMIT_MPS, "m/s", 0.005)
     assert rim == pytest.approx(DEFAULT_LIMIT_MPS, abs=0.005)
 
 
-def _stopped_after(board: Any, t_cmd: int) -> float:
-    board.wait(CMD_VEL_TIMEOUT_MS - 20)
+def _stopped_after(board: Any, watch: Stopwatch) -> float:
+    """When the motors stopped, from when the command was first seen at them."""
+    board.wait(CMD_VEL_TIMEOUT_MS - 30 - watch.elapsed_ms)
     assert drive(board) > 0, "motors stopped before the cmd_vel timeout"
-    waited = board_time_when(board, lambda: drive(board) == 0, t_cmd, CMD_VEL_TIMEOUT_MS + 80)
+    waited = wait_until(board, lambda: drive(board) == 0, CMD_VEL_TIMEOUT_MS + 80, clock=watch)
     assert waited is not None, "motors still running 580 ms after the last /cmd_vel"
     return waited
 
 
+def _timeout_window(board: Any) -> tuple[float, float]:
+    """Where the stop may be seen: the firmware times its 500 ms from receiving the command
+    and acts on a 10 ms tick; the command was seen at the motors up to one tick after it was
+    received (and one 5 ms step later); a board adds what the bench can resolve."""
+    slack = timing_slack_ms(board)
+    return (CMD_VEL_TIMEOUT_MS - CONTROL_PERIOD_MS - 5 - slack,
+            CMD_VEL_TIMEOUT_MS + CONTROL_PERIOD_MS + slack)
+
+
 @pytest.mark.req("SAFE-CMDVEL-TIMEOUT")
+@needs_duty
 def test_rosbridge_client_that_stops_publishing_stops_the_robot(
     board: Any, bridge: Bridge, measure: Any
 ) -> None:
-    t_cmd = bridge.cmd_vel(0.4)
-    waited = _stopped_after(board, t_cmd)
-    measure("last rosbridge /cmd_vel -> motors stopped", waited, CMD_VEL_TIMEOUT_MS, "ms",
-            CONTROL_PERIOD_MS + 5)
-    assert CMD_VEL_TIMEOUT_MS - 5 <= waited <= CMD_VEL_TIMEOUT_MS + CONTROL_PERIOD_MS
+    watch = bridge.cmd_vel(0.4)
+    waited = _stopped_after(board, watch)
+    low, high = _timeout_window(board)
+    measure("last rosbridge /cmd_vel (seen at the motors) -> motors stopped", waited,
+            CMD_VEL_TIMEOUT_MS, "ms", high - CMD_VEL_TIMEOUT_MS)
+    assert low <= waited <= high
 
 
 @pytest.mark.req("SAFE-CMDVEL-TIMEOUT")
+@needs_duty
 def test_rosbridge_socket_drop_stops_the_robot(board: Any, bridge: Bridge) -> None:
-    t_cmd = bridge.cmd_vel(0.4)
+    watch = bridge.cmd_vel(0.4)
     bridge.ws.socket.close()  # the browser tab dies: no close handshake
-    waited = _stopped_after(board, t_cmd)
-    assert CMD_VEL_TIMEOUT_MS - 5 <= waited <= CMD_VEL_TIMEOUT_MS + CONTROL_PERIOD_MS
+    waited = _stopped_after(board, watch)
+    low, high = _timeout_window(board)
+    assert low <= waited <= high
 
 
 @pytest.mark.req("SAFE-ESTOP")
+@pytest.mark.needs("estop_actuator")
 def test_estop_state_changes_reach_a_rosbridge_subscriber(board: Any, bridge: Bridge) -> None:
     bridge.send(op="subscribe", id="estop", topic="/emergency_stop_state")
     first = bridge.take("publish", "E-stop state sample", topic="/emergency_stop_state")
@@ -178,6 +193,7 @@ def test_estop_state_changes_reach_a_rosbridge_subscriber(board: Any, bridge: Br
                  "no E-stop state false after the recovery")
 
 
+@needs_duty
 def test_with_auth_on_nothing_moves_before_a_valid_mac(board: Any) -> None:
     for b, _ in _companion(board, auth_secret=SECRET):
         b.send(op="publish", id="early", topic="/cmd_vel", msg={"linear": {"x": 0.4}})
@@ -191,5 +207,4 @@ def test_with_auth_on_nothing_moves_before_a_valid_mac(board: Any) -> None:
                level="user", end=now + 60)
         b.wait_graph()
         b.cmd_vel(0.4)
-        board.wait(20)
-        assert drive(board) > 0
+        assert applied_drive(board) > 0
