@@ -510,19 +510,17 @@ class EmulatorInstruments:
                 "overflow": False}
 
     def duty(self) -> dict[str, Any]:
-        """What the bench's duty meter would read: each terminal voltage to one ADS1115 LSB,
-        over the supply to one INA219 LSB (rig/faultboard.py's arithmetic)."""
+        """What the bench's duty meter would read: each duty to one ADS1115 LSB at the
+        terminals over the nominal bench supply (rig/faultboard.py's arithmetic), so the same
+        drive always reads the same; ``resolution`` as the bench reports it."""
         from rig import faultboard as fb
 
         gt = self.actions.ground_truth()
         supply_v = round(float(gt["battery_v"]) / 4e-3) * 4e-3
-        lsb = fb.ADS_PGA_FS_V / 32768 / fb.DUTY_DIVIDER_RATIO
+        step = fb.ADS_PGA_FS_V / 32768 / fb.DUTY_DIVIDER_RATIO / fb.NOMINAL_SUPPLY_V
         powered = bool(gt["motor_power"])
-        duties: dict[str, float] = {}
-        for m in gt["motors"]:
-            volts = float(m["drive"]) * float(gt["battery_v"]) if powered else 0.0
-            terminal = round(volts / lsb) * lsb
-            duties[str(m["name"])] = round(terminal / supply_v, 5) if supply_v else 0.0
+        duties = {str(m["name"]): round(round(float(m["drive"]) / step) * step, 5)
+                  if powered else 0.0 for m in gt["motors"]}
         return {"duty": duties, "supply_v": round(supply_v, 3),
                 "resolution": round(fb.FaultBoard.duty_resolution(supply_v), 6)}
 
