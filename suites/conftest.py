@@ -27,7 +27,7 @@ HARD_CAP_MPS = 1.2
 
 
 # How much later than its spec a timing may be seen on a real-clock target: a DTLS ping's
-# round trip, the polling step and the scheduling of a busy bench host (docs/suites.md).
+# round trip, the polling step and the scheduling of a busy bench host (docs/bench-host.md).
 BOARD_TIMING_SLACK_MS = 25.0
 # Wall time any wait for the board's own channels may take on a busy host.
 CHANNEL_DEADLINE_S = 30.0

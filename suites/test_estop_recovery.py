@@ -6,7 +6,7 @@ Observed from outside: the duty at the motor terminals and the motor-supply sens
 bench's instruments), the safety state in the board's DTLS ping replies (exact to the reply)
 or its telemetry, and the channels' own replies. Timings are board time on a stepped emulator
 (exact to its 1 ms steps) and wall time on a board, where a ping round trip, the duty meter's
-~6 ms read and the host's scheduling add up to BOARD_TIMING_SLACK_MS (docs/suites.md)."""
+~6 ms read and the host's scheduling add up to BOARD_TIMING_SLACK_MS (docs/bench-host.md)."""
 
 from __future__ import annotations
 

@@ -133,7 +133,9 @@ def test_rosbridge_cmd_vel_above_limit_is_clamped(board: Any, bridge: Bridge,
 
 def _stopped_after(board: Any, watch: Stopwatch) -> float:
     """When the motors stopped, from when the command was first seen at them."""
-    board.wait(CMD_VEL_TIMEOUT_MS - 30 - watch.elapsed_ms)
+    # still driven a little before the timeout (by more on a board: the command may have
+    # been seen at the motors late, after a slow duty read)
+    board.wait(CMD_VEL_TIMEOUT_MS - 30 - timing_slack_ms(board) - watch.elapsed_ms)
     assert drive(board) > 0, "motors stopped before the cmd_vel timeout"
     waited = wait_until(board, lambda: drive(board) == 0, CMD_VEL_TIMEOUT_MS + 80, clock=watch)
     assert waited is not None, "motors still running 580 ms after the last /cmd_vel"
