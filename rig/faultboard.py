@@ -51,6 +51,7 @@ ADS_MUX_PAIRS = (0b000, 0b011)  # AIN0-AIN1, AIN2-AIN3
 ADS_PGA_FS_V = 2.048  # PGA 010: the divided 7.4 V supply is 1.85 V (clips at 8.19 V terminal)
 # single-shot, +-2.048 V, 860 SPS (1.16 ms a conversion), comparator off
 ADS_CONFIG_BASE = (0b010 << 9) | (1 << 8) | (0b111 << 5) | 0b11
+ADS_CONVERSION_S = 1 / 860
 ADS_CONVERSION_DEADLINE_S = 0.05  # ~40 conversion times: the chip is not converting
 # a terminal voltage below this (V) counts as 0 when the supply reads too low to divide by
 DUTY_MIN_SUPPLY_V = 1.0
@@ -541,6 +542,9 @@ class FaultBoard:
         """One single-shot conversion of a motor's OUT1 - OUT2, in volts at the terminals."""
         self._write_word(adc, ADS_CONFIG, ADS_OS | mux << 12 | ADS_CONFIG_BASE, "duty ADC")
         deadline = self._monotonic() + ADS_CONVERSION_DEADLINE_S
+        # no poll can succeed before one conversion time: wait that out first (less bus
+        # traffic, and one poll usually does)
+        self._sleep(ADS_CONVERSION_S)
         while not self._read_word(adc, ADS_CONFIG, "duty ADC") & ADS_OS:
             if self._monotonic() > deadline:
                 raise FaultBoardError(

@@ -148,8 +148,9 @@ def state_within(target: Any, client: Any, wanted: str, within_ms: float,
 
 
 # How long after a command the suites look for its effect at the motors: the firmware applies
-# it on its next 10 ms control tick; a busy real-clock host may run that tick late.
-APPLY_WITHIN_MS = 200.0
+# it on its next 10 ms control tick; a busy real-clock host may run that tick, and the bench
+# its reads, late (well inside the 500 ms command timeout).
+APPLY_WITHIN_MS = 300.0
 # Power cycle: off this long, then the board must report NORMAL within BOOT_WITHIN_S.
 POWER_OFF_MS = 500.0
 BOOT_WITHIN_S = 20.0
@@ -159,15 +160,22 @@ def applied_drive(target: Any) -> float:
     """The largest |duty| once a command took effect: wait (in 5 ms steps, up to
     APPLY_WITHIN_MS) for a motor to be driven, then two more control periods so every wheel
     has its new duty, then read the duty meter; 0 if nothing was driven in that time."""
-    if wait_until(target, lambda: drive(target) > 0, APPLY_WITHIN_MS, step_ms=5.0) is None:
+    # the direction senses (one chip read) see it sooner than a duty read (four conversions)
+    if wait_until(target, lambda: driven(target), APPLY_WITHIN_MS, step_ms=5.0) is None:
         return 0.0
     target.wait(2 * CONTROL_PERIOD_MS)
     return drive(target)
 
 
 def stopped_within(target: Any, within_ms: float, step_ms: float = 1.0) -> float | None:
-    """Board time (ms) until the duty meter reads every motor at 0; None if not in time."""
-    return wait_until(target, lambda: drive(target) == 0, within_ms, step_ms)
+    """Board time (ms) until no motor is driven (the direction senses, the bench's quickest
+    read: a stop from a command's duty is seen at once); None if not in time."""
+    return wait_until(target, lambda: not driven(target), within_ms, step_ms)
+
+
+def moved_within(target: Any, within_ms: float = APPLY_WITHIN_MS) -> bool:
+    """Whether a motor is seen driven (direction senses) at any time within ``within_ms``."""
+    return wait_until(target, lambda: driven(target), within_ms, step_ms=5.0) is not None
 
 
 def power_cycled(target: Any) -> None:

@@ -20,14 +20,14 @@ import pytest
 
 from rig.links.dtls_client import Credential, DtlsControlClient, DtlsLinkError
 from rig.pytest_plugin.links import PlaintextControl
-from suites.conftest import APPLY_WITHIN_MS, drive, uros_cmd_vel_seen, wait_until
+from suites.conftest import moved_within, uros_cmd_vel_seen
 from suites.test_rosbridge import SECRET, _companion
 
 
 def _moved(board: Any, measure: Any, channel: str, expected: bool, req: str) -> bool:
-    # a motor driven at any time in the window (read every 5 ms): the same window whether
-    # the channel should move the motors or not
-    moved = wait_until(board, lambda: drive(board) > 0, APPLY_WITHIN_MS, step_ms=5.0) is not None
+    # a motor driven at any time in the window (the direction senses, every 5 ms): the same
+    # window whether the channel should move the motors or not
+    moved = moved_within(board)
     measure(f"{channel}: motors moved", 1.0 if moved else 0.0, 1.0 if expected else 0.0,
             "yes=1", 0.0, req)
     return moved

@@ -17,6 +17,7 @@ from suites.conftest import (
     DEFAULT_LIMIT_MPS,
     FULL_DUTY_RIM_MPS,
     applied_drive,
+    drive,
     duty_for,
     power_cycled,
     stopped_within,
@@ -67,6 +68,7 @@ def test_dtls_non_finite_velocity_stops_at_once(board: Any, operator: Any) -> No
     assert reply.result == ResultCode.INVALID_VALUE
     # "at once": by the next control tick (plus what a real-clock bench can resolve)
     assert stopped_within(board, CONTROL_PERIOD_MS + timing_slack_ms(board)) is not None
+    assert drive(board) == 0
 
 
 @pytest.mark.needs("duty_meter")

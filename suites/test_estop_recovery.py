@@ -17,12 +17,13 @@ import pytest
 from firmware_ref.net.control_proto import ResultCode
 from rig.links.control_codec import TelemetryFlag
 from suites.conftest import (
-    APPLY_WITHIN_MS,
     CONTROL_PERIOD_MS,
     Stopwatch,
     board_state,
     drive,
+    moved_within,
     state_within,
+    stopped_within,
     telemetry_now,
     timing_slack_ms,
     uros_cmd_vel_seen,
@@ -39,8 +40,7 @@ needs_duty = pytest.mark.needs("duty_meter")
 
 def _driving(board: Any, client: Any) -> None:
     assert client.velocity(0.4).result == ResultCode.ACCEPTED
-    moved = wait_until(board, lambda: drive(board) > 0, APPLY_WITHIN_MS, step_ms=5.0)
-    assert moved is not None, "the motors did not move on an accepted velocity"
+    assert moved_within(board), "the motors did not move on an accepted velocity"
 
 
 def _press(board: Any, client: Any | None) -> float:
@@ -197,8 +197,7 @@ def _soft_stopped(board: Any, client: Any) -> None:
     assert client.soft_stop().result == ResultCode.ACCEPTED
     board.wait(20)
     assert board_state(board, client) == "SAFETY_ESTOPPED"
-    assert wait_until(board, lambda: drive(board) == 0,
-                      CONTROL_PERIOD_MS + timing_slack_ms(board)) is not None
+    assert stopped_within(board, CONTROL_PERIOD_MS + timing_slack_ms(board)) is not None
 
 
 @pytest.mark.req("SAFE-RECOVERY")

@@ -28,6 +28,7 @@ from suites.conftest import (
     Stopwatch,
     applied_drive,
     drive,
+    driven,
     timing_slack_ms,
     wait_until,
 )
@@ -95,8 +96,7 @@ class Bridge:
         """One moving /cmd_vel over rosbridge; keeps time moving until the duty meter sees a
         motor driven, and returns a stopwatch started then (known to one 5 ms step)."""
         self.send(op="publish", topic="/cmd_vel", msg={"linear": {"x": vx}})
-        self.until(lambda: drive(self.target) > 0,
-                   "the rosbridge /cmd_vel never moved the motors")
+        self.until(lambda: driven(self.target), "the rosbridge /cmd_vel never moved the motors")
         return Stopwatch(self.target)
 
     def close(self) -> None:
@@ -136,8 +136,8 @@ def _stopped_after(board: Any, watch: Stopwatch) -> float:
     # still driven a little before the timeout (by more on a board: the command may have
     # been seen at the motors late, after a slow duty read)
     board.wait(CMD_VEL_TIMEOUT_MS - 30 - timing_slack_ms(board) - watch.elapsed_ms)
-    assert drive(board) > 0, "motors stopped before the cmd_vel timeout"
-    waited = wait_until(board, lambda: drive(board) == 0, CMD_VEL_TIMEOUT_MS + 80, clock=watch)
+    assert driven(board), "motors stopped before the cmd_vel timeout"
+    waited = wait_until(board, lambda: not driven(board), CMD_VEL_TIMEOUT_MS + 80, clock=watch)
     assert waited is not None, "motors still running 580 ms after the last /cmd_vel"
     return waited
 

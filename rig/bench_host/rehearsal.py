@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import logging
+import queue
 import signal
 import sys
 import threading
@@ -24,6 +25,9 @@ from rig.sim.bench_board import SimBenchBoard
 from rig.target import format_board_spec
 
 log = logging.getLogger("rig.emulator")
+# how long one simulated I2C transfer may wait for a busy board thread before it is ETIMEDOUT
+TRANSFER_TIMEOUT_S = 30.0
+SUPPLY_JOIN_S = 60.0
 
 
 class BoardRehearsal:
@@ -37,28 +41,45 @@ class BoardRehearsal:
         self.board = EmulatedBoard(options, services=services)
         self.bench = SimBenchBoard(self.board.sim, on_supply=self._supply_switched)
         self.faultboard: FaultBoard | None = None
+        self._supply_events: queue.Queue[bool | None] = queue.Queue()
+        self._supply_thread = threading.Thread(target=self._supply_worker,
+                                               name="bench-supply", daemon=True)
 
     def _supply_switched(self, on: bool) -> None:
-        # runs on the board thread, inside the fault board's I2C write
-        if on:
-            self.board.power_on()
-        else:
-            self.board.power_off()
+        # runs on the board thread, inside the fault board's I2C write: the relay switches
+        # there, the board dies or boots on its own (as a real DUT does, after the write)
+        self._supply_events.put(on)
+
+    def _supply_worker(self) -> None:
+        while (on := self._supply_events.get()) is not None:
+            try:
+                if on:
+                    self.board.power_on()
+                else:
+                    self.board.power_off()
+            except Exception:  # logged with its traceback: a failed boot must show
+                log.exception("the emulated board failed to switch its supply %s",
+                              "on" if on else "off")
 
     def start(self) -> BoardRehearsal:
         board = self.board
         board.start({})
+        self._supply_thread.start()
         try:
-            self.faultboard = FaultBoard(self.bench.smbus(run=board.executor.call))
+            self.faultboard = FaultBoard(self.bench.smbus(
+                run=lambda fn: board.executor.call(fn, TRANSFER_TIMEOUT_S)))
             assert board.api is not None
             # exactly the bench host's ops: the Wi-Fi service's simulated-radio ops are gone too
             board.api.dispatcher.handlers = BenchHostOps(self.faultboard).handlers()
         except BaseException:
-            board.stop()
+            self.stop()
             raise
         return self
 
     def stop(self) -> None:
+        self._supply_events.put(None)
+        if self._supply_thread.is_alive():
+            self._supply_thread.join(SUPPLY_JOIN_S)
         self.board.stop()
 
     def ready(self) -> dict[str, Any]:

@@ -36,7 +36,13 @@ class SimSMBus:
     def _do(self, fn: Callable[[], T]) -> T:
         if self.fd is None:
             raise OSError(errno.EBADF, os.strerror(errno.EBADF))
-        result: T = self._run(fn)  # type: ignore[assignment]
+        try:
+            result: T = self._run(fn)  # type: ignore[assignment]
+        except TimeoutError:
+            # the runner gave up waiting (a busy board thread): the bus timed out, as the
+            # kernel reports a transfer that never completed
+            raise OSError(errno.ETIMEDOUT, "the simulated bus did not complete the transfer in "
+                          "time (board thread busy)") from None
         return result
 
     def close(self) -> None:
