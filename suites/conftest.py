@@ -205,9 +205,17 @@ def cmd_counters(target: Any) -> int:
 
 
 def uros_cmd_vel_seen(target: Any, uros: Any, vx: float, vy: float = 0.0,
-                      wz: float = 0.0) -> None:
-    """Publish one /cmd_vel and wait until the board's telemetry counts it taken (accepted,
-    clamped or refused); the sample crosses a real UART or pty."""
+                      wz: float = 0.0, moves: bool = True) -> None:
+    """Publish one /cmd_vel and wait until the firmware took it: a motor driven (the direction
+    senses: quick, well inside the 500 ms command timeout) when it ``moves``, else until its
+    telemetry counts it taken (accepted, clamped or refused). The sample crosses a real UART
+    or pty."""
+    if moves:
+        uros.cmd_vel(vx, vy, wz)
+        seen = wait_until(target, lambda: driven(target), UART_DEADLINE_S * 1000, step_ms=5.0)
+        if seen is None:
+            raise AssertionError(f"the /cmd_vel sample moved no motor in {UART_DEADLINE_S:g} s")
+        return
     before = cmd_counters(target)
     uros.cmd_vel(vx, vy, wz)
     deadline = time.monotonic() + UART_DEADLINE_S

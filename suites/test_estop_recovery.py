@@ -33,6 +33,13 @@ from suites.conftest import (
 ESTOP_DEBOUNCE_MS = 50.0
 RECOVERY_TIMEOUT_MS = 10_000.0
 
+
+def _before_timeout_ms(board: Any) -> float:
+    """How long before the recovery deadline a test still acts "in time": 200 ms on a stepped
+    clock; on a board a second, as the moment PENDING was first seen may trail the real one
+    by a slow ping on a busy host (the tight margin is the stepped run's to prove)."""
+    return 200.0 if board.stepped else 1000.0
+
 # every test here presses the button; most read the motors' duty too
 pytestmark = pytest.mark.needs("estop_actuator")
 needs_duty = pytest.mark.needs("duty_meter")
@@ -95,7 +102,7 @@ def test_while_pressed_no_channel_reenables_motors(board: Any, operator: Any,
     assert any(uros.next_sample("/emergency_stop_state")["data"] for _ in range(4))
     assert operator.velocity(0.5).result == ResultCode.ESTOPPED
     assert operator.confirm_recovery().result != ResultCode.ACCEPTED
-    uros_cmd_vel_seen(board, uros, 0.5)
+    uros_cmd_vel_seen(board, uros, 0.5, moves=False)
     assert uros.call("/safety/reset")["success"] is False
     assert uros.call("/safety/confirm_reset")["success"] is False
     board.wait(100)
@@ -135,7 +142,7 @@ def test_release_then_confirm_in_time_returns_to_normal(board: Any, operator: An
     _driving(board, operator)
     pending = _estop_and_release(board, operator)
     assert operator.velocity(0.4).result == ResultCode.NOT_NORMAL
-    board.wait(RECOVERY_TIMEOUT_MS - 200 - pending.elapsed_ms)
+    board.wait(RECOVERY_TIMEOUT_MS - _before_timeout_ms(board) - pending.elapsed_ms)
     assert drive(board) == 0 and board_state(board, operator) == "SAFETY_RECOVERY_PENDING"
     assert operator.confirm_recovery().result == ResultCode.ACCEPTED
     board.wait(20)
@@ -150,7 +157,7 @@ def test_no_confirm_within_10_s_falls_back_to_estopped(board: Any, operator: Any
                                                        measure: Any) -> None:
     _driving(board, operator)
     pending = _estop_and_release(board, operator)
-    board.wait(RECOVERY_TIMEOUT_MS - 100 - pending.elapsed_ms)
+    board.wait(RECOVERY_TIMEOUT_MS - _before_timeout_ms(board) / 2 - pending.elapsed_ms)
     assert board_state(board, operator) == "SAFETY_RECOVERY_PENDING"
     waited = state_within(board, operator, "SAFETY_ESTOPPED", RECOVERY_TIMEOUT_MS + 200,
                           clock=pending)
