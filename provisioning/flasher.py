@@ -47,6 +47,17 @@ class Board(Protocol):
 
     def flash_md5(self, offset: int, length: int) -> str: ...
 
+    @property
+    def flash_size(self) -> int: ...
+
+    def flash_encryption_enabled(self) -> bool: ...
+
+    def write_flash_encrypted(
+        self, offset: int, data: bytes, progress: ProgressFn | None = None
+    ) -> None:
+        """Write through the chip's flash-encryption engine (esptool's ``--encrypt``)."""
+        ...
+
 
 class _CaptureLog(EspLogBase):
     """esptool's logger while we drive it: lines go to ``sink`` (verbose mode) or nowhere."""
@@ -271,14 +282,35 @@ class EsptoolBoard:
             raise FatalError(f"read {len(data)} bytes instead of {length}")
         return data
 
-    def write_flash(self, offset: int, data: bytes, progress: ProgressFn | None = None) -> None:
+    @property
+    def flash_size(self) -> int:
+        return self.info.flash_size
+
+    def flash_encryption_enabled(self) -> bool:
+        return bool(self._loader().get_flash_encryption_enabled())
+
+    def write_flash_encrypted(
+        self, offset: int, data: bytes, progress: ProgressFn | None = None
+    ) -> None:
+        """The chip encrypts ``data`` with its eFuse key as it writes (esptool ``--encrypt``)."""
+        if len(data) % 16 or offset % 16:
+            raise FatalError("encrypted writes are 16-byte aligned")
+        self.write_flash(offset, data, progress, encrypted=True)
+
+    def write_flash(
+        self,
+        offset: int,
+        data: bytes,
+        progress: ProgressFn | None = None,
+        encrypted: bool = False,
+    ) -> None:
         """Erase and write ``data`` at ``offset`` (compressed when the stub runs)."""
         esp = self._loader()
         block = esp.FLASH_WRITE_SIZE
         total = len(data)
         if esp.IS_STUB:
             packed = zlib.compress(data, 9)
-            blocks = esp.flash_defl_begin(total, len(packed), offset)
+            blocks = esp.flash_defl_begin(total, len(packed), offset, encrypted_write=encrypted)
             inflater = zlib.decompressobj()
             done = 0
             for seq in range(blocks):
@@ -290,7 +322,7 @@ class EsptoolBoard:
             # The stub acknowledges the end only after the last block reached the flash.
             esp.flash_defl_finish(reboot=False)
         else:
-            blocks = esp.flash_begin(total, offset)
+            blocks = esp.flash_begin(total, offset, encrypted_write=encrypted)
             for seq in range(blocks):
                 chunk = data[seq * block : (seq + 1) * block]
                 esp.flash_block(chunk + b"\xff" * (block - len(chunk)), seq)

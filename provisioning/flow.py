@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import os
+import secrets
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -18,6 +19,7 @@ from pathlib import Path
 from typing import Protocol
 
 from firmware_ref.nvs.commit import COMMIT_KEY, commit_value
+from firmware_ref.nvs.encrypted import NvsSecurityKeys, decrypt_partition
 from firmware_ref.partitions import (
     DEFAULT_NVS_SIZE,
     PARTITION_TABLE_MAX_LEN,
@@ -28,6 +30,17 @@ from firmware_ref.partitions import (
 )
 from firmware_ref.settings import PskIdentity
 from provisioning.credentials import CredentialEntry, Credentials, StagedCredentials, check_target
+from provisioning.encryption import (
+    generate_nvs_keys,
+    keys_partition_of,
+    keys_path_for,
+    plain_layout,
+    previous_keys_path,
+    read_keys_file,
+    read_with_keys,
+    table_with_keys_partition,
+    write_keys_file,
+)
 from provisioning.errors import (
     BoardError,
     BoardState,
@@ -83,6 +96,10 @@ class ProvisionRequest:
     resume: bool = False  # finish an interrupted run (provisioning/resume.py); no flash write
     # refuse a board whose store already verifies (the batch's "already provisioned")
     fresh_only: bool = False
+    # encrypted NVS (flash-encryption scheme): entries XTS-encrypted, keys in nvs_keys
+    encrypt: bool = False
+    # the host copy of the NVS keys (default: NAME-nvs-keys.bin beside credentials_out)
+    nvs_keys_file: Path | None = None
 
     def check(self) -> None:
         check_key_bytes(self.key_bytes)
@@ -99,6 +116,16 @@ class ProvisionRequest:
         check_rotate_alone(self.rotate, any(o not in ((), None) for o in others))
         if self.credentials_out is not None:
             check_target(self.credentials_out, self.force)
+        if self.encrypt and self.keys_file is None:
+            raise ValidationError(
+                "--encrypt needs --credentials-out (its keys file goes beside it)"
+            )
+
+    @property
+    def keys_file(self) -> Path | None:
+        if self.nvs_keys_file is not None:
+            return self.nvs_keys_file
+        return None if self.credentials_out is None else keys_path_for(self.credentials_out)
 
 
 def check_rotate_alone(rotate: bool, other_settings: bool) -> None:
@@ -136,6 +163,8 @@ class ProvisionResult:
     seconds: dict[str, float]
     # the identities and keys the board held before (the ledger names them, as fingerprints)
     replaced: tuple[CredentialEntry, ...] = field(default=(), repr=False)
+    encrypted: bool = False
+    keys_path: Path | None = None  # the host copy of the NVS keys (encrypted)
 
 
 def ledger_entry(
@@ -160,7 +189,7 @@ def ledger_entry(
                         if e.role == "operator"),
         wifi_ssid=request.wifi_ssid,
         speed_lim_mm_s=request.speed_lim_mm_s,
-        encrypted=False,
+        encrypted=result.encrypted,
         verify="offline" if offline else "passed",
         image_sha256=hashlib.sha256(result.image).hexdigest(),
         replaced_keys=tuple(KeyPrint(e.identity, e.role, fingerprint(e.key))
@@ -372,6 +401,12 @@ def dry_run(
 
 def read_nvs_partition(board: Board, reporter: Reporter) -> tuple[Partition, bytes]:
     """Find the NVS partition in the board's table at 0x8000 and read it."""
+    _table, part, current = read_board_nvs(board, reporter)
+    return part, current
+
+
+def read_board_nvs(board: Board, reporter: Reporter) -> tuple[PartitionTable, Partition, bytes]:
+    """The board's partition table at 0x8000, its NVS partition and that partition's bytes."""
     try:
         table_bytes = board.read_flash(PARTITION_TABLE_OFFSET, PARTITION_TABLE_MAX_LEN)
     except BOARD_ERRORS as exc:
@@ -395,7 +430,7 @@ def read_nvs_partition(board: Board, reporter: Reporter) -> tuple[Partition, byt
         current = board.read_flash(part.offset, part.size, _progress(reporter, "reading"))
     except BOARD_ERRORS as exc:
         raise BoardError(f"reading the nvs partition failed: {exc}") from None
-    return part, current
+    return table, part, current
 
 
 def _existing_layout(current: bytes, reporter: Reporter, rotate: bool) -> Layout | None:
@@ -430,11 +465,21 @@ def provision_board(
     mac = board.mac
     identity = robot_identity(mac)
     rep.step(f"board MAC {mac}, identity {identity}")
-    part, current = read_nvs_partition(board, rep)
+    table, part, current = read_board_nvs(board, rep)
     seconds["read"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    existing = _existing_layout(current, rep, request.rotate)
+    enc: _Encryption | None = None
+    if request.encrypt:
+        enc = _prepare_encryption(board, table, current, request, rep, source)
+        existing = enc.existing
+    else:
+        if keys_partition_of(table) is not None:
+            raise BoardError(
+                "the board's NVS is encrypted (its table has an nvs_keys partition): a plain "
+                "store would not mount; add --encrypt"
+            )
+        existing = _existing_layout(current, rep, request.rotate)
     leftover = _interrupted_run(request, mac, existing, rep)
     if leftover is not None:
         target = request.credentials_out or leftover.target
@@ -450,12 +495,17 @@ def provision_board(
             rotated=False,
             kept_keys=(),
             seconds=seconds,
+            encrypted=enc is not None,
         )
     if request.fresh_only and not request.rotate and existing and _verified_store(existing):
         raise AlreadyProvisioned(identity, keys_in_layout(existing))
     kept: tuple[str, ...] = ()
     if request.rotate:
-        assert existing is not None
+        if existing is None:
+            raise BoardError(
+                "--rotate cannot read the board's encrypted NVS: this host has no keys file "
+                "that decrypts it (give --nvs-keys FILE), or provision it without --rotate"
+            )
         layout = plan_rotation(request, mac, existing, source)
         kept = tuple(
             f"{ns}/{key}"
@@ -466,7 +516,7 @@ def provision_board(
     else:
         layout = plan_fresh(request, mac, existing, source).layout()
     try:
-        image = build_image(layout, part.size)
+        image = build_image(layout, part.size, None if enc is None else enc.keys)
     except ImageBuildError as exc:
         raise BoardError(str(exc)) from None
     creds = credentials_from_layout(layout, mac, request)
@@ -477,7 +527,16 @@ def provision_board(
     )
     seconds["build"] = time.perf_counter() - t
     try:
-        seconds.update(_flash_and_verify(board, part, current, image, rep))
+        if enc is not None:
+            seconds.update(_write_encryption(board, table, enc, rep))
+            seconds.update(_flash_and_verify(
+                board, part, current, image, rep,
+                image_plain=decrypt_partition(image, enc.keys),
+                current_plain=enc.current_plain,
+                current_unknown=enc.current_plain is None and current != b"\xff" * len(current),
+            ))
+        else:
+            seconds.update(_flash_and_verify(board, part, current, image, rep))
     except BaseException:
         if staged is not None:
             staged.discard()
@@ -488,6 +547,10 @@ def provision_board(
             path = staged.commit()
         except ProvisioningError as exc:
             raise ProvisioningError(f"{exc} ({BoardState.PROVISIONED.value})") from None
+    if enc is not None:
+        # the board verified on these keys: the previous copy is no longer needed
+        with contextlib.suppress(OSError):
+            previous_keys_path(enc.keys_path).unlink()
     return ProvisionResult(
         mac=mac,
         identity=identity,
@@ -499,7 +562,118 @@ def provision_board(
         kept_keys=kept,
         seconds=seconds,
         replaced=keys_in_layout(existing),
+        encrypted=enc is not None,
+        keys_path=None if enc is None else enc.keys_path,
     )
+
+
+@dataclass(frozen=True)
+class _Encryption:
+    """The encrypted run's plan: the XTS keys, whether the board gets them written, the
+    store it holds now (plaintext, if this host could decrypt it)."""
+
+    keys: NvsSecurityKeys = field(repr=False)
+    keys_path: Path
+    write_keys: bool
+    new_table: PartitionTable | None
+    existing: Layout | None
+    current_plain: bytes | None = field(repr=False)
+
+
+def _prepare_encryption(
+    board: Board,
+    table: PartitionTable,
+    current: bytes,
+    request: ProvisionRequest,
+    rep: Reporter,
+    source: RandomSource | None,
+) -> _Encryption:
+    """Reads nothing more from the board; decides the keys and what the store holds now."""
+    keys_path = request.keys_file
+    assert keys_path is not None  # checked by ProvisionRequest.check
+    try:
+        enabled = board.flash_encryption_enabled()
+    except BOARD_ERRORS as exc:
+        raise BoardError(f"reading the board's eFuses failed: {exc}") from None
+    if not enabled:
+        raise BoardError(
+            "flash encryption is not enabled on this board (no XTS key in eFuse), so its "
+            "nvs_keys partition would be readable in the clear: enable flash encryption in "
+            "the bootloader first (the emulator: rig emulate --flash-encryption)"
+        )
+    candidates: list[NvsSecurityKeys] = []
+    for path in (keys_path, previous_keys_path(keys_path)):
+        if path.exists():
+            try:
+                candidates.append(read_keys_file(path))
+            except ProvisioningError as exc:
+                rep.step(f"warning: {exc}; not used")
+    kp = keys_partition_of(table)
+    blank = current == b"\xff" * len(current)
+    found = None if blank else read_with_keys(current, candidates)
+    existing: Layout | None
+    current_plain: bytes | None = None
+    if blank:
+        existing = {}
+    elif found is not None:
+        existing = found[0]
+        current_plain = decrypt_partition(current, found[1])
+    elif kp is None and (plain := plain_layout(current)) is not None:
+        existing = plain  # a plain store being converted: its relay latch is carried over
+        current_plain = current
+    else:
+        existing = None  # (--rotate then refuses in provision_board)
+        if not request.rotate:
+            rep.step(
+                "warning: the board's NVS is encrypted with keys this host does not hold; a "
+                "relay-fault latch on it (if any) cannot be carried over"
+            )
+    if kp is not None and found is not None:
+        # the board's key partition holds the keys that decrypt its store: keep them
+        return _Encryption(found[1], keys_path, False, None, existing, current_plain)
+    gen = source or secrets.token_bytes
+    new_table = None if kp is not None else table_with_keys_partition(table, board.flash_size)
+    return _Encryption(generate_nvs_keys(gen), keys_path, True, new_table, existing,
+                       current_plain)
+
+
+def _write_encryption(
+    board: Board, table: PartitionTable, enc: _Encryption, rep: Reporter
+) -> dict[str, float]:
+    """The partition table with nvs_keys (if new), then the keys through the chip's
+    flash encryption. The host copy is written first: it may be the only one this host gets."""
+    t = time.perf_counter()
+    if not enc.write_keys:
+        return {}
+    final = enc.new_table or table
+    kp = keys_partition_of(final)
+    assert kp is not None
+    if enc.keys_path.exists():
+        # kept until the board verifies: a re-run after a cut may need it to read the store
+        with contextlib.suppress(OSError):
+            os.replace(enc.keys_path, previous_keys_path(enc.keys_path))
+    write_keys_file(enc.keys_path, enc.keys)
+    try:
+        if enc.new_table is not None:
+            rep.step(f"adding partition {kp.label} (nvs_keys, encrypted) at {kp.offset:#x}")
+            board.write_flash(PARTITION_TABLE_OFFSET, enc.new_table.to_binary(),
+                              _progress(rep, "table"))
+        rep.step(f"writing the NVS keys through the chip's flash encryption at {kp.offset:#x}")
+        data = enc.keys.keys_partition()
+        board.write_flash_encrypted(kp.offset, data, _progress(rep, "keys"))
+        back = board.read_flash(kp.offset, len(data))
+    except BOARD_ERRORS as exc:
+        raise BoardError(f"writing the nvs_keys partition failed: {exc}", BoardState.PARTIAL
+                         ) from None
+    except KeyboardInterrupt:
+        raise BoardError("interrupted while writing the keys", BoardState.PARTIAL) from None
+    # The host cannot decrypt it (only the chip can); it can see that it is not in the clear
+    if back == data or back == b"\xff" * len(back) or enc.keys.eky in back:
+        raise BoardError(
+            "the nvs_keys partition did not come back encrypted: the board's flash "
+            "encryption is not working; do not use it for encrypted NVS", BoardState.PARTIAL
+        )
+    return {"keys": time.perf_counter() - t}
 
 
 def _interrupted_run(
@@ -533,7 +707,14 @@ def _interrupted_run(
 
 
 def _flash_and_verify(
-    board: Board, part: Partition, current: bytes, image: bytes, rep: Reporter
+    board: Board,
+    part: Partition,
+    current: bytes,
+    image: bytes,
+    rep: Reporter,
+    image_plain: bytes | None = None,
+    current_plain: bytes | None = None,
+    current_unknown: bool = False,
 ) -> dict[str, float]:
     seconds = {"write": 0.0, "verify": 0.0}
     problem = ""
@@ -542,7 +723,8 @@ def _flash_and_verify(
         try:
             # old commit erased first, the store next, its commit record last: a power cut
             # anywhere leaves the old store, the new one, or "provisioning interrupted"
-            for offset, data in write_plan(current, image):
+            plan = write_plan(current, image, image_plain, current_plain, current_unknown)
+            for offset, data in plan:
                 board.write_flash(part.offset + offset, data, _progress(rep, "flashing"))
         except BOARD_ERRORS as exc:
             raise BoardError(
@@ -566,6 +748,8 @@ def _flash_and_verify(
         if back == image and device_md5 == want:
             return seconds
         current = back
+        # a second attempt writes over what this one left (the store is ours now)
+        current_plain, current_unknown = image_plain, False
         bad = next((i for i, (a, b) in enumerate(zip(back, image, strict=True)) if a != b), None)
         problem = (
             f"first differing byte at {part.offset + bad:#x}"

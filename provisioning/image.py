@@ -18,6 +18,7 @@ from typing import Literal, cast
 from esp_idf_nvs_partition_gen import nvs_partition_gen as nvs_gen
 
 from firmware_ref.nvs.commit import COMMIT_KEY, commit_value
+from firmware_ref.nvs.encrypted import NvsSecurityKeys, decrypt_partition
 from firmware_ref.settings import PskIdentity
 from provisioning._nvs_adapter import read_entries
 from provisioning.errors import ImageBuildError
@@ -258,10 +259,15 @@ def compare_layouts(want: Layout, got: Layout) -> list[str]:
     return problems
 
 
-def build_image(layout: Layout, size: int) -> bytes:
-    """The complete partition image for ``layout``, proven to read back value for value."""
-    image = generate_image(render_csv(layout), size)
-    problems = compare_layouts(layout, read_layout(image))
+def build_image(layout: Layout, size: int, keys: NvsSecurityKeys | None = None) -> bytes:
+    """The complete partition image for ``layout``, proven to read back value for value.
+
+    With ``keys`` the generator runs in its encrypt mode, and the read-back decrypts the
+    image the way the firmware's nvs_flash does before comparing.
+    """
+    image = generate_image(render_csv(layout), size, None if keys is None else keys.xts_key)
+    plain = image if keys is None else decrypt_partition(image, keys)
+    problems = compare_layouts(layout, read_layout(plain))
     if problems:
         raise ImageBuildError(
             "the generated NVS image does not read back as intended ("

@@ -42,17 +42,34 @@ def commit_sectors(image: bytes) -> list[int]:
     return found
 
 
-def write_plan(current: bytes, image: bytes) -> list[tuple[int, bytes]]:
-    """The writes (offset in the partition, data) that turn ``current`` into ``image``."""
+def write_plan(
+    current: bytes,
+    image: bytes,
+    image_plain: bytes | None = None,
+    current_plain: bytes | None = None,
+    current_unknown: bool = False,
+) -> list[tuple[int, bytes]]:
+    """The writes (offset in the partition, data) that turn ``current`` into ``image``.
+
+    Encrypted NVS: the commit record is found in the plaintext (``image_plain``,
+    ``current_plain``); the writes carry the ciphertext. ``current_unknown`` (a store this
+    host cannot decrypt): every written sector of it is erased first, as any may hold its
+    commit record.
+    """
     if len(current) != len(image) or len(image) % SECTOR:
         raise ValueError("the current partition and the image must be whole sectors, same size")
-    last = commit_sectors(image)
+    last = commit_sectors(image if image_plain is None else image_plain)
     if not last:
         raise ValueError("the image has no commit record: build it with provisioning.image")
     blank = b"\xff" * SECTOR
+    old = (
+        range(len(current) // SECTOR)
+        if current_unknown
+        else commit_sectors(current if current_plain is None else current_plain)
+    )
     writes = [
         (sector * SECTOR, blank)
-        for sector in commit_sectors(current)
+        for sector in old
         if current[sector * SECTOR : (sector + 1) * SECTOR] != blank
     ]
     body = bytearray(image)

@@ -44,6 +44,10 @@ PORT = click.IntRange(0, 65535)
 @click.option("--rom-idle-timeout", type=click.FloatRange(0.1, 3600), default=30.0,
               show_default=True, help="Seconds a silent ROM-port client holds the board in "
               "download mode before it is dropped and the firmware boots.")
+@click.option("--flash-encryption", is_flag=True,
+              help="The bootloader enables flash encryption at the first boot (an XTS key "
+                   "burned read-protected in the state directory's eFuses; irreversible for that "
+                   "board, as on a chip). Needed by provision-keys --encrypt.")
 @click.option("--sdkconfig", type=click.Path(dir_okay=False, path_type=Path),
               help="Firmware options (CONFIG_ROBOT_*=...), checked against firmware_ref/Kconfig.")
 @click.option("--baud", type=click.IntRange(1200, 10_000_000),
@@ -77,6 +81,7 @@ def emulate(
     rom_port: int | None,
     control_port: int | None,
     rom_idle_timeout: float,
+    flash_encryption: bool,
     sdkconfig: Path | None,
     baud: int | None,
     no_pace: bool,
@@ -110,7 +115,9 @@ def emulate(
          "rom": rom_port, "control": control_port},
         sdkconfig, baud, not no_pace, seed, host,
     )
-    options = dataclasses.replace(options, rom_idle_timeout_s=rom_idle_timeout)
+    options = dataclasses.replace(
+        options, rom_idle_timeout_s=rom_idle_timeout, flash_encryption=flash_encryption
+    )
     try:
         from rig.emulator.process import run_emulator
         from rig.emulator.uros_service import default_services

@@ -26,8 +26,9 @@ from firmware_ref.net.control_proto import ResultCode
 from firmware_ref.net.dtls_server import DtlsServerConfig
 from firmware_ref.net.firmware_adapter import FirmwareControlTarget
 from firmware_ref.net.stack import NetConfig, NetStack
+from firmware_ref.nvs.encrypted import NvsKeysError
 from firmware_ref.nvs.errors import NvsError
-from firmware_ref.nvs.mount import nvs_flash_init
+from firmware_ref.nvs.mount import nvs_flash_init, nvs_security_keys
 from firmware_ref.nvs.settings_store import NvsSettingsStore
 from firmware_ref.partitions import PartitionError
 from firmware_ref.safety.state import Transition
@@ -45,11 +46,13 @@ from rig.rom.flashfile import open_flash_file
 from rig.rom.protocol import Event, FlashErased, FlashWritten, RomLoader
 from rig.rom.server import RomServer, esptool_stub_entries
 from rig.sim.board import SimBoard
+from rig.sim.efuse import EfuseError, Efuses, KeyPurpose
 from rig.sim.flash import FileFlash
 
 log = logging.getLogger("rig.emulator")
 
 ClockKind = Literal["real", "stepped"]
+EFUSE_FILE = "efuse.json"  # the chip's eFuses (keys): 0600 in the 0700 state directory
 # Transitions kept for the bench API's ``events``; older ones are dropped (counted).
 MAX_EVENTS = 4096
 
@@ -95,6 +98,9 @@ class EmulatorOptions:
     seed: int = 0
     # a ROM-port client silent this long is dropped and the board boots its firmware
     rom_idle_timeout_s: float = 30.0
+    # the bootloader enables flash encryption (development mode) at the first boot: an XTS
+    # key burned read-protected in eFuse, partitions flagged encrypted read through it
+    flash_encryption: bool = False
 
 
 class BoardService(Protocol):
@@ -209,6 +215,17 @@ class _DownloadModeFlash:
         self._flash.erase(offset, length)
 
 
+class _FlashDecryption:
+    """The flash-encryption engine on the firmware's reads of encrypted partitions."""
+
+    def __init__(self, flash: FileFlash, efuses: Efuses) -> None:
+        self._flash = flash
+        self._efuses = efuses
+
+    def read_decrypted(self, address: int, length: int) -> bytes:
+        return self._efuses.flash_decrypt(address, self._flash.read(address, length))
+
+
 class _BoardRomLoader(RomLoader):
     """The ROM loader, telling the board when esptool opens the port (the chip is then held
     in download mode, its firmware not running)."""
@@ -267,6 +284,12 @@ class EmulatedBoard:
         try:
             self.mac = self.state.mac(options.mac)
             self.flash: FileFlash = open_flash_file(self.state.flash_path)
+            self.efuses = Efuses(self.state.path / EFUSE_FILE)
+            if options.flash_encryption:
+                self.efuses.ensure_flash_encryption()
+        except EfuseError as exc:
+            self.state.unlock()
+            raise EmulatorError(str(exc)) from None
         except BaseException:
             self.state.unlock()
             raise
@@ -324,6 +347,7 @@ class EmulatedBoard:
                 _DownloadModeFlash(self.flash, self._ensure_download_mode),
                 EfuseBlock(self.mac.octets),
                 stub_entries=stubs,
+                efuses=self.efuses,
                 on_connect=self._rom_connected,
             )
             self.rom = RomServer(
@@ -429,8 +453,15 @@ class EmulatedBoard:
     def _mount_settings(self) -> SettingsStore:
         """What the firmware's main does first: nvs_flash_init, then the settings layout."""
         try:
-            nvs = nvs_flash_init(self.flash)
-        except (PartitionError, NvsError) as exc:
+            keys = nvs_security_keys(
+                self.flash,
+                _FlashDecryption(self.flash, self.efuses)
+                if self.efuses.flash_encryption_enabled else None,
+                self.efuses,
+                self.efuses.find(KeyPurpose.HMAC_UP),
+            )
+            nvs = nvs_flash_init(self.flash, keys=keys)
+        except (PartitionError, NvsError, NvsKeysError) as exc:
             # A board whose NVS cannot be mounted boots with defaults (unprovisioned): safe.
             self.nvs_mount_errors.append(str(exc))
             log.error("NVS cannot be mounted (%s); booting with default settings", exc)

@@ -11,6 +11,7 @@ import struct
 from dataclasses import dataclass
 
 from firmware_ref.hal import Flash
+from rig.sim.efuse import Efuses
 
 IMAGE_CHIP_ID = 9  # what GET_SECURITY_INFO reports on an ESP32-S3
 
@@ -68,8 +69,9 @@ class RegisterAccessError(Exception):
 class EfuseBlock:
     """The read-only eFuse words esptool looks at: base MAC, chip revision, package, features.
 
-    All security fuses read as blank (no secure boot, no flash encryption, no secure
-    download mode) because that is the only state this bench emulates.
+    Secure boot and secure download mode read as blank. The key blocks, their purposes and
+    read protection and SPI_BOOT_CRYPT_CNT come from :class:`rig.sim.efuse.Efuses` when the
+    chip has one (flash encryption and the HMAC key of encrypted NVS).
     """
 
     mac: bytes
@@ -254,8 +256,11 @@ class ChipRegisters:
     turns into an error status instead of the crash a real chip would have.
     """
 
-    def __init__(self, efuse: EfuseBlock, spi_flash: SpiFlashChip) -> None:
+    def __init__(
+        self, efuse: EfuseBlock, spi_flash: SpiFlashChip, efuses: Efuses | None = None
+    ) -> None:
         self.efuse = efuse
+        self.efuses = efuses
         self.spi_flash = spi_flash
         self.ram = RamArea()
         self._efuse_words = efuse.words()
@@ -274,6 +279,11 @@ class ChipRegisters:
         if address % 4:
             raise RegisterAccessError(f"0x{address:08x} is not word-aligned")
         if EFUSE_BASE <= address < EFUSE_END:
+            if self.efuses is not None:
+                # read now: a key burned since (the bootloader's first boot) shows
+                word = self.efuses.words(EFUSE_BASE).get(address)
+                if word is not None:
+                    return word
             return self._efuse_words.get(address, 0)
         if RamArea.region_of(address, 4) is not None:
             return self.ram.read_word(address)

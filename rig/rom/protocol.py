@@ -30,6 +30,7 @@ from rig.rom.chip import (
     RegisterAccessError,
     SpiFlashChip,
 )
+from rig.sim.efuse import Efuses
 
 # Opcodes (esptool's ESPLoader.ESP_CMDS names).
 FLASH_BEGIN = 0x02
@@ -279,6 +280,8 @@ class _FlashSession:
     next_seq: int = 0
     written: int = 0
     inflater: zlib._Decompress | None = None
+    encrypted: bool = False  # the chip's encrypted write: data goes through the XTS engine
+    pending: bytes = b""  # encrypted: bytes held back until a 16-byte boundary
 
 
 @dataclass
@@ -326,11 +329,13 @@ class RomLoader:
         efuse: EfuseBlock,
         *,
         stub_entries: Collection[int] | None = None,
+        efuses: Efuses | None = None,
     ) -> None:
         self.flash = flash
         self.efuse = efuse
+        self.efuses = efuses
         self.spi_flash = SpiFlashChip(flash)
-        self.registers = ChipRegisters(efuse, self.spi_flash)
+        self.registers = ChipRegisters(efuse, self.spi_flash, efuses)
         self.stub_entries = None if stub_entries is None else frozenset(stub_entries)
         self._decoder = slip.SlipDecoder(max_frame=slip.DEFAULT_MAX_FRAME)
         self._out = bytearray()
@@ -586,9 +591,15 @@ class RomLoader:
         size, num_blocks, block_size, offset = params[:4]
         encrypted = params[4] if len(params) == 5 else 0
         self._flash_session = None
-        if encrypted:
+        if encrypted and (self.efuses is None or not self.efuses.flash_encryption_enabled):
             raise _CommandError(
-                Failure.INVALID_PARAMETER, "encrypted writes are not emulated (no flash key)"
+                Failure.INVALID_PARAMETER,
+                "encrypted write refused: flash encryption is not enabled (no XTS key in eFuse)",
+            )
+        if encrypted and offset % 16:
+            raise _CommandError(
+                Failure.INVALID_PARAMETER,
+                f"encrypted writes start 16-byte aligned, not {offset:#x}",
             )
         if not 0 < block_size <= MAX_DATA_BLOCK:
             raise _CommandError(Failure.BAD_BLOCKSIZE, f"block size {block_size:#x} unusable")
@@ -619,6 +630,7 @@ class RomLoader:
             erase_as_written=self.stub_running,
             erased_until=erase_start if self.stub_running else erase_end,
             inflater=zlib.decompressobj() if compressed else None,
+            encrypted=bool(encrypted),
         )
         self._reply(op)
 
@@ -652,6 +664,18 @@ class RomLoader:
     def _write_flash(
         self, session: _FlashSession, at: int, chunk: bytes, events: list[Event]
     ) -> None:
+        if session.encrypted:
+            # the XTS engine takes 16-byte units: hold a tail back until the next block
+            data = session.pending + chunk
+            at -= len(session.pending)
+            keep = len(data) % 16
+            session.pending = data[len(data) - keep :] if keep else b""
+            chunk = data[: len(data) - keep]
+            if not chunk:
+                return
+            assert self.efuses is not None
+            self._check_flash_range(at, len(chunk), Failure.FLASH_WRITE)
+            chunk = self.efuses.flash_encrypt(at, chunk)
         if not chunk:
             return
         self._check_flash_range(at, len(chunk), Failure.FLASH_WRITE)

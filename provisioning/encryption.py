@@ -1,0 +1,157 @@
+"""Encrypted NVS for ``provision-keys --encrypt``: the XTS keys, their host copy, the table.
+
+ESP-IDF's flash-encryption-based scheme (the default, docs/provisioning.md says why): the
+NVS entries are XTS-AES-256 encrypted with two 32-byte keys (Espressif's generator in its
+encrypt mode does that to the image), and those keys live in an ``nvs_keys`` partition
+flagged ``encrypted``, written with the chip's encrypted write so the flash holds it as
+flash-encryption ciphertext. The host keeps its own copy of the keys (the generator's
+4096-byte keys-file format, mode 0600) beside the credentials file: ``inspect``, ``--rotate``
+and the relay-latch carry-over need them to read the board's store, which the host otherwise
+cannot (that is the point).
+
+Pure functions over bytes and files; knows nothing of esptool.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+from firmware_ref.nvs.encrypted import (
+    KEYS_PARTITION_SIZE,
+    NvsKeysError,
+    NvsSecurityKeys,
+    decrypt_partition,
+    parse_keys_partition,
+)
+from firmware_ref.nvs.format import (
+    BITMAP_OFFSET,
+    BITMAP_SIZE,
+    ENTRY_COUNT,
+    PAGE_SIZE,
+    bitmap_states,
+)
+from firmware_ref.partitions import (
+    FLAG_ENCRYPTED,
+    SUBTYPE_DATA_NVS_KEYS,
+    TYPE_DATA,
+    Partition,
+    PartitionInvalid,
+    PartitionTable,
+)
+from provisioning.errors import ImageBuildError, ProvisioningError
+from provisioning.image import Layout, read_layout
+
+KEYS_LABEL = "nvs_key"  # the label of ESP-IDF's partitions_*_encr_nvs.csv tables
+KEY_BYTES = 32
+
+
+def generate_nvs_keys(source: Callable[[int], bytes]) -> NvsSecurityKeys:
+    """Two fresh 32-byte keys (data and tweak), as the generator's ``generate-key`` makes."""
+    return NvsSecurityKeys(source(KEY_BYTES), source(KEY_BYTES))
+
+
+def keys_partition_of(table: PartitionTable) -> Partition | None:
+    for p in table:
+        if p.type == TYPE_DATA and p.subtype == SUBTYPE_DATA_NVS_KEYS:
+            return p
+    return None
+
+
+def table_with_keys_partition(table: PartitionTable, flash_size: int) -> PartitionTable:
+    """``table`` plus a 4 KiB ``nvs_key`` (data, nvs_keys, encrypted) after its last
+    partition, as ESP-IDF's encrypted-NVS tables place it."""
+    if keys_partition_of(table) is not None:
+        return table
+    end = max((p.end for p in table), default=0x9000)
+    offset = -(-end // 0x1000) * 0x1000
+    if offset + KEYS_PARTITION_SIZE > flash_size:
+        raise ProvisioningError(
+            f"no room for the nvs_keys partition after 0x{end:x} in the {flash_size:#x}-byte "
+            "flash: shrink a partition in the board's table"
+        )
+    new = Partition(KEYS_LABEL, TYPE_DATA, SUBTYPE_DATA_NVS_KEYS, offset, KEYS_PARTITION_SIZE,
+                    FLAG_ENCRYPTED)
+    out = PartitionTable((*table.partitions, new), table.has_md5)
+    try:
+        out.to_binary()
+    except PartitionInvalid as exc:
+        raise ProvisioningError(f"cannot add the nvs_keys partition: {exc}") from None
+    return out
+
+
+def read_keys_file(path: Path) -> NvsSecurityKeys:
+    """A keys file (the generator's format, or this tool's copy), refusing anything else."""
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise ProvisioningError(f"cannot read {path}: {exc.strerror or exc}") from None
+    try:
+        return parse_keys_partition(data)
+    except NvsKeysError as exc:
+        raise ProvisioningError(f"{path} is not an NVS keys file: {exc}") from None
+
+
+def write_keys_file(path: Path, keys: NvsSecurityKeys) -> None:
+    """Create or replace ``path`` with ``keys`` (0600, written whole, then renamed)."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+        try:
+            os.write(fd, keys.keys_partition())
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+        os.replace(tmp, path)
+    except OSError as exc:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise ProvisioningError(f"cannot write {path}: {exc.strerror or exc}") from None
+
+
+def keys_path_for(credentials: Path) -> Path:
+    """Where the host copy of a board's NVS keys goes: ``NAME-nvs-keys.bin`` beside it."""
+    return credentials.with_name(f"{credentials.stem}-nvs-keys.bin")
+
+
+def previous_keys_path(path: Path) -> Path:
+    return path.with_name(f"{path.name}.old")
+
+
+def count_written_entries(image: bytes) -> int:
+    """Entries marked written in the page bitmaps: what anyone sees without the keys."""
+    written = 0
+    for page in range(0, len(image) - len(image) % PAGE_SIZE, PAGE_SIZE):
+        states = bitmap_states(image[page + BITMAP_OFFSET : page + BITMAP_OFFSET + BITMAP_SIZE])
+        written += sum(1 for s in states[:ENTRY_COUNT] if s == 0b10)
+    return written
+
+
+def _entries(layout: Layout) -> int:
+    return sum(len(keys) for keys in layout.values())
+
+
+def read_with_keys(
+    image: bytes, candidates: Sequence[NvsSecurityKeys]
+) -> tuple[Layout, NvsSecurityKeys] | None:
+    """The store read with the first candidate that decrypts it (its entries pass their
+    CRCs), or None when none does (wrong keys read as nothing at all)."""
+    for keys in candidates:
+        try:
+            layout = read_layout(decrypt_partition(image, keys))
+        except ImageBuildError:
+            continue
+        if _entries(layout):
+            return layout, keys
+    return None
+
+
+def plain_layout(image: bytes) -> Layout | None:
+    """The store read as plain NVS, or None when it holds no readable entry."""
+    try:
+        layout = read_layout(image)
+    except ImageBuildError:
+        return None
+    return layout if _entries(layout) else None
