@@ -7,6 +7,7 @@ shows progress and turns every failure into one line; it must not hold provision
 
 from __future__ import annotations
 
+import json
 import os
 import sys
 import threading
@@ -19,6 +20,7 @@ import click
 
 from firmware_ref.partitions import DEFAULT_NVS_SIZE
 from provisioning import ledger as ledger_mod
+from provisioning.encryption import read_hmac_key_file, read_keys_file
 from provisioning.errors import ProvisioningError, UsageError, UserError, ValidationError, run_cli
 from provisioning.flasher import AFTER_MODES, BEFORE_MODES, EsptoolBoard
 from provisioning.flow import (
@@ -34,9 +36,13 @@ from provisioning.flow import (
 from provisioning.identity import MacAddress, robot_identity
 from provisioning.inspect import (
     Source,
+    clear_summary,
+    decrypted_source,
     inspect_bytes,
     load_file,
+    looks_encrypted,
     looks_like_port,
+    render_clear,
     render_json,
     render_text,
 )
@@ -146,6 +152,9 @@ def _summary(result: ProvisionResult, dry: bool) -> str:
     lines = [head, f"identities: robot + {ops} operator(s)"]
     if result.credentials_path is not None:
         lines.append(f"credentials: {result.credentials_path} (mode 0600)")
+    if result.encrypted and not dry and result.keys_path is not None:
+        lines.append(f"NVS encrypted; its keys (for inspect, --rotate): {result.keys_path} "
+                     "(mode 0600)")
     else:
         lines.append(
             "credentials: not exported (no --credentials-out); read them back later with "
@@ -215,6 +224,14 @@ CONTEXT = {"help_option_names": ["-h", "--help"], "max_content_width": 100}
               help="esptool reset before connecting (default-reset for auto-reset boards).")
 @click.option("--after", type=click.Choice(AFTER_MODES), default="no-reset", show_default=True,
               help="esptool reset after provisioning (hard-reset boots the new settings).")
+@click.option("--encrypt", is_flag=True,
+              help="Encrypted NVS (flash-encryption scheme): the image from Espressif's "
+                   "generator in encrypt mode, its XTS keys in an nvs_keys partition written "
+                   "through the chip's flash encryption; a host copy goes to NAME-nvs-keys.bin "
+                   "(0600) beside the credentials.")
+@click.option("--nvs-keys", type=click.Path(dir_okay=False, path_type=Path),
+              help="With --encrypt: the host copy of the board's NVS keys (default: "
+                   "NAME-nvs-keys.bin beside the credentials file).")
 @click.option("--ledger", type=click.Path(dir_okay=False, path_type=Path),
               help="Append this provisioning to the ledger FILE (JSON lines, hash-chained; key "
                    "fingerprints and the SSID, never a key or the password).")
@@ -299,12 +316,19 @@ def run_provision(**opts: Any) -> None:
         force=bool(opts["force"]),
         host=opts["host"],
         dtls_port=opts["dtls_port"],
+        encrypt=bool(opts["encrypt"]),
+        nvs_keys_file=opts["nvs_keys"],
     )
+    if opts["nvs_keys"] is not None and not opts["encrypt"]:
+        raise UsageError("--nvs-keys belongs to --encrypt")
     if dry:
         assert mac_text is not None and image_out is not None
         result = dry_run(request, MacAddress.parse(mac_text), image_out, opts["nvs_size"])
         click.echo(_summary(result, dry=True))
         click.echo(f"image: {image_out} (mode 0600; it holds the keys)")
+        if result.keys_path is not None:
+            click.echo(f"NVS keys: {result.keys_path} (mode 0600; flash them with esptool "
+                       "write-flash --encrypt into the nvs_keys partition)")
         _record(opts["ledger"], result, request, offline=True)
         return
     assert port is not None
@@ -375,13 +399,19 @@ def _finish_interrupted(
 @click.option("--json", "as_json", is_flag=True,
               help="One JSON object {namespace: {key: {type, value}}}.")
 @click.option("--show-secrets", is_flag=True, help="Print PSKs and the Wi-Fi password in clear.")
+@click.option("--nvs-keys", type=click.Path(dir_okay=False, path_type=Path),
+              help="Decrypt an encrypted NVS with this keys file (NAME-nvs-keys.bin, or the "
+                   "generator's keys file).")
+@click.option("--hmac-key", type=click.Path(dir_okay=False, path_type=Path),
+              help="Decrypt an encrypted NVS (HMAC scheme) with the 32-byte eFuse HMAC key in "
+                   "this file.")
 @click.option("--baud", "-b", type=click.IntRange(9600, 5_000_000), default=None,
               help="Baud rate after connecting (a port only).")
 @click.option("--no-stub", is_flag=True, help="ROM loader only (a port only).")
 @click.option("--before", type=click.Choice(BEFORE_MODES), default="no-reset", show_default=True)
 def inspect_cmd(
     target: str | None, target_spec: str | None, as_json: bool, show_secrets: bool,
-    baud: int | None, no_stub: bool, before: str,
+    nvs_keys: Path | None, hmac_key: Path | None, baud: int | None, no_stub: bool, before: str,
 ) -> None:
     """Dump every namespace and key of an NVS image, a flash dump or a board.
 
@@ -410,6 +440,19 @@ def inspect_cmd(
             f"{target} is neither a file nor a port: give an NVS image, a flash dump or a "
             "serial port / socket:// URL"
         )
+    if nvs_keys is not None and hmac_key is not None:
+        raise UsageError("give the key material once: --nvs-keys or --hmac-key")
+    keys = (read_keys_file(nvs_keys) if nvs_keys is not None
+            else read_hmac_key_file(hmac_key) if hmac_key is not None else None)
+    if keys is not None:
+        source = decrypted_source(source, keys)
+    elif source.encrypted or looks_encrypted(source.partition_image):
+        summary = clear_summary(source.partition_image)
+        if as_json:
+            click.echo(json.dumps(summary, indent=2))
+        else:
+            click.echo(render_clear(summary, source.description))
+        return
     layout = inspect_bytes(source)
     if as_json:
         click.echo(render_json(layout, show_secrets))
@@ -428,11 +471,13 @@ def _reset_note(port: str, emulator: bool | None, before: str) -> str:
 
 
 def _read_board(port: str, baud: int | None, stub: bool, before: str) -> Source:
-    from provisioning.flow import SilentReporter, read_nvs_partition
+    from provisioning.encryption import keys_partition_of
+    from provisioning.flow import SilentReporter, read_board_nvs
 
     with EsptoolBoard(port, baud, stub=stub, before=before) as board:
-        part, data = read_nvs_partition(board, SilentReporter())
-    return Source(f"{port} (MAC {board.mac}, nvs at {part.offset:#x}, {part.size:#x} bytes)", data)
+        table, part, data = read_board_nvs(board, SilentReporter())
+    return Source(f"{port} (MAC {board.mac}, nvs at {part.offset:#x}, {part.size:#x} bytes)", data,
+                  keys_partition_of(table) is not None)
 
 
 class BatchLines:
@@ -513,6 +558,9 @@ class BatchLines:
 @click.option("--rotate", is_flag=True, help="New robot key on every (provisioned) board.")
 @click.option("--reprovision", is_flag=True,
               help="All new keys even on boards that are already provisioned.")
+@click.option("--encrypt", is_flag=True,
+              help="Encrypted NVS on every board (as provision-keys --encrypt); each board's "
+                   "NVS keys go to IDENTITY-nvs-keys.bin in --credentials-dir.")
 @click.option("--key-bytes", type=int, default=DEFAULT_KEY_BYTES, show_default=True,
               help="PSK length in bytes (16..64).")
 @click.option("--baud", "-b", type=click.IntRange(9600, 5_000_000), default=None,
@@ -523,7 +571,7 @@ class BatchLines:
 @click.option("--quiet", "-q", is_flag=True, help="Only the final table and errors.")
 def batch_cmd(
     ports: tuple[str, ...], operators: tuple[str, ...], ledger_path: Path,
-    credentials_dir: Path, rotate: bool, reprovision: bool, key_bytes: int,
+    credentials_dir: Path, rotate: bool, reprovision: bool, encrypt: bool, key_bytes: int,
     baud: int | None, no_stub: bool, before: str, after: str, quiet: bool,
 ) -> None:
     """Provision several boards at once: a thread and an esptool connection per port.
@@ -540,7 +588,8 @@ def batch_cmd(
     check_rotate_alone(rotate, bool(operators))
     request = BatchRequest(
         ports=tuple(expand_ports(ports)),
-        template=ProvisionRequest(operator_names=operators, rotate=rotate, key_bytes=key_bytes),
+        template=ProvisionRequest(operator_names=operators, rotate=rotate, key_bytes=key_bytes,
+                                  encrypt=encrypt),
         credentials_dir=credentials_dir,
         ledger=ledger_path,
         reprovision=reprovision,

@@ -15,6 +15,8 @@ Pure functions over bytes and files; knows nothing of esptool.
 from __future__ import annotations
 
 import contextlib
+import hashlib
+import hmac
 import os
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -33,6 +35,7 @@ from firmware_ref.nvs.format import (
     PAGE_SIZE,
     bitmap_states,
 )
+from firmware_ref.nvs.sec_provider import keys_from_hmac
 from firmware_ref.partitions import (
     FLAG_ENCRYPTED,
     SUBTYPE_DATA_NVS_KEYS,
@@ -109,6 +112,30 @@ def write_keys_file(path: Path, keys: NvsSecurityKeys) -> None:
         with contextlib.suppress(OSError):
             tmp.unlink()
         raise ProvisioningError(f"cannot write {path}: {exc.strerror or exc}") from None
+
+
+class _SoftwareHmac:
+    """HMAC-SHA256 on the host, with the key the board's eFuse block holds (the HMAC
+    scheme's derivation, for inspecting an image whose HMAC key this host has)."""
+
+    def __init__(self, key: bytes) -> None:
+        self._key = key
+
+    def hmac_upstream(self, key_id: int, message: bytes) -> bytes:
+        return hmac.new(self._key, message, hashlib.sha256).digest()
+
+
+def read_hmac_key_file(path: Path) -> NvsSecurityKeys:
+    """The XTS keys the HMAC scheme derives from the 32-byte eFuse key in ``path``."""
+    try:
+        key = path.read_bytes()
+    except OSError as exc:
+        raise ProvisioningError(f"cannot read {path}: {exc.strerror or exc}") from None
+    if len(key) != KEY_BYTES:
+        raise ProvisioningError(
+            f"{path} holds {len(key)} bytes: an eFuse HMAC key is {KEY_BYTES} bytes"
+        )
+    return keys_from_hmac(_SoftwareHmac(key), 0)
 
 
 def keys_path_for(credentials: Path) -> Path:

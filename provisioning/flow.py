@@ -14,7 +14,7 @@ import os
 import secrets
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Protocol
 
@@ -116,10 +116,6 @@ class ProvisionRequest:
         check_rotate_alone(self.rotate, any(o not in ((), None) for o in others))
         if self.credentials_out is not None:
             check_target(self.credentials_out, self.force)
-        if self.encrypt and self.keys_file is None:
-            raise ValidationError(
-                "--encrypt needs --credentials-out (its keys file goes beside it)"
-            )
 
     @property
     def keys_file(self) -> Path | None:
@@ -359,7 +355,14 @@ def dry_run(
     nvs_size: int = DEFAULT_NVS_SIZE,
     source: RandomSource | None = None,
 ) -> ProvisionResult:
-    """Build the image for ``mac`` offline and write it (and the credentials) to files."""
+    """Build the image for ``mac`` offline and write it (and the credentials) to files.
+
+    ``request.encrypt``: the image is encrypted with fresh keys, written (0600) to the
+    request's keys file, default ``IMAGE-nvs-keys.bin`` beside the image; flash them with
+    ``esptool write-flash --encrypt`` into an ``nvs_keys`` partition.
+    """
+    if request.encrypt and request.keys_file is None:
+        request = replace(request, nvs_keys_file=keys_path_for(image_out))
     request.check()
     if request.rotate:
         raise ValidationError(
@@ -369,7 +372,8 @@ def dry_run(
     plan = plan_fresh(request, mac, None, source)
     layout = plan.layout()
     t0 = time.perf_counter()
-    image = build_image(layout, nvs_size)
+    keys = generate_nvs_keys(source or secrets.token_bytes) if request.encrypt else None
+    image = build_image(layout, nvs_size, keys)
     creds = credentials_from_layout(layout, mac, request)
     staged = (
         StagedCredentials(request.credentials_out, creds, request.force)
@@ -378,6 +382,9 @@ def dry_run(
     )
     try:
         write_secret_file(image_out, image, request.force)
+        if keys is not None:
+            assert request.keys_file is not None
+            write_keys_file(request.keys_file, keys)
     except BaseException:
         if staged is not None:
             staged.discard()
@@ -393,6 +400,8 @@ def dry_run(
         rotated=False,
         kept_keys=(),
         seconds={"build": time.perf_counter() - t0},
+        encrypted=keys is not None,
+        keys_path=request.keys_file if keys is not None else None,
     )
 
 
@@ -590,7 +599,9 @@ def _prepare_encryption(
 ) -> _Encryption:
     """Reads nothing more from the board; decides the keys and what the store holds now."""
     keys_path = request.keys_file
-    assert keys_path is not None  # checked by ProvisionRequest.check
+    if keys_path is None:
+        raise ValidationError("--encrypt needs --credentials-out or --nvs-keys (where the "
+                              "host copy of the NVS keys goes)")
     try:
         enabled = board.flash_encryption_enabled()
     except BOARD_ERRORS as exc:

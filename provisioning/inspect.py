@@ -11,26 +11,85 @@ from __future__ import annotations
 
 import json
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from firmware_ref.nvs.encrypted import NvsSecurityKeys, decrypt_partition
+from firmware_ref.nvs.format import HEADER_SIZE, PageHeader, PageState
 from firmware_ref.partitions import (
     PARTITION_TABLE_MAX_LEN,
     PARTITION_TABLE_OFFSET,
     PartitionError,
     PartitionTable,
 )
+from provisioning.encryption import count_written_entries, plain_layout, read_with_keys
 from provisioning.errors import ImageBuildError, ProvisioningError
 from provisioning.image import PAGE_SIZE, Layout, NvsValue, is_secret, read_layout
 
+PAGE_STATE_NAMES = {int(s): s.name.lower() for s in PageState}
 _PORT_RE = re.compile(r"^([a-z0-9+]+://|/dev/|COM\d+$)", re.IGNORECASE)
 
 
 @dataclass(frozen=True)
 class Source:
     description: str
-    partition_image: bytes
+    partition_image: bytes = field(repr=False)
+    # the board's table has an nvs_keys partition: the store is encrypted (flash-enc scheme)
+    encrypted: bool = False
+
+
+def clear_summary(image: bytes) -> dict[str, Any]:
+    """What an encrypted NVS partition shows without its keys: page headers and bitmaps.
+
+    ESP-IDF encrypts only the entries, so page states, sequence numbers and how many entries
+    are written are in the clear; namespaces, keys and values are not.
+    """
+    pages = []
+    for at in range(0, len(image) - len(image) % PAGE_SIZE, PAGE_SIZE):
+        page = image[at : at + PAGE_SIZE]
+        if page == b"\xff" * PAGE_SIZE:
+            pages.append({"page": at // PAGE_SIZE, "state": "empty"})
+            continue
+        header = PageHeader.from_bytes(page[:HEADER_SIZE])
+        pages.append({
+            "page": at // PAGE_SIZE,
+            "state": PAGE_STATE_NAMES.get(header.state, f"0x{header.state:08x}"),
+            "seq": header.seq,
+            "entries_written": count_written_entries(page),
+        })
+    return {"encrypted": True, "pages": pages, "entries_written": count_written_entries(image)}
+
+
+def decrypted_source(source: Source, keys: NvsSecurityKeys) -> Source:
+    """``source`` decrypted with ``keys``; refuses keys that decrypt none of its entries."""
+    image = source.partition_image
+    if read_with_keys(image, [keys]) is None and count_written_entries(image) > 0:
+        raise ProvisioningError(
+            f"{source.description}: the given keys decrypt none of its entries (wrong keys "
+            "file, or the partition is not encrypted)"
+        )
+    return Source(f"{source.description}, decrypted with the given keys",
+                  decrypt_partition(image, keys))
+
+
+def looks_encrypted(image: bytes) -> bool:
+    """Entries are marked written, but none of them reads as plain NVS."""
+    return count_written_entries(image) > 0 and plain_layout(image) is None
+
+
+def render_clear(summary: dict[str, Any], description: str) -> str:
+    lines = [
+        f"{description}",
+        "  encrypted NVS (XTS-AES): namespaces, keys and values need the key material; give "
+        "--nvs-keys FILE (the NAME-nvs-keys.bin provision-keys wrote) or --hmac-key FILE",
+        f"  in the clear: {summary['entries_written']} entries written",
+    ]
+    for page in summary["pages"]:
+        extra = (f", seq {page['seq']}, {page['entries_written']} entries written"
+                 if "seq" in page else "")
+        lines.append(f"  page {page['page']}: {page['state']}{extra}")
+    return "\n".join(lines)
 
 
 def looks_like_port(target: str) -> bool:
@@ -49,6 +108,8 @@ def partition_from_file_bytes(data: bytes, name: str) -> Source:
         except PartitionError:
             part = None
         if part is not None:
+            keys_part = any(p.type_name == "data" and p.subtype_name == "nvs_keys"
+                            for p in PartitionTable.from_binary(table_bytes))
             if part.end > len(data):
                 raise ProvisioningError(
                     f"{name}: the nvs partition ends at {part.end:#x}, past the end of the file"
@@ -56,6 +117,7 @@ def partition_from_file_bytes(data: bytes, name: str) -> Source:
             return Source(
                 f"{name} (nvs partition at {part.offset:#x}, {part.size:#x} bytes)",
                 data[part.offset : part.end],
+                keys_part,
             )
     if not data or len(data) % PAGE_SIZE:
         raise ProvisioningError(
