@@ -19,6 +19,7 @@ from __future__ import annotations
 from typing import Protocol
 
 from firmware_ref.nvs.encrypted import (
+    KEY_SIZE,
     KEYS_PARTITION_SIZE,
     NvsKeysError,
     NvsSecurityKeys,
@@ -32,9 +33,12 @@ HMAC_TKEY_SEED = b"\xa5\xa5\xde\xce" * 8
 
 
 class FlashDecryption(Protocol):
-    """The flash-encryption engine as the firmware sees it: reads that decrypt."""
+    """The flash-encryption engine as the firmware sees it: reads that decrypt
+    (``esp_partition_read``) and reads that do not (``esp_partition_read_raw``)."""
 
     def read_decrypted(self, address: int, length: int) -> bytes: ...
+
+    def read_raw(self, address: int, length: int) -> bytes: ...
 
 
 class HmacPeripheral(Protocol):
@@ -55,6 +59,10 @@ def keys_from_partition(part: Partition, engine: FlashDecryption) -> NvsSecurity
         )
     if part.size < KEYS_PARTITION_SIZE:
         raise NvsKeysError(f"partition {part.label} is smaller than {KEYS_PARTITION_SIZE} bytes")
+    # erased flash decrypts to noise: like nvs_flash_read_security_cfg, look at the raw bytes
+    raw = engine.read_raw(part.offset, 2 * KEY_SIZE + 4)
+    if raw == b"\xff" * len(raw):
+        raise NvsKeysError("the nvs_keys partition is erased: no NVS encryption keys")
     return parse_keys_partition(engine.read_decrypted(part.offset, KEYS_PARTITION_SIZE))
 
 

@@ -225,6 +225,9 @@ class _FlashDecryption:
     def read_decrypted(self, address: int, length: int) -> bytes:
         return self._efuses.flash_decrypt(address, self._flash.read(address, length))
 
+    def read_raw(self, address: int, length: int) -> bytes:
+        return self._flash.read(address, length)
+
 
 class _BoardRomLoader(RomLoader):
     """The ROM loader, telling the board when esptool opens the port (the chip is then held
