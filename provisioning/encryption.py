@@ -143,6 +143,12 @@ def keys_path_for(credentials: Path) -> Path:
     return credentials.with_name(f"{credentials.stem}-nvs-keys.bin")
 
 
+def table_path_for(keys_path: Path) -> Path:
+    """Where the table an --encrypt run writes is kept, so a re-run can finish a cut write."""
+    stem = keys_path.name.removesuffix(".bin").removesuffix("-nvs-keys")
+    return keys_path.with_name(f"{stem}-partitions.bin")
+
+
 def previous_keys_path(path: Path) -> Path:
     return path.with_name(f"{path.name}.old")
 

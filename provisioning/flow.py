@@ -38,6 +38,7 @@ from provisioning.encryption import (
     previous_keys_path,
     read_keys_file,
     read_with_keys,
+    table_path_for,
     table_with_keys_partition,
     write_keys_file,
 )
@@ -474,7 +475,12 @@ def provision_board(
     mac = board.mac
     identity = robot_identity(mac)
     rep.step(f"board MAC {mac}, identity {identity}")
-    table, part, current = read_board_nvs(board, rep)
+    try:
+        table, part, current = read_board_nvs(board, rep)
+    except BoardError:
+        if not request.encrypt or not _finish_table_write(board, request, rep):
+            raise
+        table, part, current = read_board_nvs(board, rep)
     seconds["read"] = time.perf_counter() - t
 
     t = time.perf_counter()
@@ -648,6 +654,28 @@ def _prepare_encryption(
                        current_plain)
 
 
+def _finish_table_write(board: Board, request: ProvisionRequest, rep: Reporter) -> bool:
+    """A table this host wrote for --encrypt, written again when the board's is unreadable
+    (a cut while writing it: one erased-then-written sector, so it can be left half done)."""
+    keys_path = request.keys_file
+    path = None if keys_path is None else table_path_for(keys_path)
+    if path is None or not path.is_file():
+        return False
+    data = path.read_bytes()
+    try:
+        PartitionTable.from_binary(data, str(path)).find("data", "nvs", "nvs")
+    except PartitionError:
+        return False
+    rep.step(f"the board's partition table is unreadable: writing again the one an earlier "
+             f"--encrypt run was writing ({path})")
+    try:
+        board.write_flash(PARTITION_TABLE_OFFSET, data, _progress(rep, "table"))
+    except BOARD_ERRORS as exc:
+        raise BoardError(f"writing the partition table failed: {exc}", BoardState.PARTIAL
+                         ) from None
+    return True
+
+
 def _write_encryption(
     board: Board, table: PartitionTable, enc: _Encryption, rep: Reporter
 ) -> dict[str, float]:
@@ -664,6 +692,8 @@ def _write_encryption(
         with contextlib.suppress(OSError):
             os.replace(enc.keys_path, previous_keys_path(enc.keys_path))
     write_keys_file(enc.keys_path, enc.keys)
+    if enc.new_table is not None:
+        write_secret_file(table_path_for(enc.keys_path), enc.new_table.to_binary(), force=True)
     try:
         if enc.new_table is not None:
             rep.step(f"adding partition {kp.label} (nvs_keys, encrypted) at {kp.offset:#x}")
