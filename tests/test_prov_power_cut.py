@@ -15,16 +15,19 @@ from __future__ import annotations
 import random
 import socket
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import pytest
+from test_prov_encrypted import EncBoard
 from test_prov_flow import FakeBoard
 
 from firmware_ref.nvs import Nvs, NvsError, NvsNewVersion, NvsNoFreePages
+from firmware_ref.nvs.encrypted import EncryptedFlash, NvsSecurityKeys
 from firmware_ref.nvs.settings_store import NvsSettingsStore
 from firmware_ref.partitions import DEFAULT_NVS_OFFSET, DEFAULT_NVS_SIZE
 from firmware_ref.settings import PersistedSettings
+from provisioning.encryption import read_keys_file
 from provisioning.flasher import ProgressFn
 from provisioning.flow import ProvisionRequest, provision_board
 from rig.emulator.bench_api import BenchClient
@@ -234,3 +237,106 @@ def test_the_campaigns_mixed_store_boots_interrupted_on_the_emulator(
             assert actions.counters()["net"]["dtls.dropped_unprovisioned"] >= 1
         finally:
             client.close()
+
+
+# -- encrypted NVS (provision-keys --encrypt): the same guarantees for encrypted pages -------
+
+
+class EncRecordingBoard(EncBoard):
+    """An EncBoard keeping the NVS partition's writes (the key partition's are not NVS)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.recorded: list[tuple[int, bytes]] = []
+
+    def write_flash(self, offset: int, data: bytes, progress: ProgressFn | None = None) -> None:
+        if DEFAULT_NVS_OFFSET <= offset < DEFAULT_NVS_OFFSET + DEFAULT_NVS_SIZE:
+            self.recorded.append((offset - DEFAULT_NVS_OFFSET, data))
+        super().write_flash(offset, data, progress)
+
+
+def boot_encrypted(partition: bytes, keys: NvsSecurityKeys) -> PersistedSettings:
+    """nvs_flash_secure_init on the partition, then the settings (unmountable: defaults)."""
+    window = EncryptedFlash(MemoryFlash(len(partition), partition), keys)
+    try:
+        try:
+            nvs = Nvs(window)
+        except (NvsNoFreePages, NvsNewVersion):
+            window.erase(0, len(partition))
+            nvs = Nvs(window)
+        return NvsSettingsStore(nvs).load()
+    except NvsError:
+        return PersistedSettings()
+
+
+def replay_encrypted(
+    tmp_path: Path, first: ProvisionRequest, second: ProvisionRequest, seed: int,
+    lose_keys: bool = False,
+) -> Outcomes:
+    """``first`` then ``second`` with --encrypt on one board; every cut of the second run's
+    NVS writes booted with the keys the board holds at that point."""
+    creds = {"encrypt": True, "credentials_out": tmp_path / "robot.json", "force": True}
+    board = EncRecordingBoard()
+    provision_board(board, replace(first, **creds))  # type: ignore[arg-type]
+    keys_file = tmp_path / "robot-nvs-keys.bin"
+    old_keys = read_keys_file(keys_file)
+    before = board.nvs()
+    old = boot_encrypted(before, old_keys)
+    assert old.provisioned
+    if lose_keys:
+        keys_file.unlink()  # the host lost its copy: new keys, the old store unreadable
+    board.recorded.clear()
+    provision_board(board, replace(second, **creds))  # type: ignore[arg-type]
+    keys = read_keys_file(keys_file)
+    assert (keys == old_keys) != lose_keys
+    assert PSK_FREE(board)
+    new = boot_encrypted(board.nvs(), keys)
+    assert new.provisioned and new != old
+    out = Outcomes()
+    for where, state in cut_states(before, board.recorded, random.Random(seed)):
+        got = boot_encrypted(state, keys)
+        out.tried += 1
+        if got == old:
+            out.old += 1
+        elif got == new:
+            out.new += 1
+        else:
+            assert not got.provisioned, f"{where}: booted a mixed encrypted store as provisioned"
+            assert got.psk_store() == {} and got.robot_psk is None
+            out.interrupted += 1
+    return out
+
+
+def PSK_FREE(board: EncBoard) -> bool:  # noqa: N802 - reads as the property it checks
+    """The partition holds none of the commit record's text: entries really are ciphertext."""
+    return b"security" not in board.nvs() and b"commit" not in board.nvs()
+
+
+@pytest.mark.parametrize(
+    ("first", "second", "lose_keys"),
+    [
+        (ProvisionRequest(operator_names=MANY, speed_lim_mm_s=600),
+         ProvisionRequest(operator_names=("alice",), speed_lim_mm_s=800, wifi_ssid="Lab",
+                          wifi_password="correct horse battery"), False),
+        (ProvisionRequest(operator_names=("alice",), speed_lim_mm_s=800),
+         ProvisionRequest(operator_names=MANY, speed_lim_mm_s=600), False),
+        (ProvisionRequest(operator_names=MANY[:20], speed_lim_mm_s=700),
+         ProvisionRequest(rotate=True), False),
+        # new keys over a store this host cannot read: every old sector erased first
+        (ProvisionRequest(operator_names=MANY, speed_lim_mm_s=600),
+         ProvisionRequest(operator_names=("alice",)), True),
+    ],
+    ids=["64-to-1-operators", "1-to-64-operators", "rotate", "keys-lost"],
+)  # fmt: skip
+def test_every_cut_of_an_encrypted_store_boots_old_new_or_interrupted(
+    tmp_path: Path, first: ProvisionRequest, second: ProvisionRequest, lose_keys: bool,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    out = replay_encrypted(tmp_path, first, second, seed=7, lose_keys=lose_keys)
+    with capsys.disabled():
+        print(f"\nencrypted: {out}")
+    assert out.tried > 300
+    assert out.new > 0 and out.interrupted > 0
+    # with the board's keys kept, a cut before the first erase boots the old store; with new
+    # keys the old store cannot be read any more (it boots unprovisioned, never mixed)
+    assert (out.old > 0) != lose_keys
