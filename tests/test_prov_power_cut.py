@@ -23,13 +23,14 @@ from test_prov_encrypted import EncBoard
 from test_prov_flow import FakeBoard
 
 from firmware_ref.nvs import Nvs, NvsError, NvsNewVersion, NvsNoFreePages
-from firmware_ref.nvs.encrypted import EncryptedFlash, NvsSecurityKeys
+from firmware_ref.nvs.encrypted import EncryptedFlash, NvsSecurityKeys, decrypt_partition
 from firmware_ref.nvs.settings_store import NvsSettingsStore
 from firmware_ref.partitions import DEFAULT_NVS_OFFSET, DEFAULT_NVS_SIZE
 from firmware_ref.settings import PersistedSettings
 from provisioning.encryption import read_keys_file
 from provisioning.flasher import ProgressFn
 from provisioning.flow import ProvisionRequest, provision_board
+from provisioning.write_order import commit_sectors
 from rig.emulator.bench_api import BenchClient
 from rig.emulator.board import EmulatorOptions, PortPlan
 from rig.emulator.faults import BenchActions
@@ -289,7 +290,7 @@ def replay_encrypted(
     provision_board(board, replace(second, **creds))  # type: ignore[arg-type]
     keys = read_keys_file(keys_file)
     assert (keys == old_keys) != lose_keys
-    assert PSK_FREE(board)
+    assert names_hidden(board)
     new = boot_encrypted(board.nvs(), keys)
     assert new.provisioned and new != old
     out = Outcomes()
@@ -307,7 +308,7 @@ def replay_encrypted(
     return out
 
 
-def PSK_FREE(board: EncBoard) -> bool:  # noqa: N802 - reads as the property it checks
+def names_hidden(board: EncBoard) -> bool:
     """The partition holds none of the commit record's text: entries really are ciphertext."""
     return b"security" not in board.nvs() and b"commit" not in board.nvs()
 
@@ -340,3 +341,31 @@ def test_every_cut_of_an_encrypted_store_boots_old_new_or_interrupted(
     # with the board's keys kept, a cut before the first erase boots the old store; with new
     # keys the old store cannot be read any more (it boots unprovisioned, never mixed)
     assert (out.old > 0) != lose_keys
+
+
+def test_encrypted_writes_erase_the_old_commit_first_and_write_the_new_one_last(
+    tmp_path: Path,
+) -> None:
+    """The commit record is found in the plaintext (its key is ciphertext on flash); a store
+    this host cannot decrypt has every written sector erased before anything new lands."""
+    creds = {"encrypt": True, "credentials_out": tmp_path / "robot.json", "force": True}
+    board = EncRecordingBoard()
+    provision_board(board, ProvisionRequest(operator_names=MANY, **creds))  # type: ignore[arg-type]
+    keys = read_keys_file(tmp_path / "robot-nvs-keys.bin")
+    old_commit = commit_sectors(decrypt_partition(board.nvs(), keys))
+    assert old_commit and commit_sectors(board.nvs()) == []  # not visible in the ciphertext
+    board.recorded.clear()
+    provision_board(board, ProvisionRequest(operator_names=("alice",), **creds))  # type: ignore[arg-type]
+    (erase, body, commit) = board.recorded
+    assert erase == (old_commit[0] * SECTOR, b"\xff" * SECTOR)
+    assert body[1][commit[0] : commit[0] + SECTOR] == b"\xff" * SECTOR
+    assert [commit[0] // SECTOR] == commit_sectors(decrypt_partition(board.nvs(), keys))
+    # keys lost: every non-blank old sector is erased first
+    before = board.nvs()
+    (tmp_path / "robot-nvs-keys.bin").unlink()
+    board.recorded.clear()
+    provision_board(board, ProvisionRequest(**creds))  # type: ignore[arg-type]
+    used = [s for s in range(DEFAULT_NVS_SIZE // SECTOR)
+            if before[s * SECTOR : (s + 1) * SECTOR] != b"\xff" * SECTOR]
+    erases = [(o // SECTOR) for o, d in board.recorded if d == b"\xff" * SECTOR]
+    assert erases[: len(used)] == used
