@@ -6,12 +6,15 @@ from __future__ import annotations
 
 import io
 import stat
+import struct
 import subprocess
 import sys
+import zlib
 from pathlib import Path
 
 import espsecure
 import pytest
+from rom_wire import MAC, STUB_ENTRY, Host
 
 from firmware_ref.nvs.encrypted import NvsKeysError, NvsSecurityKeys, parse_keys_partition
 from firmware_ref.nvs.mount import nvs_flash_init, nvs_security_keys
@@ -25,7 +28,9 @@ from firmware_ref.partitions import (
     PartitionTable,
     write_partition_table,
 )
+from rig.rom import protocol as p
 from rig.rom.chip import EFUSE_BASE, ChipRegisters, EfuseBlock, SpiFlashChip
+from rig.rom.protocol import RomLoader
 from rig.sim.efuse import EfuseError, Efuses, KeyPurpose
 from rig.sim.flash import MemoryFlash
 
@@ -153,3 +158,37 @@ def test_a_key_partition_without_the_encrypted_flag_is_refused() -> None:
     efuses.ensure_flash_encryption(lambda n: KEY)
     with pytest.raises(NvsKeysError, match="not flagged encrypted"):
         nvs_security_keys(flash, _Engine(flash, efuses))
+
+
+def _loader_host(efuses: Efuses) -> Host:
+    flash = MemoryFlash()
+    return Host(RomLoader(flash, EfuseBlock(MAC), stub_entries={STUB_ENTRY}, efuses=efuses))
+
+
+def test_rom_and_stub_encrypted_writes_go_through_the_engine() -> None:
+    efuses = Efuses()
+    efuses.ensure_flash_encryption(lambda n: KEY)
+    data = PLAIN[:0x1000]
+    # ROM loader: FLASH_BEGIN with the encrypt word set
+    h = _loader_host(efuses)
+    h.attach()
+    assert h.call(p.FLASH_BEGIN, struct.pack("<IIIII", 0x1000, 1, 0x1000, 0x110000, 1)).ok
+    assert h.call_block(p.FLASH_DATA, 0, data).ok
+    raw = h.loader.flash.read(0x110000, 0x1000)
+    assert raw == efuses.flash_encrypt(0x110000, data) and raw != data
+    # stub: compressed, so the inflated pieces do not fall on 16-byte boundaries
+    s = _loader_host(efuses)
+    s.start_stub()
+    packed = zlib.compress(data, 9)
+    assert s.call(p.FLASH_DEFL_BEGIN,
+                  struct.pack("<IIIII", len(data), 2, 0x400, 0x110000, 1)).ok
+    halves = (packed[: len(packed) // 2 + 3], packed[len(packed) // 2 + 3 :])
+    for seq, part in enumerate(halves):
+        assert s.call_block(p.FLASH_DEFL_DATA, seq, part).ok
+    assert s.call(p.FLASH_DEFL_END, struct.pack("<I", 1)).ok
+    assert s.loader.flash.read(0x110000, 0x1000) == raw
+    # without flash encryption the encrypt word is refused (invalid parameter)
+    plain = _loader_host(Efuses())
+    plain.attach()
+    assert plain.call(p.FLASH_BEGIN,
+                      struct.pack("<IIIII", 0x1000, 1, 0x1000, 0x110000, 1)).code == 0x01
