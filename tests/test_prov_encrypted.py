@@ -209,3 +209,70 @@ def test_dry_run_encrypt_writes_the_image_and_its_keys(tmp_path: Path) -> None:
     layout = read_layout(decrypted_source(Source("x", image), read_keys_file(keys_file))
                          .partition_image)
     assert layout["operators"]["id0"].value == "op-alice"
+
+
+def test_cli_dry_run_encrypt_then_inspect_with_and_without_the_keys(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import json
+
+    from test_prov_cli import run
+
+    image, creds = tmp_path / "nvs.bin", tmp_path / "robot.json"
+    code, out, err = run(capsys, "--dry-run", "--mac", str(MAC), "--image-out", str(image),
+                         "--credentials-out", str(creds), "--encrypt", "--operator", "alice")
+    assert code == 0, err
+    keys_file = tmp_path / "robot-nvs-keys.bin"
+    assert f"NVS keys: {keys_file}" in out
+    secrets = [e.key.hex() for e in load_credentials(creds).identities]
+    # without the key material: only what is in the clear
+    code, out, err = run(capsys, "inspect", str(image), "--json", "--show-secrets")
+    assert code == 0, err
+    doc = json.loads(out)
+    assert doc["encrypted"] is True and doc["entries_written"] > 0
+    assert not any(s in out for s in secrets) and "op-alice" not in out
+    code, out, _ = run(capsys, "inspect", str(image))
+    assert "encrypted NVS" in out and "--nvs-keys" in out
+    # with them: the usual contract, secrets redacted unless asked
+    code, out, err = run(capsys, "inspect", str(image), "--json", "--nvs-keys", str(keys_file))
+    assert code == 0, err
+    doc = json.loads(out)
+    assert doc["operators"]["id0"]["value"] == "op-alice"
+    assert doc["security"]["dtls_psk"]["redacted"] is True
+    code, out, _ = run(capsys, "inspect", str(image), "--json", "--show-secrets",
+                       "--nvs-keys", str(keys_file))
+    assert json.loads(out)["security"]["dtls_psk"]["value"] in secrets
+    # wrong key material: one line, nothing shown
+    (tmp_path / "hmac.bin").write_bytes(b"\x07" * 32)
+    code, out, err = run(capsys, "inspect", str(image), "--hmac-key", str(tmp_path / "hmac.bin"))
+    assert code == 1 and "decrypt none of its entries" in err and len(err.splitlines()) == 1
+    code, _, err = run(capsys, "--dry-run", "--mac", str(MAC), "--image-out",
+                       str(tmp_path / "x.bin"), "--nvs-keys", str(keys_file))
+    assert code == 2 and "--nvs-keys belongs to --encrypt" in err
+
+
+def test_inspect_reads_an_hmac_scheme_image_with_the_efuse_key(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """An image encrypted with the HMAC scheme's keys (the emulated HMAC peripheral derives
+    them from the eFuse key, as the board would) reads with --hmac-key."""
+    import json
+
+    from test_prov_cli import run
+
+    from firmware_ref.nvs.sec_provider import keys_from_hmac
+    from provisioning.flow import plan_fresh
+    from provisioning.image import build_image
+    from rig.sim.efuse import KeyPurpose
+
+    hmac_key = bytes(range(1, 33))
+    efuses = Efuses()
+    efuses.burn_key(3, hmac_key, KeyPurpose.HMAC_UP)
+    layout = plan_fresh(ProvisionRequest(operator_names=("bob",)), MAC, None).layout()
+    image = tmp_path / "nvs.bin"
+    image.write_bytes(build_image(layout, DEFAULT_NVS_SIZE, keys_from_hmac(efuses, 3)))
+    (tmp_path / "hmac.bin").write_bytes(hmac_key)
+    code, out, err = run(capsys, "inspect", str(image), "--json", "--hmac-key",
+                         str(tmp_path / "hmac.bin"))
+    assert code == 0, err
+    assert json.loads(out)["operators"]["id0"]["value"] == "op-bob"
