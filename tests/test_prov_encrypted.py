@@ -20,6 +20,7 @@ from provisioning.encryption import keys_partition_of, read_keys_file
 from provisioning.errors import BoardError, BoardState
 from provisioning.flasher import ProgressFn
 from provisioning.flow import ProvisionRequest, dry_run, provision_board
+from provisioning.identity import MacAddress
 from provisioning.image import read_layout
 from provisioning.inspect import Source, clear_summary, decrypted_source, looks_encrypted
 from rig.sim.efuse import Efuses
@@ -276,3 +277,52 @@ def test_inspect_reads_an_hmac_scheme_image_with_the_efuse_key(
                          str(tmp_path / "hmac.bin"))
     assert code == 0, err
     assert json.loads(out)["operators"]["id0"]["value"] == "op-bob"
+
+
+class MacEncBoard(EncBoard):
+    def __init__(self, mac: str, flash_encryption: bool = True) -> None:
+        super().__init__(flash_encryption)
+        self._mac = MacAddress.parse(mac)
+
+    @property
+    def mac(self) -> MacAddress:
+        return self._mac
+
+
+def test_batch_encrypt_one_dead_mid_write_and_one_without_flash_encryption(
+    tmp_path: Path,
+) -> None:
+    import contextlib
+    from collections.abc import Iterator
+
+    from provisioning import ledger
+    from provisioning.batch import BatchRequest, run_batch
+    from provisioning.flasher import Board
+    from provisioning.flow import SilentReporter
+
+    boards = {f"p{i}": MacEncBoard(f"AA:BB:CC:00:00:{i:02X}", flash_encryption=i != 3)
+              for i in range(4)}
+    boards["p2"].fail_write_after = 3000
+
+    @contextlib.contextmanager
+    def open_board(port: str) -> Iterator[Board]:
+        yield boards[port]
+
+    request = BatchRequest(ports=tuple(boards), template=ProvisionRequest(
+        operator_names=("alice",), encrypt=True), credentials_dir=tmp_path / "creds",
+        ledger=tmp_path / "L.jsonl")
+    rows = {r.port: r for r in run_batch(request, open_board, lambda _p: SilentReporter())}
+    assert [rows[p].ok for p in boards] == [True, True, False, False]
+    assert rows["p2"].result == "FAILED mid-write"
+    assert "flash encryption is not enabled" in rows["p3"].advice
+    boards["p2"].fail_write_after = None
+    again = {r.port: r for r in run_batch(request, open_board, lambda _p: SilentReporter())}
+    assert again["p0"].result == "already done" and again["p2"].ok
+    creds = tmp_path / "creds"
+    nvs_keys = [read_keys_file(creds / f"robot-AABBCC00000{i}-nvs-keys.bin") for i in (0, 1, 2)]
+    assert len({k.eky for k in nvs_keys} | {k.tky for k in nvs_keys}) == 6  # all distinct
+    for i in (0, 1, 2):
+        assert boards[f"p{i}"].boot().provisioned
+        assert stat.S_IMODE((creds / f"robot-AABBCC00000{i}-nvs-keys.bin").stat().st_mode) == 0o600
+    records = ledger.read_records(tmp_path / "L.jsonl")
+    assert len(records) == 3 and all(r["encrypted"] for r in records)
