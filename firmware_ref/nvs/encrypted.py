@@ -10,8 +10,8 @@ NVS) of those 64 bytes; the rest of its 4096 bytes is erased.
 
 Pure bytes in, bytes out, the cipher from the ``cryptography`` package. Only written (or
 erased) entries are decrypted: an empty entry is 0xFF on flash and stays so, as NVS never
-reads it. What is NOT here yet: the HMAC-derived keys, and decrypting on every read inside
-:mod:`firmware_ref.nvs.storage` (this gives the plaintext partition for it to mount).
+reads it. Where the keys come from at boot (the nvs_keys partition or the HMAC peripheral) is
+:mod:`firmware_ref.nvs.sec_provider`; :class:`EncryptedFlash` is what the store mounts.
 """
 
 from __future__ import annotations
