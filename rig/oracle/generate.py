@@ -1,0 +1,277 @@
+"""Generated scenarios: hypothesis draws input sequences, each runs on the target and on the
+shadow, a diverging one is shrunk to a minimal sequence and written out as a plain pytest file.
+
+The draws aim at the edges of the rules (docs/oracle.md): velocities at and around the speed
+limit and the hard cap (and non-finite ones), waits just under, at and over the 500 ms command
+timeout, the 1000 ms watchdog, the 50 ms debounce and the 10 s recovery window, button bounces,
+faults at every point of a recovery, power cycles in any state, authority moving between two
+operators.
+"""
+
+from __future__ import annotations
+
+import math
+import pprint
+import re
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from hypothesis import HealthCheck, Phase, Verbosity, given, settings
+from hypothesis import seed as hypothesis_seed
+from hypothesis import strategies as st
+
+from firmware_ref.config import FirmwareConfig
+from rig.oracle.compare import Divergence, compare
+from rig.oracle.model import OPERATORS, Step, run_reference
+from rig.oracle.targets import ScenarioTarget
+
+# board-time edges (ms) of the timing rules, with a step either side
+EDGE_WAITS_MS = (1.0, 5.0, 9.0, 10.0, 11.0, 20.0, 29.0, 30.0, 31.0, 39.0, 40.0, 49.0, 50.0,
+                 51.0, 60.0, 79.0, 80.0, 81.0, 100.0, 200.0, 399.0, 400.0, 401.0, 499.0, 500.0,
+                 501.0, 599.0, 600.0, 601.0, 799.0, 800.0, 801.0, 999.0, 1000.0, 1001.0,
+                 1499.0, 1500.0, 1501.0, 3000.0, 8999.0, 9000.0, 9001.0, 9999.0, 10000.0,
+                 10001.0, 14999.0, 15000.0, 15001.0, 20000.0)
+EDGE_SPEEDS = (0.0, 0.1, -0.1, 0.5, -0.5, 0.99, 1.0, -1.0, 1.01, 1.19, 1.2, 1.21, -1.21, 2.0,
+               -3.0, 10.0)
+ODD_SPEEDS = (math.inf, -math.inf, math.nan)
+EDGE_LIMITS = (0.0, 0.1, 0.5, 0.999, 1.0, 1.001, 1.19, 1.2, 1.2001, 1.21, 2.0, -0.1)
+EDGE_CURRENTS = (0.0, 1.0, 2.0, 2.6, 2.7, 2.9, 3.0, 3.2, 3.4, 3.6, 4.0, 4.9, 5.0, 5.1, 8.0)
+STALLS_MS = (100.0, 500.0, 799.0, 801.0, 999.0, 1001.0, 1499.0, 1501.0, 3000.0)
+
+who = st.sampled_from(OPERATORS)
+wait_ms = st.one_of(st.sampled_from(EDGE_WAITS_MS),
+                    st.floats(0.0, 2000.0, allow_nan=False).map(lambda x: round(x, 1)))
+speed = st.one_of(st.sampled_from(EDGE_SPEEDS), st.sampled_from(ODD_SPEEDS),
+                  st.floats(-2.0, 2.0, allow_nan=False).map(lambda x: round(x, 3)))
+
+
+def _one(op: str, **args: Any) -> list[Step]:
+    return [{"op": op, **args}]
+
+
+def _flatten(parts: list[list[Step]]) -> list[Step]:
+    return [step for part in parts for step in part]
+
+
+single = st.one_of(
+    st.builds(lambda ms: _one("wait", ms=ms), wait_ms),
+    st.builds(lambda w, vx, vy, wz: _one("cmd", who=w, vx=vx, vy=vy, wz=wz),
+              who, speed, speed, speed),
+    st.builds(lambda w, v: _one("limit", who=w, mps=v), who, st.sampled_from(EDGE_LIMITS)),
+    st.builds(lambda op, w: _one(op, who=w),
+              st.sampled_from(("reset", "confirm", "soft_stop", "release_auth")), who),
+    st.sampled_from((_one("press"), _one("release"), _one("service"), _one("power_cycle"))),
+    st.builds(lambda d, c: _one("nfault", driver=d, cycles=c),
+              st.integers(0, 1), st.sampled_from((1, 2, 3, 4, 5, 50))),
+    st.builds(lambda c, m: _one("relay", channel=c, mode=m),
+              st.integers(0, 1), st.sampled_from(("stuck_open", "stuck_closed", "welded"))),
+    st.builds(lambda c: _one("relay_clear", channel=c), st.integers(0, 1)),
+    st.builds(lambda a: _one("current", amps=a), st.sampled_from(EDGE_CURRENTS)),
+    st.builds(lambda ms: _one("stall", ms=ms), st.sampled_from(STALLS_MS)),
+)
+
+# a command burst then a silence around the command timeout
+burst = st.builds(
+    lambda w, vx, n, gap, silence: _flatten(
+        [[{"op": "cmd", "who": w, "vx": vx, "vy": 0.0, "wz": 0.0}, {"op": "wait", "ms": gap}]
+         for _ in range(n)] + [_one("wait", ms=silence)]),
+    who, st.sampled_from((0.3, 0.8, 1.0, 1.5)), st.integers(1, 4),
+    st.sampled_from((10.0, 100.0, 250.0, 499.0)), wait_ms)
+# button bounces around the debounce, then a held press or a release
+bounce = st.builds(
+    lambda gaps, hold: _flatten(
+        [[{"op": "press"}, {"op": "wait", "ms": g}, {"op": "release"}, {"op": "wait", "ms": 5.0}]
+         for g in gaps] + [[{"op": "press"}, {"op": "wait", "ms": hold}]]),
+    st.lists(st.sampled_from((5.0, 20.0, 29.0, 31.0, 49.0, 51.0, 79.0, 81.0)), max_size=3),
+    st.sampled_from((29.0, 31.0, 49.0, 51.0, 79.0, 81.0, 200.0)))
+# an E-stop and the recovery after it, with a fault, a confirm and a power cycle at some point
+recovery = st.builds(
+    lambda w, after, fault, confirm_at: _flatten([
+        _one("press"), _one("wait", ms=100.0), _one("release"), _one("wait", ms=after),
+        fault, _one("reset", who=w), _one("wait", ms=confirm_at), _one("confirm", who=w),
+        _one("wait", ms=20.0),
+        [{"op": "cmd", "who": w, "vx": 0.5, "vy": 0.0, "wz": 0.0}, {"op": "wait", "ms": 20.0}],
+    ]),
+    who, st.sampled_from((10.0, 100.0, 5000.0, 8999.0, 9001.0, 9999.0, 10001.0, 14999.0,
+                          15001.0)),
+    st.one_of(st.just([]), single), st.sampled_from((0.0, 10.0, 100.0, 1000.0)))
+# relay faults until the latch, with power cycles between them
+relay_latch = st.builds(
+    lambda ch, mode, n, cycle: _flatten(
+        [[{"op": "relay", "channel": ch, "mode": mode}, {"op": "wait", "ms": 100.0},
+          {"op": "relay_clear", "channel": ch}]
+         + ([{"op": "power_cycle"}] if cycle else [{"op": "reset", "who": "A"}])
+         + [{"op": "wait", "ms": 300.0}, {"op": "confirm", "who": "A"}]
+         for _ in range(n)] + [_one("power_cycle"), _one("wait", ms=300.0)]),
+    st.integers(0, 1), st.sampled_from(("stuck_open", "stuck_closed")), st.integers(1, 5),
+    st.booleans())
+# a heavy load held long enough to heat the driver estimate, then let to cool
+thermal = st.builds(
+    lambda amps, hold, cool: _flatten([
+        [{"op": "cmd", "who": "A", "vx": 1.0, "vy": 0.0, "wz": 0.0}],
+        _one("current", amps=amps), _one("wait", ms=hold), _one("current", amps=0.0),
+        _one("wait", ms=cool), _one("reset", who="A"), _one("wait", ms=300.0),
+        _one("confirm", who="A"),
+        [{"op": "cmd", "who": "A", "vx": 1.0, "vy": 0.0, "wz": 0.0}],
+    ]),
+    st.sampled_from((2.7, 2.9, 3.2, 3.4, 3.6, 4.0)),
+    st.sampled_from((5000.0, 20000.0, 40000.0)), st.sampled_from((1000.0, 5000.0, 20000.0)))
+# authority: one operator drives, the other tries, the holder goes idle or releases
+handover = st.builds(
+    lambda idle, release: _flatten([
+        [{"op": "cmd", "who": "A", "vx": 0.2, "vy": 0.0, "wz": 0.0}],
+        [{"op": "cmd", "who": "B", "vx": 0.2, "vy": 0.0, "wz": 0.0}],
+        _one("release_auth", who="A") if release else [],
+        _one("wait", ms=idle),
+        [{"op": "cmd", "who": "B", "vx": 0.2, "vy": 0.0, "wz": 0.0}],
+        [{"op": "cmd", "who": "A", "vx": 0.2, "vy": 0.0, "wz": 0.0}],
+    ]),
+    st.sampled_from((100.0, 19999.0, 20001.0, 29999.0, 30001.0, 39999.0, 40001.0)),
+    st.booleans())
+
+# board time one scenario may wait in all (ms): enough for a thermal heat-up or an authority
+# idle release, short enough that hundreds of scenarios run in minutes
+SCENARIO_BUDGET_MS = 45_000.0
+
+
+def _within_budget(steps: list[Step]) -> list[Step]:
+    """Drop the waits past the budget (hypothesis shrinks the result like any list)."""
+    out: list[Step] = []
+    spent = 0.0
+    for step in steps:
+        if step["op"] in ("wait", "stall"):
+            if spent + float(step["ms"]) > SCENARIO_BUDGET_MS:
+                continue
+            spent += float(step["ms"])
+        out.append(step)
+    return out
+
+
+scenario_parts = st.one_of(single, single, single, burst, bounce, recovery, relay_latch,
+                           thermal, handover)
+scenarios: st.SearchStrategy[list[Step]] = st.lists(
+    scenario_parts, min_size=1, max_size=6).map(lambda parts: _within_budget(_flatten(parts)))
+
+
+@dataclass
+class Found:
+    """A divergence hypothesis found and shrank."""
+
+    divergence: Divergence
+    steps: list[Step]
+    scenarios_needed: int  # scenarios run until the first diverging one
+    test_file: Path | None = None
+
+
+@dataclass
+class RunResult:
+    scenarios: int = 0  # scenarios run (generation and shrinking)
+    steps: int = 0
+    found: list[Found] = field(default_factory=list)
+    seconds: float = 0.0
+
+
+class _Diverged(Exception):
+    def __init__(self, divergence: Divergence) -> None:
+        super().__init__(divergence.summary)
+        self.divergence = divergence
+
+
+def run_scenarios(target: ScenarioTarget, config: FirmwareConfig,
+                  count: int, seed: int, shrink: bool = True) -> RunResult:
+    """Draw up to ``count`` scenarios; stop at the first divergence and shrink it."""
+    result = RunResult()
+    first_at: list[int] = []
+    last_failing: list[list[Step]] = []
+    start = time.monotonic()
+
+    def check(steps: list[Step]) -> None:
+        result.scenarios += 1
+        result.steps += len(steps)
+        target.submit(steps)  # the target's process runs while the shadow runs here
+        shadow = run_reference(steps, config)
+        divergence = compare(shadow, target.collect(), steps, config)
+        if divergence is not None:
+            if not first_at:
+                first_at.append(result.scenarios)
+            last_failing[:] = [steps]  # hypothesis replays the shrunk example last
+            raise _Diverged(divergence)
+
+    phases = (Phase.generate, Phase.shrink) if shrink else (Phase.generate,)
+    test = settings(max_examples=count, database=None, deadline=None, phases=phases,
+                    derandomize=False, suppress_health_check=list(HealthCheck),
+                    report_multiple_bugs=False, verbosity=Verbosity.quiet,
+                    print_blob=False)(given(scenarios)(check))
+    try:
+        hypothesis_seed(seed)(test)()
+    except _Diverged as exc:
+        result.found.append(Found(exc.divergence, last_failing[0],
+                                  first_at[0] if first_at else result.scenarios))
+    result.seconds = time.monotonic() - start
+    return result
+
+
+# -- the pytest file a user can add to suites/ ---------------------------------------------------
+def _literal(value: Any) -> str:
+    if isinstance(value, float):
+        if math.isnan(value):
+            return 'float("nan")'
+        if math.isinf(value):
+            return 'float("inf")' if value > 0 else 'float("-inf")'
+        return repr(value)
+    if isinstance(value, dict):
+        return "{" + ", ".join(f"{k!r}: {_literal(v)}" for k, v in value.items()) + "}"
+    if isinstance(value, list):
+        return "[" + ", ".join(_literal(v) for v in value) + "]"
+    return repr(value)
+
+
+def test_source(found: Found, seed: int, config: FirmwareConfig, name: str) -> str:
+    """A plain pytest test: the shrunk steps, the reference's expected observation, and a run
+    on this project's firmware port that must show the same (compared with the oracle's
+    tolerances)."""
+    expected = run_reference(found.steps, config).to_json()
+    d = found.divergence
+    steps_src = "[\n" + "".join(f"    {_literal(s)},\n" for s in found.steps) + "]"
+    side = "\n".join(f"# {line}"[:99].rstrip() for line in d.side_by_side(44).splitlines())
+    reqs = ", ".join(repr(r) for r in d.requirements)
+    return f'''"""Generated by `rig scenarios --seed {seed}`: a minimal input sequence on which a
+target diverged from the reference model ({", ".join(d.requirements)}).
+
+It replays the steps on this project's firmware port (simulated board, stepped clock) and
+compares with what the reference showed when the test was written.
+"""
+
+# What the run that wrote this test showed:
+{side}
+
+import pytest
+
+from rig.oracle.compare import compare
+from rig.oracle.model import Observation, load_config, run_reference
+
+STEPS = {steps_src}
+
+EXPECTED = Observation.from_json(
+{pprint.pformat(expected, indent=4, width=96, compact=True)}
+)
+
+
+@pytest.mark.req({reqs})
+def test_{name}() -> None:
+    config = load_config()
+    divergence = compare(EXPECTED, run_reference(STEPS, config), STEPS, config)
+    assert divergence is None, divergence.side_by_side()
+'''
+
+
+def write_test(found: Found, seed: int, config: FirmwareConfig, folder: Path, index: int) -> Path:
+    slug = re.sub(r"[^a-z0-9]+", "_", found.divergence.requirement.lower()).strip("_")
+    name = f"scenario_{slug}_seed{seed}_{index}"
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / f"test_{name}.py"
+    path.write_text(test_source(found, seed, config, name))
+    found.test_file = path
+    return path
