@@ -10,6 +10,7 @@ tolerance (m/s); motor duties by the same figure (the drive duty is linear in wh
 
 from __future__ import annotations
 
+import difflib
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -77,14 +78,18 @@ class Divergence:
         return self.requirements[0] if self.requirements else "UNKNOWN"
 
     def side_by_side(self, width: int = 60) -> str:
+        """Both timelines in two columns, equal rows aligned, differing ones marked ``*``."""
         rows = [f"first divergence ({self.kind}) at {self.t_us / 1000:.1f} ms, "
                 f"requirement(s) {', '.join(self.requirements)}: {self.summary}",
-                f"{'shadow (reference)':<{width}} | target"]
-        for i in range(max(len(self.shadow), len(self.target))):
-            left = self.shadow[i] if i < len(self.shadow) else ""
-            right = self.target[i] if i < len(self.target) else ""
-            mark = " " if left == right else "*"
-            rows.append(f"{left:<{width}}{mark}| {right}")
+                f"{'shadow (reference)':<{width}}  | target"]
+        matcher = difflib.SequenceMatcher(a=self.shadow, b=self.target, autojunk=False)
+        for tag, i1, i2, j1, j2 in matcher.get_opcodes():
+            left, right = self.shadow[i1:i2], self.target[j1:j2]
+            for k in range(max(len(left), len(right))):
+                a = left[k] if k < len(left) else ""
+                b = right[k] if k < len(right) else ""
+                mark = " " if tag == "equal" else "*"
+                rows.append(f"{a[:width]:<{width}} {mark}| {b[:width]}")
         return "\n".join(rows)
 
     def to_json(self) -> dict[str, Any]:
@@ -157,7 +162,7 @@ def _compare_transitions(shadow: Observation, target: Observation,
         if a is None or b is None:
             seen = a if a is not None else b
             assert seen is not None
-            who = "target" if a is None else "shadow"
+            who = "shadow" if a is None else "target"
             return seen[0], reqs, (f"the {who} never made transition #{i}: "
                                    f"{seen[1]} -> {seen[2]} ({seen[3]})")
         if a[1:] != b[1:]:
@@ -204,12 +209,13 @@ def _compare_motors(shadow: Observation, target: Observation, steps: list[Step],
         if not _duties_differ(_duty_at(shadow, t + tol), _duty_at(target, t + tol)):
             continue
         stopped_a, stopped_b = not any(a), not any(b)
-        last = _last_cmd_us(shadow, steps, t)
-        if stopped_a != stopped_b and last is not None \
-                and t - last >= config.cmd_vel_timeout_us - 2 * tol:
+        near = [r for side in (shadow, target) for tt, _, _, r in side.transitions
+                if abs(tt - t) <= 2 * tol]
+        if stopped_a != stopped_b and not near and _last_cmd_us(shadow, steps, t) is not None:
+            # one side stopped (or kept driving) with no state change to explain it
             reqs = ["SAFE-CMDVEL-TIMEOUT"]
         elif stopped_a != stopped_b:
-            reason = _last_reason(shadow, t) or ""
+            reason = near[0] if near else _last_reason(shadow, t) or ""
             reqs = list(REASON_REQUIREMENTS.get(reason, ())) or ["SAFE-ESTOP"]
         else:
             reqs = ["SAFE-CLAMP", "SAFE-THERMAL"]

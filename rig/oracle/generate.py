@@ -13,7 +13,9 @@ from __future__ import annotations
 import math
 import pprint
 import re
+import textwrap
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -94,8 +96,7 @@ recovery = st.builds(
         _one("wait", ms=20.0),
         [{"op": "cmd", "who": w, "vx": 0.5, "vy": 0.0, "wz": 0.0}, {"op": "wait", "ms": 20.0}],
     ]),
-    who, st.sampled_from((10.0, 100.0, 5000.0, 8999.0, 9001.0, 9999.0, 10001.0, 14999.0,
-                          15001.0)),
+    who, st.sampled_from((10.0, 100.0, 8999.0, 9001.0, 9999.0, 10001.0, 14999.0, 15001.0)),
     st.one_of(st.just([]), single), st.sampled_from((0.0, 10.0, 100.0, 1000.0)))
 # relay faults until the latch, with power cycles between them
 relay_latch = st.builds(
@@ -116,8 +117,8 @@ thermal = st.builds(
         _one("confirm", who="A"),
         [{"op": "cmd", "who": "A", "vx": 1.0, "vy": 0.0, "wz": 0.0}],
     ]),
-    st.sampled_from((2.7, 2.9, 3.2, 3.4, 3.6, 4.0)),
-    st.sampled_from((5000.0, 20000.0, 40000.0)), st.sampled_from((1000.0, 5000.0, 20000.0)))
+    st.sampled_from((2.7, 2.9, 3.4, 4.0, 4.5, 4.9)),
+    st.sampled_from((3000.0, 6000.0, 12000.0)), st.sampled_from((1000.0, 3000.0, 8000.0)))
 # authority: one operator drives, the other tries, the holder goes idle or releases
 handover = st.builds(
     lambda idle, release: _flatten([
@@ -128,12 +129,14 @@ handover = st.builds(
         [{"op": "cmd", "who": "B", "vx": 0.2, "vy": 0.0, "wz": 0.0}],
         [{"op": "cmd", "who": "A", "vx": 0.2, "vy": 0.0, "wz": 0.0}],
     ]),
-    st.sampled_from((100.0, 19999.0, 20001.0, 29999.0, 30001.0, 39999.0, 40001.0)),
+    st.sampled_from((100.0, 19999.0, 20001.0, 29999.0, 30001.0)),
     st.booleans())
 
 # board time one scenario may wait in all (ms): enough for a thermal heat-up or an authority
 # idle release, short enough that hundreds of scenarios run in minutes
-SCENARIO_BUDGET_MS = 45_000.0
+SCENARIO_BUDGET_MS = 32_000.0
+# runs the shrinker may spend on one diverging scenario
+MAX_SHRINK_ATTEMPTS = 40
 
 
 def _within_budget(steps: list[Step]) -> list[Step]:
@@ -174,43 +177,95 @@ class RunResult:
 
 
 class _Diverged(Exception):
-    def __init__(self, divergence: Divergence) -> None:
+    def __init__(self, divergence: Divergence, steps: list[Step]) -> None:
         super().__init__(divergence.summary)
         self.divergence = divergence
+        self.steps = steps
 
 
-def run_scenarios(target: ScenarioTarget, config: FirmwareConfig,
-                  count: int, seed: int, shrink: bool = True) -> RunResult:
-    """Draw up to ``count`` scenarios; stop at the first divergence and shrink it."""
+def run_scenarios(target: ScenarioTarget, config: FirmwareConfig, count: int, seed: int,
+                  shrink_attempts: int = MAX_SHRINK_ATTEMPTS) -> RunResult:
+    """Draw up to ``count`` scenarios (hypothesis, seeded); stop at the first divergence and
+    shrink it with at most ``shrink_attempts`` further runs."""
     result = RunResult()
-    first_at: list[int] = []
-    last_failing: list[list[Step]] = []
     start = time.monotonic()
 
-    def check(steps: list[Step]) -> None:
+    def diverges(steps: list[Step]) -> Divergence | None:
         result.scenarios += 1
         result.steps += len(steps)
         target.submit(steps)  # the target's process runs while the shadow runs here
         shadow = run_reference(steps, config)
-        divergence = compare(shadow, target.collect(), steps, config)
-        if divergence is not None:
-            if not first_at:
-                first_at.append(result.scenarios)
-            last_failing[:] = [steps]  # hypothesis replays the shrunk example last
-            raise _Diverged(divergence)
+        return compare(shadow, target.collect(), steps, config)
 
-    phases = (Phase.generate, Phase.shrink) if shrink else (Phase.generate,)
-    test = settings(max_examples=count, database=None, deadline=None, phases=phases,
-                    derandomize=False, suppress_health_check=list(HealthCheck),
+    def check(steps: list[Step]) -> None:
+        divergence = diverges(steps)
+        if divergence is not None:
+            raise _Diverged(divergence, steps)
+
+    # hypothesis draws; the shrinking is ours: each attempt is a whole board run, and
+    # hypothesis's own shrinker would spend minutes on a busy runner
+    test = settings(max_examples=count, database=None, deadline=None,
+                    phases=(Phase.generate,), suppress_health_check=list(HealthCheck),
                     report_multiple_bugs=False, verbosity=Verbosity.quiet,
                     print_blob=False)(given(scenarios)(check))
     try:
         hypothesis_seed(seed)(test)()
     except _Diverged as exc:
-        result.found.append(Found(exc.divergence, last_failing[0],
-                                  first_at[0] if first_at else result.scenarios))
+        needed = result.scenarios
+        steps, divergence = shrink(exc.steps, exc.divergence, diverges, shrink_attempts)
+        result.found.append(Found(divergence, steps, needed))
     result.seconds = time.monotonic() - start
     return result
+
+
+def _shorter_waits(steps: list[Step]) -> list[list[Step]]:
+    """Candidates with one long wait cut to the rule edge below it (or halved)."""
+    out = []
+    for i, step in enumerate(steps):
+        if step["op"] == "wait" and float(step["ms"]) > 1.0:
+            ms = float(step["ms"])
+            below = [e for e in EDGE_WAITS_MS if e < ms]
+            shorter = max(below) if below and max(below) > ms / 2 else round(ms / 2, 1)
+            out.append([*steps[:i], {"op": "wait", "ms": shorter}, *steps[i + 1:]])
+    return out
+
+
+def shrink(steps: list[Step], divergence: Divergence,
+           diverges: Callable[[list[Step]], Divergence | None],
+           attempts: int) -> tuple[list[Step], Divergence]:
+    """Greedy delta debugging: drop chunks (halves, quarters, ... single steps), then shorten
+    waits, keeping any candidate that still diverges on the same requirement; at most
+    ``attempts`` runs."""
+    budget = [attempts]
+    wanted = divergence.requirement
+
+    def still(candidate: list[Step]) -> Divergence | None:
+        if budget[0] <= 0 or not candidate:
+            return None
+        budget[0] -= 1
+        found = diverges(candidate)
+        return found if found is not None and found.requirement == wanted else None
+
+    chunk = max(1, len(steps) // 2)
+    while chunk >= 1 and budget[0] > 0:
+        i = 0
+        while i < len(steps) and budget[0] > 0:
+            candidate = steps[:i] + steps[i + chunk:]
+            found = still(candidate)
+            if found is not None:
+                steps, divergence = candidate, found
+            else:
+                i += chunk
+        chunk //= 2
+    progress = True
+    while progress and budget[0] > 0:
+        progress = False
+        for candidate in _shorter_waits(steps):
+            found = still(candidate)
+            if found is not None:
+                steps, divergence, progress = candidate, found, True
+                break
+    return steps, divergence
 
 
 # -- the pytest file a user can add to suites/ ---------------------------------------------------
@@ -235,7 +290,9 @@ def test_source(found: Found, seed: int, config: FirmwareConfig, name: str) -> s
     expected = run_reference(found.steps, config).to_json()
     d = found.divergence
     steps_src = "[\n" + "".join(f"    {_literal(s)},\n" for s in found.steps) + "]"
-    side = "\n".join(f"# {line}"[:99].rstrip() for line in d.side_by_side(44).splitlines())
+    head, *rest = d.side_by_side(44).splitlines()
+    side = "\n".join([*(f"# {line}" for line in textwrap.wrap(head, 96)),
+                      *(f"# {line}"[:99].rstrip() for line in rest)])
     reqs = ", ".join(repr(r) for r in d.requirements)
     return f'''"""Generated by `rig scenarios --seed {seed}`: a minimal input sequence on which a
 target diverged from the reference model ({", ".join(d.requirements)}).
