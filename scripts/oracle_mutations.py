@@ -76,7 +76,7 @@ def run(only: list[str] | None, count: int, seed: int, out: Path) -> list[dict[s
                            summary=f.divergence.summary)
             mark = "FOUND" if result.found else "missed"
             print(f"  [{index + 1}/{len(chosen)}] {mark:6} {m.rule:20} {m.name} "
-                  f"({row['seconds']:.0f} s)", flush=True)
+                  f"({row['seconds']:.0f} s) {json.dumps(row)}", flush=True)
             rows.append(row)
     return rows
 
