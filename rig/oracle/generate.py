@@ -230,6 +230,31 @@ def _shorter_waits(steps: list[Step]) -> list[list[Step]]:
     return out
 
 
+def obs_times(steps: list[Step]) -> list[float]:
+    """Board time (ms) at which each step starts, from the waits and stalls before it
+    (requests, button and faults take no board time)."""
+    times, now = [], 0.0
+    for step in steps:
+        times.append(now)
+        if step["op"] == "wait":
+            now += float(step["ms"])
+    return times
+
+
+def _cut_after(steps: list[Step], divergence: Divergence, times: list[float]) -> list[Step]:
+    t_ms = divergence.t_us / 1000
+    margin_ms = 50.0  # a little past it, so a transition within the tolerance still shows
+    out: list[Step] = []
+    for step, start in zip(steps, times, strict=True):
+        if start > t_ms + margin_ms:
+            break
+        if step["op"] == "wait" and start + float(step["ms"]) > t_ms + margin_ms:
+            out.append({"op": "wait", "ms": round(t_ms + margin_ms - start, 1)})
+            break
+        out.append(step)
+    return out
+
+
 def shrink(steps: list[Step], divergence: Divergence,
            diverges: Callable[[list[Step]], Divergence | None],
            attempts: int) -> tuple[list[Step], Divergence]:
@@ -246,6 +271,12 @@ def shrink(steps: list[Step], divergence: Divergence,
         found = diverges(candidate)
         return found if found is not None and found.requirement == wanted else None
 
+    # nothing after the divergence can have caused it: cut the scenario there first
+    cut = _cut_after(steps, divergence, obs_times(steps))
+    if cut != steps:
+        found = still(cut)
+        if found is not None:
+            steps, divergence = cut, found
     chunk = max(1, len(steps) // 2)
     while chunk >= 1 and budget[0] > 0:
         i = 0
