@@ -154,8 +154,14 @@ def _within_budget(steps: list[Step]) -> list[Step]:
 
 scenario_parts = st.one_of(single, single, single, burst, bounce, recovery, relay_latch,
                            thermal, handover)
-scenarios: st.SearchStrategy[list[Step]] = st.lists(
-    scenario_parts, min_size=1, max_size=6).map(lambda parts: _within_budget(_flatten(parts)))
+# Most scenarios start where the suites do, on a booted board in SAFETY_NORMAL (the relay
+# self-test takes 100 ms); some start at power-on, where a command meets SELF_TEST and a stall
+# meets a watchdog not yet fed.
+SETTLE = [{"op": "wait", "ms": 200.0}]
+settle = st.sampled_from((True, True, True, False)).map(lambda on: list(SETTLE) if on else [])
+scenarios: st.SearchStrategy[list[Step]] = st.builds(
+    lambda head, parts: _within_budget(head + _flatten(parts)),
+    settle, st.lists(scenario_parts, min_size=1, max_size=6))
 
 
 @dataclass
