@@ -101,10 +101,15 @@ def telemetry_until(target: Any, done: Callable[[Telemetry], bool],
     is_stepped = stepped(target)
     deadline = time.monotonic() + timeout_s
     while (left := deadline - time.monotonic()) > 0:
-        message: Telemetry | None = tl.receive(0.0 if is_stepped else min(left, 1.0))
+        message: Telemetry | None = tl.receive(0.0 if is_stepped else min(left, 0.2))
+        if message is None and is_stepped:
+            target.wait(step_ms)
+            continue
+        if not is_stepped:
+            # the board fixture's wait drains the test's DTLS clients: the board sends them
+            # telemetry too, and a socket nobody reads for 30 s drops the next reply
+            target.wait(1)
         if message is None:
-            if is_stepped:
-                target.wait(step_ms)
             continue
         if done(message):
             return TelemetryEdge(before, message)

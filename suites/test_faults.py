@@ -186,24 +186,26 @@ def test_permanent_nfault_blocks_recovery_until_it_clears(board: Any, operator: 
 PROBE_MPS = 0.6  # above the halved limit, and light enough to stay below the 5 A trip
 
 
-def _probe_duty(board: Any, operator: Any) -> tuple[ResultCode, float]:
-    """Ask for 0.6 m/s; (the reply, the largest duty the board's telemetry reports driving):
-    accepted at the full limit, clamped to 0.5 m/s while the thermal warning halves it."""
+def _probe_duty(board: Any, operator: Any) -> tuple[ResultCode, float, float]:
+    """Ask for 0.6 m/s; (the reply, the largest duty and the temperature in the board's next
+    telemetry): accepted at the full limit, clamped to 0.5 m/s while the thermal warning
+    halves it."""
     result = operator.velocity(PROBE_MPS).result
     board.wait(20)
-    return result, max(abs(d) for d in next_telemetry(board).motor_duty)
+    message = next_telemetry(board)
+    return result, max(abs(d) for d in message.motor_duty), message.temperature_c
 
 
 def _full_limit(board: Any, operator: Any) -> None:
-    result, duty = _probe_duty(board, operator)
+    result, duty, temp = _probe_duty(board, operator)
     assert result == ResultCode.ACCEPTED and duty == pytest.approx(duty_for(PROBE_MPS),
-                                                                   abs=0.005), (result, duty)
+                                                                   abs=0.005), (result, duty, temp)
 
 
 def _halved_limit(board: Any, operator: Any) -> None:
-    result, duty = _probe_duty(board, operator)
+    result, duty, temp = _probe_duty(board, operator)
     assert result == ResultCode.CLAMPED and duty == pytest.approx(duty_for(0.5),
-                                                                  abs=0.005), (result, duty)
+                                                                  abs=0.005), (result, duty, temp)
 
 
 @pytest.mark.req("SAFE-THERMAL")
@@ -217,9 +219,14 @@ def test_thermal_ramp_warning_then_critical_then_hysteresis_back(
     # below the 5 A over-current trip even with the motors' own current on top (on a bench:
     # the thermal_critical load step, ~4.1 A)
     faults.current(4.0)
-    # just below the warning the full limit still drives: the threshold is bracketed
-    telemetry_until(board, lambda m: m.temperature_c >= WARNING_C - 1.5, 40.0, step_ms=50)
-    _full_limit(board, operator)
+    # just below the warning the full limit still drives: the threshold is bracketed (on the
+    # real clock further below, as the estimate keeps rising while the probe goes out)
+    below = WARNING_C - (1.5 if stepped(board) else 5.0)
+    telemetry_until(board, lambda m: m.temperature_c >= below, 40.0, step_ms=50)
+    result, duty, temp = _probe_duty(board, operator)
+    assert temp < WARNING_C, f"the probe came too late to bracket the warning ({temp:.2f} C)"
+    assert result == ResultCode.ACCEPTED and duty == pytest.approx(duty_for(PROBE_MPS),
+                                                                   abs=0.005), (result, duty)
     warm = telemetry_until(board, lambda m: m.temperature_c >= WARNING_C, 40.0, step_ms=50)
     t_warn = warm.after.temperature_c
     measure("temperature at the warning", t_warn, WARNING_C, "C", 0.5, "SAFE-THERMAL")
