@@ -30,7 +30,7 @@ from rig.emulator.bench_api import BenchApiError, BenchClient, Dispatcher, encod
 from rig.emulator.faults import BenchActions, FaultInjector
 from rig.errors import UserError
 from rig.links.control_codec import Telemetry as TelemetryMessage
-from rig.links.dtls_client import Credentials, DtlsControlClient, load_credentials
+from rig.links.dtls_client import Credentials, DtlsControlClient, DtlsTimeout, load_credentials
 from rig.links.telemetry import TelemetryListener
 
 READY_KEYS = ("mac", "uart", "rom", "dtls_port", "command_port", "telemetry_port", "control")
@@ -725,9 +725,18 @@ class BoardStrategy:
             self._wait_motors_stopped()
         provisioned = None
         if credentials is not None:
-            with target.dtls_client(credentials, role="operator") as client:
-                client.connect()
-                provisioned = True
+            # a board that has just booted (or a busy host) may take a while to answer its
+            # first handshake: retry within the boot allowance before calling it unprovisioned
+            deadline = time.monotonic() + self.boot_timeout_s
+            while True:
+                try:
+                    with target.dtls_client(credentials, role="operator") as client:
+                        client.connect()
+                    break
+                except DtlsTimeout:
+                    if time.monotonic() > deadline:
+                        raise
+            provisioned = True
             limit = target.telemetry_speed_limit()
             if limit is not None and abs(limit - DEFAULT_SPEED_LIMIT_MPS) > 0.0005:
                 restore_speed_limit(target, credentials)
