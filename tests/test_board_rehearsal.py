@@ -76,6 +76,12 @@ def test_every_suite_against_the_as_board_emulator(as_board: tuple[dict[str, Any
     assert {"test_dtls_handshake_uses_aes_gcm_and_carries_requests",
             "test_telemetry_arrives_on_the_telemetry_port_at_20_hz",
             "test_uros_graph_has_sensor_topics_cmd_vel_and_safety_services"} <= passed
+    # ... and the rules read at the motors by the duty meter and timed on the wall clock
+    assert {"test_dtls_velocity_above_limit_is_clamped_to_it",
+            "test_button_press_estops_after_the_debounce_and_stops_motors",
+            "test_no_confirm_within_10_s_falls_back_to_estopped",
+            "test_dtls_without_credentials_does_not",
+            "test_rosbridge_client_that_stops_publishing_stops_the_robot"} <= passed
     # every skip says what the bench lacks, and the terminal summary lists each one
     for r in skipped:
         assert r["skip_reason"].startswith("Skipped: needs "), r
