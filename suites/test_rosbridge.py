@@ -93,11 +93,14 @@ class Bridge:
         self.until(ready, "the board's graph did not reach the companion")
 
     def cmd_vel(self, vx: float) -> Stopwatch:
-        """One moving /cmd_vel over rosbridge; keeps time moving until the duty meter sees a
-        motor driven, and returns a stopwatch started then (known to one 5 ms step)."""
+        """One moving /cmd_vel over rosbridge; keeps time moving until the direction senses
+        see a motor driven. Returns a stopwatch started then on a stepped target (known to
+        one 5 ms step), at the publish on a board (where seeing it may lag on a busy host;
+        the publish never comes after the board took the command)."""
+        sent = Stopwatch(self.target)
         self.send(op="publish", topic="/cmd_vel", msg={"linear": {"x": vx}})
         self.until(lambda: driven(self.target), "the rosbridge /cmd_vel never moved the motors")
-        return Stopwatch(self.target)
+        return Stopwatch(self.target) if self.target.stepped else sent
 
     def close(self) -> None:
         self.ws.close()
@@ -142,13 +145,19 @@ def _stopped_after(board: Any, watch: Stopwatch) -> float:
     return waited
 
 
+# a board times from the publish: the companion -> agent -> UART transit comes on top
+ROSBRIDGE_TRANSIT_MS = 25.0
+
+
 def _timeout_window(board: Any) -> tuple[float, float]:
     """Where the stop may be seen: the firmware times its 500 ms from receiving the command
-    and acts on a 10 ms tick; the command was seen at the motors up to one tick after it was
-    received (and one 5 ms step later); a board adds what the bench can resolve."""
+    and acts on a 10 ms tick; on a stepped target the command was seen at the motors up to
+    one tick after it was received (and one 5 ms step later); a board adds what the bench
+    can resolve and the transit from the publish."""
     slack = timing_slack_ms(board)
+    transit = 0.0 if board.stepped else ROSBRIDGE_TRANSIT_MS
     return (CMD_VEL_TIMEOUT_MS - CONTROL_PERIOD_MS - 5 - slack,
-            CMD_VEL_TIMEOUT_MS + CONTROL_PERIOD_MS + slack)
+            CMD_VEL_TIMEOUT_MS + CONTROL_PERIOD_MS + slack + transit)
 
 
 @pytest.mark.req("SAFE-CMDVEL-TIMEOUT")
