@@ -10,6 +10,7 @@ import hashlib
 import io
 import json
 import os
+import re
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from importlib import resources
@@ -143,8 +144,32 @@ def build_summary(run_dir: Path) -> RunSummary:
     meta = run_dir / "session.json"
     if meta.exists():
         session = json.loads(meta.read_text())
+    if target:
+        # the target section says how long the run took on the real clock, how much board
+        # time a stepped target went through, and which tests its capabilities ruled out
+        target = {**target, "wall_time_s": session.get("wall_time_s"),
+                  "skipped_for_capability": skipped_for_capability(records)}
     return RunSummary(run_dir.name, target, rows, records, counts, session.get("wall_time_s"),
                       bool(session.get("require_all")), session.get("provenance") or {})
+
+
+_NEEDS = re.compile(r"needs ((?:'[^']+'(?:, )?)+)")
+
+
+def skipped_for_capability(records: list[dict[str, Any]]) -> dict[str, list[str]]:
+    """Node id -> what it skipped for: the capabilities of the plugin's "needs 'x', 'y': ..."
+    reason, or what a fixture's "needs ...: why" names."""
+    out: dict[str, list[str]] = {}
+    for r in records:
+        if r.get("outcome") != "skipped":
+            continue
+        reason = str(r.get("skip_reason") or "")
+        match = _NEEDS.search(reason)
+        if match:
+            out[str(r["nodeid"])] = re.findall(r"'([^']+)'", match.group(1))
+        elif "needs " in reason:  # a fixture's own words: "needs an emulator the plugin starts"
+            out[str(r["nodeid"])] = [reason.split("needs ", 1)[1].split(":", 1)[0].strip()]
+    return out
 
 
 def spec_window(timeline: dict[str, Any], spec_ms: float | None,
@@ -198,6 +223,26 @@ def timeline_svg(timeline: dict[str, Any],
     return svg[svg.find("<svg"):]
 
 
+CHANNEL_SUFFIX = ": motors moved"  # suites/test_channels.py's measurement names
+
+
+def channel_table(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The "who can move the motors" rows: every measurement named ``<channel>: motors
+    moved`` (1 = moved, spec = what the robot's table says), one row per channel tried."""
+    rows = []
+    for rec in records:
+        for m in rec["measurements"]:
+            name = str(m.get("name", ""))
+            if not name.endswith(CHANNEL_SUFFIX):
+                continue
+            moved = bool(m["value"])
+            expected = None if m.get("spec") is None else bool(m["spec"])
+            rows.append({"channel": name.removesuffix(CHANNEL_SUFFIX), "moved": moved,
+                         "expected": expected, "as_expected": expected in (None, moved),
+                         "req": m.get("req"), "nodeid": rec["nodeid"]})
+    return rows
+
+
 def render_html(summary: RunSummary) -> str:
     env = jinja2.Environment(
         loader=jinja2.FunctionLoader(_template), autoescape=True,
@@ -215,6 +260,7 @@ def render_html(summary: RunSummary) -> str:
     failures = [r for r in summary.records if r["outcome"] in ("failed", "error")]
     return env.get_template("report.html.j2").render(
         s=summary, plots=plots, failures=failures, anchor=anchor,
+        channels=channel_table(summary.records),
         plots_of={p["nodeid"]: [q for q in plots if q["nodeid"] == p["nodeid"]] for p in plots},
         generated=datetime.now(UTC).strftime("%Y-%m-%d %H:%M:%S UTC"),
     )
