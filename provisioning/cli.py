@@ -152,14 +152,14 @@ def _summary(result: ProvisionResult, dry: bool) -> str:
     lines = [head, f"identities: robot + {ops} operator(s)"]
     if result.credentials_path is not None:
         lines.append(f"credentials: {result.credentials_path} (mode 0600)")
-    if result.encrypted and not dry and result.keys_path is not None:
-        lines.append(f"NVS encrypted; its keys (for inspect, --rotate): {result.keys_path} "
-                     "(mode 0600)")
     else:
         lines.append(
             "credentials: not exported (no --credentials-out); read them back later with "
             "`provision-keys inspect PORT --show-secrets`"
         )
+    if result.encrypted and not dry and result.keys_path is not None:
+        lines.append(f"NVS encrypted; its keys (for inspect, --rotate): {result.keys_path} "
+                     "(mode 0600)")
     return "\n".join(lines)
 
 

@@ -51,6 +51,9 @@ def test_dry_run_then_inspect_shows_every_value_as_given(
     )  # fmt: skip
     assert code == 0, err
     assert "no port touched" in out
+    # the summary names the file it wrote, and does not also say nothing was exported
+    assert f"credentials: {tmp_path / 'c.json'} (mode 0600)" in out
+    assert "not exported" not in out
     creds = load_credentials(tmp_path / "c.json")
     keys = creds.psk_store()
     assert set(keys) == {"robot-AABBCCDDEEFE", "op-alice", "op-bob", "op-carol"}
