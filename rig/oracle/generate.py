@@ -344,9 +344,9 @@ compares with what the reference showed when the test was written.
 import pytest
 
 from rig.oracle.compare import compare
-from rig.oracle.model import Observation, load_config, run_reference
+from rig.oracle.model import Observation, Step, load_config, run_reference
 
-STEPS = {steps_src}
+STEPS: list[Step] = {steps_src}
 
 EXPECTED = Observation.from_json(
 {pprint.pformat(expected, indent=4, width=96, compact=True)}
