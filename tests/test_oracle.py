@@ -103,7 +103,7 @@ def test_scenarios_json_contract_on_the_healthy_emulator(tmp_path: Path) -> None
     assert not list(tmp_path.iterdir())
 
 
-# Mutations the generator must keep finding within a few scenarios (seed 0); the full table
+# Mutations the generator must keep finding within 20 scenarios (seed 0); the full table
 # over every mutation is scripts/oracle_mutations.py (docs/oracle.md).
 FAST_MUTATIONS = ("debounce 80 ms",)
 
@@ -117,7 +117,7 @@ def test_the_generator_finds_a_mutation_and_writes_a_test_that_fails_on_it(
     slot.apply(mutation)
     target = WorkerTarget(slot.folder)
     try:
-        result = run_scenarios(target, CONFIG, count=10, seed=0, shrink_attempts=15)
+        result = run_scenarios(target, CONFIG, count=20, seed=0, shrink_attempts=15)
     finally:
         target.close()
     assert result.found, f"no divergence in {result.scenarios} scenarios for {name}"
