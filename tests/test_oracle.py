@@ -108,6 +108,7 @@ def test_scenarios_json_contract_on_the_healthy_emulator(tmp_path: Path) -> None
 FAST_MUTATIONS = ("debounce 80 ms",)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", FAST_MUTATIONS)
 def test_the_generator_finds_a_mutation_and_writes_a_test_that_fails_on_it(
         name: str, tmp_path: Path) -> None:
