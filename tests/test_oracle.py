@@ -18,7 +18,7 @@ from click.testing import CliRunner
 from rig.cli import cli
 from rig.oracle.compare import compare
 from rig.oracle.generate import run_scenarios, write_test
-from rig.oracle.model import Observation, StepError, load_config, run_reference
+from rig.oracle.model import Observation, Step, StepError, load_config, run_reference
 from rig.oracle.targets import ScenarioTargetError, WorkerTarget, open_target
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -44,7 +44,7 @@ PRESS = "E-stop button pressed"
 
 
 def test_a_transition_later_than_the_catalogue_tolerance_diverges_naming_its_requirement() -> None:
-    steps = [{"op": "press"}, {"op": "wait", "ms": 100.0}]
+    steps: list[Step] = [{"op": "press"}, {"op": "wait", "ms": 100.0}]
     shadow = _obs([BOOT, (50_000, "SAFETY_SELF_TEST", "SAFETY_ESTOPPED", PRESS)])
     within = _obs([BOOT, (60_000, "SAFETY_SELF_TEST", "SAFETY_ESTOPPED", PRESS)])
     late = _obs([BOOT, (61_000, "SAFETY_SELF_TEST", "SAFETY_ESTOPPED", PRESS)])
@@ -58,7 +58,7 @@ def test_a_transition_later_than_the_catalogue_tolerance_diverges_naming_its_req
 
 
 def test_a_missing_transition_and_a_different_reply_diverge() -> None:
-    steps = [{"op": "press"}, {"op": "wait", "ms": 100.0}]
+    steps: list[Step] = [{"op": "press"}, {"op": "wait", "ms": 100.0}]
     shadow = _obs([BOOT, (50_000, "SAFETY_SELF_TEST", "SAFETY_ESTOPPED", PRESS)])
     divergence = compare(shadow, _obs([BOOT]), steps, CONFIG)
     assert divergence is not None and "target never made transition #1" in divergence.summary
