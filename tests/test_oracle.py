@@ -66,6 +66,13 @@ def test_a_missing_transition_and_a_different_reply_diverge() -> None:
     b = Observation(replies=[(0, 0, "CLAMPED", "SAFETY_NORMAL", 1.0, True)])
     reply = compare(a, b, [{"op": "cmd", "vx": 2.0, "vy": 0.0, "wz": 0.0}], CONFIG)
     assert reply is not None and reply.requirements == ["SAFE-CLAMP"]
+    stopped = Observation(replies=[(1, 0, "ESTOPPED", "SAFETY_ESTOPPED", 1.0, True)],
+                          transitions=[(0, "SAFETY_SELF_TEST", "SAFETY_ESTOPPED",
+                                        "software stop requested")])
+    driven = Observation(replies=[(1, 0, "ACCEPTED", "SAFETY_ESTOPPED", 1.0, True)],
+                         transitions=stopped.transitions)
+    refused = compare(stopped, driven, [{"op": "soft_stop"}, {"op": "cmd"}], CONFIG)
+    assert refused is not None and refused.requirements[0] == "SAFE-ESTOP"
 
 
 def test_the_reference_is_deterministic_and_refuses_bad_steps() -> None:

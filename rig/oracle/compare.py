@@ -190,6 +190,8 @@ def _compare_replies(shadow: Observation, target: Observation
         else:
             reason = _last_reason(shadow, a[1])
             reqs = list(REASON_REQUIREMENTS.get(reason or "", ())) or ["SAFE-ESTOP"]
+            if "SAFETY_ESTOPPED" in (a[3], b[3]) and "SAFE-ESTOP" not in reqs:
+                reqs.insert(0, "SAFE-ESTOP")  # nothing may drive while ESTOPPED, whatever the cause
         return (a[1], reqs, f"reply to request #{a[0]}: shadow {a[2]} {a[3]} "
                             f"limit={a[4]:.4f}, target {b[2]} {b[3]} limit={b[4]:.4f}")
     if len(shadow.replies) != len(target.replies):
