@@ -8,7 +8,7 @@ the shadow stays this checkout's firmware.
 
 Real boards and attached emulators run on the wall clock and take commands only over DTLS;
 a scenario needs a stepped clock and bench inputs at exact board times, so they are refused
-with a clear error (``rig bench --shadow`` is where those get a shadow).
+with a clear error (a shadow beside them during ``rig bench`` is not built yet).
 """
 
 from __future__ import annotations
@@ -130,5 +130,4 @@ def open_target(spec: str, sdkconfig: Path | None = None) -> WorkerTarget:
         return WorkerTarget(tree, sdkconfig, name=spec)
     raise ScenarioTargetError(
         f"--target {spec}: scenarios need a target on a stepped clock with bench inputs "
-        "(emu, or emu-tree:DIR); a real board or an attached emulator can only be shadowed "
-        "during `rig bench --shadow`")
+        "(emu, or emu-tree:DIR); real boards and attached emulators are not supported yet")
