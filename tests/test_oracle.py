@@ -100,6 +100,7 @@ def test_a_worker_reports_a_bad_step_in_one_line_and_a_board_target_is_refused()
         open_target("board:host=10.0.0.2")
 
 
+@pytest.mark.timeout(600)
 def test_scenarios_json_contract_on_the_healthy_emulator(tmp_path: Path) -> None:
     result = CliRunner().invoke(cli, ["scenarios", "--count", "3", "--seed", "7", "--json",
                                       "--out", str(tmp_path)])
@@ -116,6 +117,7 @@ FAST_MUTATIONS = ("debounce 80 ms",)
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(900)  # ~10 s on an idle runner, minutes on a shared 2-core one
 @pytest.mark.parametrize("name", FAST_MUTATIONS)
 def test_the_generator_finds_a_mutation_and_writes_a_test_that_fails_on_it(
         name: str, tmp_path: Path) -> None:
