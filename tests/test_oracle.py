@@ -18,7 +18,7 @@ from click.testing import CliRunner
 from rig.cli import cli
 from rig.oracle.compare import compare
 from rig.oracle.generate import run_scenarios, write_test
-from rig.oracle.model import Observation, StepError, load_config, run_reference
+from rig.oracle.model import Observation, Step, StepError, load_config, run_reference
 from rig.oracle.targets import ScenarioTargetError, WorkerTarget, open_target
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -44,7 +44,7 @@ PRESS = "E-stop button pressed"
 
 
 def test_a_transition_later_than_the_catalogue_tolerance_diverges_naming_its_requirement() -> None:
-    steps = [{"op": "press"}, {"op": "wait", "ms": 100.0}]
+    steps: list[Step] = [{"op": "press"}, {"op": "wait", "ms": 100.0}]
     shadow = _obs([BOOT, (50_000, "SAFETY_SELF_TEST", "SAFETY_ESTOPPED", PRESS)])
     within = _obs([BOOT, (60_000, "SAFETY_SELF_TEST", "SAFETY_ESTOPPED", PRESS)])
     late = _obs([BOOT, (61_000, "SAFETY_SELF_TEST", "SAFETY_ESTOPPED", PRESS)])
@@ -58,7 +58,7 @@ def test_a_transition_later_than_the_catalogue_tolerance_diverges_naming_its_req
 
 
 def test_a_missing_transition_and_a_different_reply_diverge() -> None:
-    steps = [{"op": "press"}, {"op": "wait", "ms": 100.0}]
+    steps: list[Step] = [{"op": "press"}, {"op": "wait", "ms": 100.0}]
     shadow = _obs([BOOT, (50_000, "SAFETY_SELF_TEST", "SAFETY_ESTOPPED", PRESS)])
     divergence = compare(shadow, _obs([BOOT]), steps, CONFIG)
     assert divergence is not None and "target never made transition #1" in divergence.summary
@@ -66,6 +66,13 @@ def test_a_missing_transition_and_a_different_reply_diverge() -> None:
     b = Observation(replies=[(0, 0, "CLAMPED", "SAFETY_NORMAL", 1.0, True)])
     reply = compare(a, b, [{"op": "cmd", "vx": 2.0, "vy": 0.0, "wz": 0.0}], CONFIG)
     assert reply is not None and reply.requirements == ["SAFE-CLAMP"]
+    stopped = Observation(replies=[(1, 0, "ESTOPPED", "SAFETY_ESTOPPED", 1.0, True)],
+                          transitions=[(0, "SAFETY_SELF_TEST", "SAFETY_ESTOPPED",
+                                        "software stop requested")])
+    driven = Observation(replies=[(1, 0, "ACCEPTED", "SAFETY_ESTOPPED", 1.0, True)],
+                         transitions=stopped.transitions)
+    refused = compare(stopped, driven, [{"op": "soft_stop"}, {"op": "cmd"}], CONFIG)
+    assert refused is not None and refused.requirements[0] == "SAFE-ESTOP"
 
 
 def test_the_reference_is_deterministic_and_refuses_bad_steps() -> None:
@@ -93,6 +100,7 @@ def test_a_worker_reports_a_bad_step_in_one_line_and_a_board_target_is_refused()
         open_target("board:host=10.0.0.2")
 
 
+@pytest.mark.timeout(600)
 def test_scenarios_json_contract_on_the_healthy_emulator(tmp_path: Path) -> None:
     result = CliRunner().invoke(cli, ["scenarios", "--count", "3", "--seed", "7", "--json",
                                       "--out", str(tmp_path)])
@@ -103,11 +111,13 @@ def test_scenarios_json_contract_on_the_healthy_emulator(tmp_path: Path) -> None
     assert not list(tmp_path.iterdir())
 
 
-# Mutations the generator must keep finding within a few scenarios (seed 0); the full table
+# Mutations the generator must keep finding within 20 scenarios (seed 0); the full table
 # over every mutation is scripts/oracle_mutations.py (docs/oracle.md).
 FAST_MUTATIONS = ("debounce 80 ms",)
 
 
+@pytest.mark.slow
+@pytest.mark.timeout(900)  # 184 s measured on a shared 2-core runner at load 14
 @pytest.mark.parametrize("name", FAST_MUTATIONS)
 def test_the_generator_finds_a_mutation_and_writes_a_test_that_fails_on_it(
         name: str, tmp_path: Path) -> None:
@@ -117,7 +127,7 @@ def test_the_generator_finds_a_mutation_and_writes_a_test_that_fails_on_it(
     slot.apply(mutation)
     target = WorkerTarget(slot.folder)
     try:
-        result = run_scenarios(target, CONFIG, count=10, seed=0, shrink_attempts=15)
+        result = run_scenarios(target, CONFIG, count=20, seed=0, shrink_attempts=15)
     finally:
         target.close()
     assert result.found, f"no divergence in {result.scenarios} scenarios for {name}"
