@@ -30,6 +30,7 @@ COMMANDS: dict[str, str] = {
     "uros": "rig.commands.uros:uros",
     "wifi": "rig.commands.wifi:wifi",
     "console": "rig.commands.console:console",
+    "lab": "rig.commands.lab:lab",
 }
 
 
