@@ -141,11 +141,24 @@ def skip_share(run: BenchRun) -> float:
 
 
 @click.command("bench")
-@click.option("--target", default="auto", show_default=True,
-              help="auto (rig-bench.toml / $RIG_BENCH, else an ESP32-S3 on USB, else the "
-              "emulator) | emu | emu-attach:READY_FILE | board:uart=...,host=...[,bench=H:P]")
+@click.option("--target", "targets", multiple=True,
+              help="auto (default: rig-bench.toml / $RIG_BENCH, else an ESP32-S3 on USB, else "
+              "the emulator) | emu | emu-attach:READY_FILE | board:uart=...,host=...[,bench=H:P]"
+              " | labgrid:PLACE (repeat it: one place per xdist worker, docs/labgrid.md)")
 @click.option("--credentials", type=click.Path(dir_okay=False, exists=True, path_type=Path),
-              default=None, help="provision-keys credentials JSON of an attached/board target.")
+              multiple=True, help="provision-keys credentials JSON of an attached/board "
+              "target (labgrid: one for all places, or one per --target in order; default: "
+              "the ones provision-keys saved for the board's MAC).")
+@click.option("--coordinator", default=None, metavar="HOST:PORT",
+              help="labgrid coordinator (default: --lg-env's coordinator_address, "
+              "$LG_COORDINATOR, 127.0.0.1:20408).")
+@click.option("--lg-env", default=None, metavar="FILE",
+              help="A labgrid environment file (default $LG_ENV): its imports: and options.")
+@click.option("--place-wait", type=click.FloatRange(0, 86400), default=0.0,
+              show_default=True, help="Seconds to wait for a labgrid place someone else holds.")
+@click.option("--skip-busy", is_flag=True,
+              help="Run on the places that are free, skipping those still held after "
+              "--place-wait (default: a held place fails the run; it is never taken).")
 @click.option("--clock", type=click.Choice(["stepped", "real"]), default="stepped",
               show_default=True, help="Clock of the emulators the suites start (a board "
               "always runs on the real clock).")
@@ -157,7 +170,8 @@ def skip_share(run: BenchRun) -> float:
 @click.option("--allow-skips", is_flag=True,
               help=f"Pass even when more than {MAX_SKIP_SHARE:.0%} of the tests skipped.")
 @click.option("--quiet", is_flag=True, help="No per-test progress, only the summary.")
-def bench(target: str, credentials: Path | None, clock: str, workers: int,
+def bench(targets: tuple[str, ...], credentials: tuple[Path, ...], coordinator: str | None,
+          lg_env: str | None, place_wait: float, skip_busy: bool, clock: str, workers: int,
           reports_dir: Path | None, keyword: str | None, allow_skips: bool,
           quiet: bool) -> None:
     """Run every HIL suite, write reports/<run-id>/ (HTML, JUnit XML, JSON) and print the
@@ -165,21 +179,85 @@ def bench(target: str, credentials: Path | None, clock: str, workers: int,
     fails, or if more than 10% of the tests skipped without --allow-skips."""
     console = Console()
     reports = reports_dir or project_root() / "reports"
-    extra = ("-k", keyword) if keyword else ()
-    if target == "auto":
-        from rig.target import resolve_auto
+    extra: tuple[str, ...] = ("-k", keyword) if keyword else ()
+    targets = targets or ("auto",)
+    if any(t.startswith("labgrid:") for t in targets):
+        from rig.lab.client import HeldPlaces, LabClient, coordinator_address
 
-        choice = resolve_auto()
-        console.print(f"rig bench: --target auto: {choice.reason}", markup=False)
-        target = choice.spec
-    if target.startswith("board:"):
-        clock = "real"  # a board runs on its own wall clock
-        if credentials is None:
-            raise UserError("a board target needs its credentials: pass --credentials FILE "
-                            "(the file provision-keys wrote)")
-    console.print(f"rig bench: suites against {target} ({clock} clock"
-                  f"{f', {workers} workers' if workers else ''})", markup=False)
-    run = run_bench(reports, target, clock, workers, credentials, extra, progress=not quiet)
+        if not all(t.startswith("labgrid:") and t.removeprefix("labgrid:") for t in targets):
+            raise UserError("give every --target as labgrid:PLACE, or one non-labgrid target")
+        if len(credentials) not in (0, 1, len(targets)):
+            raise UserError(f"{len(credentials)} --credentials for {len(targets)} places: give "
+                            "one for all, or one per --target in order")
+        places = [t.removeprefix("labgrid:") for t in targets]
+        client = LabClient(coordinator_address(coordinator, lg_env))
+        with HeldPlaces(client, places, place_wait,
+                        "skip" if skip_busy else "fail") as held:
+            for why in held.skipped.values():
+                console.print(f"rig bench: skipped {why}", markup=False)
+            if not held.locks:
+                raise UserError("every place is held by someone else; nothing ran")
+            run = run_on_places(console, reports, held, places, credentials, extra, quiet)
+    else:
+        if len(targets) > 1:
+            raise UserError("only labgrid:PLACE targets can be given more than once")
+        if len(credentials) > 1:
+            raise UserError("one --credentials for one target")
+        target = targets[0]
+        cred = credentials[0] if credentials else None
+        if target == "auto":
+            from rig.target import resolve_auto
+
+            choice = resolve_auto()
+            console.print(f"rig bench: --target auto: {choice.reason}", markup=False)
+            target = choice.spec
+        if target.startswith("board:"):
+            clock = "real"  # a board runs on its own wall clock
+            if cred is None:
+                raise UserError("a board target needs its credentials: pass --credentials "
+                                "FILE (the file provision-keys wrote)")
+        console.print(f"rig bench: suites against {target} ({clock} clock"
+                      f"{f', {workers} workers' if workers else ''})", markup=False)
+        run = run_bench(reports, target, clock, workers, cred, extra, progress=not quiet)
+    judge(run, console, allow_skips)
+
+
+def run_on_places(console: Console, reports: Path, held: Any, places: list[str],
+                  credentials: tuple[Path, ...], extra: tuple[str, ...],
+                  quiet: bool) -> BenchRun:
+    """The suites spread over the held places: one xdist worker per place (a targets file
+    the plugin reads), one merged report."""
+    import tempfile
+
+    from rig.commands._target import default_credentials
+    from rig.lab.client import board_spec
+
+    infos = held.infos()
+    entries = []
+    for place, info in infos.items():
+        if len(credentials) == 1:
+            cred: Path | None = credentials[0]
+        elif credentials:
+            cred = credentials[places.index(place)]
+        else:
+            cred = default_credentials(info)
+        if cred is None:
+            raise UserError(f"place {place}: no credentials for board {info.mac or '?'}: pass "
+                            "--credentials FILE (the file provision-keys wrote)")
+        entries.append({"place": place, "spec": board_spec(info), "credentials": str(cred)})
+    names = ", ".join(e["place"] for e in entries)
+    console.print(f"rig bench: suites over labgrid places {names} (real clock, "
+                  f"{len(entries)} worker{'s' if len(entries) > 1 else ''})", markup=False)
+    with tempfile.TemporaryDirectory(prefix="rig-lab-") as tmp:
+        pool = Path(tmp) / "targets.json"
+        pool.write_text(json.dumps(entries))
+        return run_bench(reports, entries[0]["spec"], "real",
+                         len(entries) if len(entries) > 1 else 0, None,
+                         (*extra, f"--rig-targets-file={pool}"), progress=not quiet)
+
+
+def judge(run: BenchRun, console: Console, allow_skips: bool) -> None:
+    """Print the summary; raise if a requirement failed or too much skipped."""
     print_summary(run, console)
     failing = [r.id for r in run.summary.requirements if r.verdict in ("FAIL", "NOT RUN")]
     failed = run.summary.counts.get("failed", 0) + run.summary.counts.get("error", 0)

@@ -307,3 +307,13 @@ def held_place(place: str, coordinator: str | None = None, lg_env: str | None = 
     client = LabClient(coordinator_address(coordinator, lg_env))
     with HeldPlaces(client, [place], wait_s) as held:
         yield held.infos()[place]
+
+
+def board_spec(info: ReadyInfo) -> str:
+    """The ``board:...`` string of a resolved place (what ``rig bench`` hands pytest)."""
+    return format_board_spec({
+        "uart": info.uart, "rom": info.rom, "host": info.host, "dtls_port": info.dtls_port,
+        "command_port": info.command_port, "telemetry_port": info.telemetry_port,
+        "bench": info.extra.get("bench"), "faults": info.extra.get("faults"),
+        "mac": info.mac or None, "hooks": bool(info.extra.get("hooks")),
+    })

@@ -44,6 +44,9 @@ def pytest_addoption(parser: pytest.Parser) -> None:
                     help="clock of the emulators the plugin starts (default stepped)")
     group.addoption("--rig-credentials", dest="rig_credentials", default=None,
                     help="provision-keys credentials JSON for emu-attach/board targets")
+    group.addoption("--rig-targets-file", dest="rig_targets_file", default=None,
+                    help="JSON list of {place, spec, credentials}: xdist worker gwN takes entry "
+                    "N (rig bench --target labgrid:A --target labgrid:B writes it)")
     group.addoption("--rig-report-dir", dest="rig_report_dir", default=None,
                     help="write per-test records here and render the report at the end")
     group.addoption("--rig-req", dest="rig_req", action="append", default=[], metavar="ID",
@@ -281,17 +284,22 @@ def rig_target(request: pytest.FixtureRequest, rig_workdir: Path) -> Iterator[An
 
     config = request.config
     spec = str(config.getoption("rig_target"))
+    pooled = pooled_target(config)
+    if pooled is not None:
+        spec = str(pooled["spec"])
     kind, _, rest = spec.partition(":")
     if kind == "emu":
         target = spawn_emulator(config, rig_workdir / "emu")
     elif kind == "emu-attach":
         target = AttachedEmulator.from_file(rest)
     else:
-        path = config.getoption("rig_credentials")
+        path = target_credentials(config)
         target = BoardTarget(parse_board_spec(rest),
                              credentials=load_credentials(path) if path else None)
     part = config.stash[PART_KEY]
     part.target = describe_target(target, spec)
+    if pooled is not None:
+        part.target["place"] = str(pooled["place"])
     try:
         yield target
     finally:
@@ -299,6 +307,30 @@ def rig_target(request: pytest.FixtureRequest, rig_workdir: Path) -> Iterator[An
         log = getattr(target, "log_file", None)
         if log is not None:
             log.close()
+
+
+def pooled_target(config: pytest.Config) -> dict[str, Any] | None:
+    """This worker's entry of --rig-targets-file (one labgrid place per xdist worker)."""
+    path = config.getoption("rig_targets_file")
+    if not path:
+        return None
+    entries = json.loads(Path(path).read_text())
+    worker = _xdist_worker(config)
+    index = int(worker.removeprefix("gw")) if worker.startswith("gw") else 0
+    if index >= len(entries):
+        raise pytest.UsageError(f"--rig-targets-file {path} has {len(entries)} targets, not one "
+                                f"for worker {worker}: run with -n {len(entries)} at most")
+    entry: dict[str, Any] = entries[index]
+    return entry
+
+
+def target_credentials(config: pytest.Config) -> str | None:
+    """The credentials file of this process's target: its pool entry's, else the option."""
+    pooled = pooled_target(config)
+    if pooled is not None and pooled.get("credentials"):
+        return str(pooled["credentials"])
+    path = config.getoption("rig_credentials")
+    return None if path is None else str(path)
 
 
 def describe_target(target: Any, spec: str) -> dict[str, Any]:
@@ -322,11 +354,10 @@ def credentials(request: pytest.FixtureRequest, rig_target: Any, rig_workdir: Pa
     """The provisioned identities (robot, operators) of the target; never printed."""
     from rig.links.dtls_client import load_credentials
 
-    path = request.config.getoption("rig_credentials")
-    if path is None:
-        path = rig_workdir / "emu" / "credentials.json"
-        if not Path(path).exists():
-            pytest.skip("no credentials: pass --rig-credentials FILE for this target")
+    named = target_credentials(request.config)
+    path = Path(named) if named is not None else rig_workdir / "emu" / "credentials.json"
+    if named is None and not path.exists():
+        pytest.skip("no credentials: pass --rig-credentials FILE for this target")
     return load_credentials(path)
 
 

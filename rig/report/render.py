@@ -58,6 +58,8 @@ class RunSummary:
     wall_time_s: float | None = None
     require_all: bool = False
     provenance: dict[str, Any] = field(default_factory=dict)
+    # one entry per board of a run spread over labgrid places (empty for one target)
+    boards: list[dict[str, Any]] = field(default_factory=list)
 
     @property
     def not_run(self) -> list[str]:
@@ -80,6 +82,7 @@ class RunSummary:
             "not_run": self.not_run,
             "provenance": self.provenance,
             "target": self.target,
+            "boards": self.boards,
             "counts": self.counts,
             "wall_time_s": self.wall_time_s,
             "requirements": [r.to_json() for r in self.requirements],
@@ -103,6 +106,32 @@ def load_parts(run_dir: Path) -> tuple[dict[str, Any], list[dict[str, Any]]]:
         records.extend(doc.get("records", []))
     records.sort(key=lambda r: r["nodeid"])
     return target, records
+
+
+def load_boards(run_dir: Path) -> list[dict[str, Any]]:
+    """Per board (a part's target naming a labgrid ``place``): its target, counts and tests;
+    a test whose outcome differs between boards is listed in every board's ``differs``."""
+    boards: dict[str, dict[str, Any]] = {}
+    for part in sorted((run_dir / "parts").glob("part-*.json")):
+        doc = json.loads(part.read_text())
+        target = doc.get("target") or {}
+        place = target.get("place")
+        if not place:
+            continue
+        board = boards.setdefault(str(place), {"place": str(place), "target": target,
+                                               "tests": [], "counts": {}})
+        for r in doc.get("records", []):
+            board["tests"].append({"nodeid": r["nodeid"], "outcome": r["outcome"]})
+            board["counts"][r["outcome"]] = board["counts"].get(r["outcome"], 0) + 1
+    outcomes: dict[str, set[str]] = {}
+    for board in boards.values():
+        board["tests"].sort(key=lambda t: t["nodeid"])
+        for t in board["tests"]:
+            outcomes.setdefault(t["nodeid"], set()).add(t["outcome"])
+    for board in boards.values():
+        board["differs"] = [t["nodeid"] for t in board["tests"]
+                            if len(outcomes[t["nodeid"]]) > 1]
+    return [boards[name] for name in sorted(boards)]
 
 
 def requirement_verdict(outcomes: set[str]) -> str:
@@ -144,7 +173,8 @@ def build_summary(run_dir: Path) -> RunSummary:
     if meta.exists():
         session = json.loads(meta.read_text())
     return RunSummary(run_dir.name, target, rows, records, counts, session.get("wall_time_s"),
-                      bool(session.get("require_all")), session.get("provenance") or {})
+                      bool(session.get("require_all")), session.get("provenance") or {},
+                      load_boards(run_dir))
 
 
 def spec_window(timeline: dict[str, Any], spec_ms: float | None,
