@@ -19,6 +19,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import FrameType
@@ -128,8 +129,9 @@ class DemoLab:
         try:
             self._start_coordinator()
             client = LabClient(self.coordinator)
-            for n in range(1, self.boards + 1):
-                self.placed.append(self._start_board(n))
+            # the boards boot and are provisioned side by side (provisioning is the slow part)
+            with ThreadPoolExecutor(max_workers=self.boards) as pool:
+                self.placed.extend(pool.map(self._start_board, range(1, self.boards + 1)))
             wait_until("the exporters did not register their resources",
                        lambda: self._all_exported(client), START_TIMEOUT_S, self._any_dead)
             known = set(client.places())

@@ -1,0 +1,144 @@
+"""A two-board labgrid lab on this machine (``rig lab demo``), the suites spread over both
+places by ``rig bench``, labgrid refusing a second client, and every place released after the
+run and after a run killed with SIGINT; the lab stops on SIGTERM with status 0, leaving
+nothing running. Real processes and the real clock: one test, so one lab."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import pytest
+import serial
+
+from rig.lab.client import LabClient, held_place
+from rig.target import esptool_chip_name
+
+ROOT = Path(__file__).resolve().parents[1]
+BIN = Path(sys.executable).parent
+PLACES = ["board-1", "board-2"]
+# board-observable suite tests that are not timing figures (a loaded CI host keeps them green;
+# the micro-ROS graph's 10 s deadline through ser2net is not, so the UART is opened below)
+SUBSET = "dtls_handshake or dtls_non_gcm or explicit_release or unknown_identity"
+
+
+def wait_for(what: str, done: Callable[[], bool], timeout_s: float) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not done():
+        assert time.monotonic() < deadline, f"{what} within {timeout_s:g} s"
+        time.sleep(0.5)
+
+
+def ready_line(proc: subprocess.Popen[str], timeout_s: float) -> dict[str, object]:
+    got: list[str] = []
+    assert proc.stdout is not None
+    stdout = proc.stdout
+    thread = threading.Thread(target=lambda: got.append(stdout.readline()), daemon=True)
+    thread.start()
+    thread.join(timeout_s)
+    assert got and got[0].startswith("{"), f"no ready line: {got!r}"
+    doc: dict[str, object] = json.loads(got[0])
+    return doc
+
+
+def leftovers(marks: list[str]) -> list[str]:
+    """Command lines of processes that still name the lab's state dir or its ptys."""
+    found = []
+    for proc in Path("/proc").iterdir():
+        if not proc.name.isdigit() or int(proc.name) == os.getpid():
+            continue
+        try:
+            cmd = (proc / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+        except OSError:
+            continue
+        if any(m in cmd for m in marks):
+            found.append(cmd)
+    return found
+
+
+def bench(coordinator: str, creds: dict[str, str], places: list[str],
+          reports: Path) -> subprocess.Popen[str]:
+    cmd = [str(BIN / "rig"), "bench", "--coordinator", coordinator, "--reports", str(reports),
+           "-k", SUBSET, "--quiet"]
+    for place in places:
+        cmd += ["--target", f"labgrid:{place}", "--credentials", creds[place]]
+    return subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True, start_new_session=True)
+
+
+@pytest.mark.slow
+def test_a_demo_lab_runs_the_suites_over_two_places_and_releases_every_lock(
+        tmp_path: Path) -> None:
+    state = tmp_path / "lab"
+    lab = subprocess.Popen([str(BIN / "rig"), "lab", "demo", "--boards", "2", "--state-dir",
+                            str(state)], cwd=ROOT, stdout=subprocess.PIPE,
+                           stderr=(tmp_path / "lab.err").open("w"), text=True,
+                           start_new_session=True)
+    try:
+        info = ready_line(lab, 300)
+        assert info["places"] == PLACES
+        coordinator = str(info["coordinator"])
+        assert coordinator.startswith("127.0.0.1:")
+        creds = dict(info["credentials"])  # type: ignore[call-overload]
+        client = LabClient(coordinator)
+        intruder = LabClient(coordinator, env={**os.environ, "LG_USERNAME": "intruder"})
+
+        # the suites over both places, one worker each
+        run = bench(coordinator, creds, PLACES, tmp_path / "reports")
+        wait_for("rig bench acquired both places",
+                 lambda: run.poll() is not None
+                 or all(client.acquired_by(p) for p in PLACES), 180)
+        assert run.poll() is None, run.communicate()[0][-3000:]
+        # a second client is refused by labgrid itself while the run holds the place
+        refused = intruder.run("acquire", place="board-1")
+        assert refused.returncode != 0
+        assert "already acquired" in refused.stderr + refused.stdout
+        out = run.communicate(timeout=600)[0]
+        summary = json.loads((tmp_path / "reports" / "latest" / "summary.json").read_text())
+        counts = summary["counts"]
+        assert counts.get("passed", 0) >= 4 and not counts.get("failed") \
+            and not counts.get("error"), out[-3000:]
+        boards = {b["place"]: b for b in summary["boards"]}
+        assert sorted(boards) == PLACES, out[-2000:]
+        assert all(b["tests"] for b in boards.values()), boards
+        html = (tmp_path / "reports" / "latest" / "report.html").read_text()
+        assert 'id="board-board-1"' in html and 'id="board-board-2"' in html
+        assert [client.acquired_by(p) for p in PLACES] == [None, None]
+
+        # a run killed with SIGINT (Ctrl-C to its process group) releases its place
+        run = bench(coordinator, creds, ["board-2"], tmp_path / "reports-int")
+        wait_for("rig bench acquired board-2",
+                 lambda: run.poll() is not None or client.acquired_by("board-2") is not None,
+                 180)
+        assert run.poll() is None, run.communicate()[0][-3000:]
+        os.killpg(run.pid, signal.SIGINT)
+        run.communicate(timeout=120)
+        assert run.returncode != 0
+        assert client.acquired_by("board-2") is None
+
+        # --target labgrid:PLACE resolved: the UART through labgrid's ser2net as RFC 2217 and
+        # the ROM loader, opened by pyserial and esptool as the rig opens them
+        with held_place("board-1", coordinator) as board:
+            assert client.acquired_by("board-1") is not None
+            assert board.uart.startswith("rfc2217://127.0.0.1:")
+            serial.serial_for_url(board.uart, baudrate=921600, timeout=1).close()
+            assert board.rom is not None and esptool_chip_name(board.rom) == "ESP32-S3"
+        assert client.acquired_by("board-1") is None
+    finally:
+        if lab.poll() is None:
+            lab.send_signal(signal.SIGTERM)
+        status = lab.wait(120)
+        if lab.stdout is not None:
+            lab.stdout.close()
+    assert status == 0, (tmp_path / "lab.err").read_text()[-3000:]
+    ptys = [line.split()[-1] for f in state.glob("board-*/exporter.yaml")
+            for line in f.read_text().splitlines() if "/dev/pts/" in line]
+    assert ptys
+    assert leftovers([str(state), *(f"{pty}," for pty in ptys)]) == []
