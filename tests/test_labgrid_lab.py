@@ -19,6 +19,7 @@ import pytest
 import serial
 
 from rig.lab.client import LabClient, held_place
+from rig.lab.demo import ser2net_binary
 from rig.target import esptool_chip_name
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -76,6 +77,8 @@ def bench(coordinator: str, creds: dict[str, str], places: list[str],
 @pytest.mark.slow
 def test_a_demo_lab_runs_the_suites_over_two_places_and_releases_every_lock(
         tmp_path: Path) -> None:
+    if ser2net_binary() is None:
+        pytest.skip("needs Debian's ser2net (apt-get install ser2net; .ci/run installs it)")
     state = tmp_path / "lab"
     lab = subprocess.Popen([str(BIN / "rig"), "lab", "demo", "--boards", "2", "--state-dir",
                             str(state)], cwd=ROOT, stdout=subprocess.PIPE,

@@ -2,7 +2,8 @@
 
 ``emu-attach:READY_FILE`` (a running emulator by its saved JSON ready line) or
 ``board:uart=/dev/ttyUSB0,host=IP[,rom=PORT]...`` (a real board, parsed by
-:func:`rig.target.parse_board_spec`). Commands read ports from the resolved
+:func:`rig.target.parse_board_spec`) or ``labgrid:PLACE`` (a board in a labgrid lab, held
+until the command exits, docs/labgrid.md). Commands read ports from the resolved
 :class:`~rig.target.ReadyInfo`, so nobody copies a port out of the ready line by hand.
 """
 
@@ -19,10 +20,11 @@ from rig.target import AttachedEmulator, ReadyInfo, parse_board_spec
 
 F = TypeVar("F", bound=Callable[..., Any])
 
-TARGET_METAVAR = "emu-attach:FILE|board:uart=..,host=.."
+TARGET_METAVAR = "emu-attach:FILE|board:uart=..,host=..|labgrid:PLACE"
 TARGET_HELP = (
-    "The board to talk to: emu-attach:FILE (FILE holds `rig emulate`'s ready line) or "
-    "board:uart=/dev/ttyUSB0,host=IP[,rom=PORT] (docs/bench-wiring.md)."
+    "The board to talk to: emu-attach:FILE (FILE holds `rig emulate`'s ready line), "
+    "board:uart=/dev/ttyUSB0,host=IP[,rom=PORT] (docs/bench-wiring.md) or labgrid:PLACE "
+    "(acquired until the command exits; $LG_COORDINATOR, docs/labgrid.md)."
 )
 
 
@@ -38,7 +40,13 @@ def resolve_target(spec: str) -> ReadyInfo:
         return AttachedEmulator.from_file(rest).info
     if kind == "board" and sep and rest:
         return parse_board_spec(rest)
-    raise UsageError(f"--target {spec!r}: use emu-attach:READY_FILE or board:uart=...,host=...")
+    if kind == "labgrid" and sep and rest:
+        # held until this command exits ($LG_COORDINATOR / $LG_ENV name the coordinator)
+        from rig.lab.client import hold_for_process
+
+        return hold_for_process(rest)
+    raise UsageError(f"--target {spec!r}: use emu-attach:READY_FILE, board:uart=...,host=... "
+                     "or labgrid:PLACE")
 
 
 def default_credentials(info: ReadyInfo) -> Path | None:

@@ -317,3 +317,18 @@ def board_spec(info: ReadyInfo) -> str:
         "bench": info.extra.get("bench"), "faults": info.extra.get("faults"),
         "mac": info.mac or None, "hooks": bool(info.extra.get("hooks")),
     })
+
+
+def hold_for_process(place: str, coordinator: str | None = None,
+                     lg_env: str | None = None) -> ReadyInfo:
+    """Acquire ``place`` until this process exits (commands that take one ``--target``):
+    released at exit, on Ctrl-C and SIGTERM (SystemExit, then atexit), and on an error here."""
+    client = LabClient(coordinator_address(coordinator, lg_env))
+    held = HeldPlaces(client, [place]).__enter__()
+    try:
+        info = held.infos()[place]
+    except BaseException:
+        held.__exit__()
+        raise
+    atexit.register(held.__exit__)
+    return info

@@ -12,6 +12,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -33,6 +34,14 @@ from rig.target import ReadyInfo
 START_TIMEOUT_S = 90.0
 STOP_TIMEOUT_S = 10.0
 OPERATORS = ("alice", "bob")
+
+
+def ser2net_binary() -> str | None:
+    """Where labgrid's exporter will find ser2net (PATH, else Debian's /usr/sbin)."""
+    found = shutil.which("ser2net")
+    if found is None and os.path.isfile("/usr/sbin/ser2net"):
+        found = "/usr/sbin/ser2net"
+    return found
 
 
 def free_port(host: str = "127.0.0.1") -> int:
@@ -124,6 +133,9 @@ class DemoLab:
     def start(self) -> DemoLab:
         if self.boards < 1:
             raise UserError("--boards must be at least 1")
+        if ser2net_binary() is None:
+            raise UserError("ser2net is not installed (labgrid's exporter serves the boards' "
+                            "serial ports through it): apt-get install ser2net")
         self.state_dir.mkdir(parents=True, exist_ok=True)
         os.chmod(self.state_dir, 0o700)
         try:
