@@ -112,6 +112,24 @@ def test_a_held_place_is_waited_for_up_to_the_timeout_never_taken() -> None:
     assert not lock.held and ("release", "a") not in client.calls
 
 
+class InterruptedClient(FakeClient):
+    """Ctrl-C lands while labgrid-client acquires, after the coordinator gave us the place."""
+
+    def try_acquire(self, place: str) -> str | None:
+        self.calls.append(("acquire", place))
+        raise KeyboardInterrupt
+
+    def acquired_by(self, place: str) -> str | None:
+        return self.identity()
+
+
+def test_ctrl_c_during_acquire_gives_back_a_place_the_coordinator_gave_us() -> None:
+    client = InterruptedClient({})
+    with pytest.raises(KeyboardInterrupt):
+        PlaceLock(client, "a").acquire()
+    assert client.calls == [("acquire", "a"), ("release", "a")]
+
+
 def test_held_places_skip_a_busy_one_and_release_the_rest_on_an_exception() -> None:
     client = FakeClient({"b": 100})
     with pytest.raises(RuntimeError), HeldPlaces(client, ["a", "b", "c"], 0.0, "skip") as held:

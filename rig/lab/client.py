@@ -113,6 +113,14 @@ class LabClient:
                            f"{f' (place {place})' if place else ''}: {last_line(proc)}")
         return proc.stdout
 
+    def identity(self) -> str:
+        """``host/user`` as labgrid-client reports the holder ($LG_HOSTNAME, $LG_USERNAME)."""
+        import getpass
+        import socket
+
+        return (f"{self.env.get('LG_HOSTNAME') or socket.gethostname()}/"
+                f"{self.env.get('LG_USERNAME') or getpass.getuser()}")
+
     def places(self) -> list[str]:
         return [line.strip() for line in self.check("places").splitlines() if line.strip()]
 
@@ -222,7 +230,15 @@ class PlaceLock:
         """Acquire, waiting up to ``wait_s`` while someone else holds it (then PlaceBusy)."""
         deadline = clock() + wait_s
         while True:
-            why = self.client.try_acquire(self.place)
+            try:
+                why = self.client.try_acquire(self.place)
+            except BaseException:
+                # Ctrl-C (or a timeout) mid-acquire: the coordinator may have given us the
+                # place before labgrid-client died; if it is ours, give it back
+                with contextlib.suppress(Exception):
+                    if self.client.acquired_by(self.place) == self.client.identity():
+                        self.client.release(self.place)
+                raise
             if why is None:
                 self.held = True
                 self._atexit = self.release
