@@ -159,3 +159,32 @@ def test_the_report_has_a_section_per_board_and_flags_a_test_that_differs(tmp_pa
     assert boards[0]["counts"] == {"passed": 2}
     assert boards[1]["counts"] == {"failed": 1, "passed": 1}
     assert boards[0]["differs"] == boards[1]["differs"] == ["s.py::t_same"]
+
+
+def test_rig_lab_exporter_config_writes_the_yaml_and_refuses_a_bad_target(
+        tmp_path: Path) -> None:
+    from click.testing import CliRunner
+
+    from rig.commands.lab import lab
+    from rig.errors import UsageError
+
+    out = tmp_path / "exporter.yaml"
+    result = CliRunner().invoke(lab, ["exporter-config", "--target", f"board:{SPEC}",
+                                      "--place", "bench-7", "-o", str(out)])
+    assert result.exit_code == 0, result.output
+    assert yaml.safe_load(out.read_text())["bench-7"]["network"]["cls"] == "RigBoardNetwork"
+    result = CliRunner().invoke(lab, ["exporter-config", "--target", "emu"])
+    assert isinstance(result.exception, UsageError)
+
+
+def test_rig_bench_takes_several_targets_only_as_labgrid_places() -> None:
+    from click.testing import CliRunner
+
+    from rig.commands.bench import bench
+    from rig.errors import UserError
+
+    result = CliRunner().invoke(bench, ["--target", "labgrid:a", "--target", "emu"])
+    assert isinstance(result.exception, UserError)
+    assert "labgrid:PLACE" in str(result.exception)
+    result = CliRunner().invoke(bench, ["--target", "emu", "--target", "emu"])
+    assert isinstance(result.exception, UserError)
