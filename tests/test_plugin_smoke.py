@@ -20,7 +20,8 @@ WIFI_PASSWORD = "smoke-test-wifi-pass-913"
 
 
 def _pytest(*args: str, cwd: Path = ROOT) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "pytest", "-p", "no:cacheprovider", *args],
+    return subprocess.run([sys.executable, "-m", "pytest", "-p", "no:cacheprovider",
+                           "-p", "no:labgrid", *args],
                           cwd=cwd, capture_output=True, text=True, timeout=240)
 
 

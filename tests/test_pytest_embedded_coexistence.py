@@ -15,7 +15,8 @@ def test_suites_collect_with_pytest_embedded_loaded() -> None:
     # a dev dependency: missing means the environment is wrong, not that the test may skip
     assert importlib.util.find_spec("pytest_embedded") is not None, "pip install -e '.[dev]'"
     run = subprocess.run(
-        [sys.executable, "-m", "pytest", "-p", "no:cacheprovider", "-p", "pytest_embedded",
+        [sys.executable, "-m", "pytest", "-p", "no:cacheprovider",
+         "-p", "no:labgrid", "-p", "pytest_embedded",
          "--collect-only", "-q", "--rig-target=emu", "--rig-clock=stepped",
          "--embedded-services=esp", "--rootdir", str(ROOT), str(ROOT / "suites")],
         cwd=ROOT, capture_output=True, text=True, timeout=300,
@@ -28,7 +29,8 @@ def test_suites_collect_with_pytest_embedded_loaded() -> None:
 
 def test_the_board_fixture_is_ours_and_target_is_left_to_pytest_embedded() -> None:
     run = subprocess.run(
-        [sys.executable, "-m", "pytest", "-p", "no:cacheprovider", "-p", "pytest_embedded",
+        [sys.executable, "-m", "pytest", "-p", "no:cacheprovider",
+         "-p", "no:labgrid", "-p", "pytest_embedded",
          "--fixtures", "-q", "--rootdir", str(ROOT), str(ROOT / "suites" / "test_clamp.py")],
         cwd=ROOT, capture_output=True, text=True, timeout=300,
     )

@@ -34,7 +34,8 @@ def test_a_failing_test_keeps_its_logs_linked_from_the_report(tmp_path: Path) ->
     (tmp_path / "test_fail.py").write_text(FAILING)
     report = tmp_path / "report"
     run = subprocess.run(
-        [sys.executable, "-m", "pytest", "-p", "no:cacheprovider", "-p", "no:xdist",
+        [sys.executable, "-m", "pytest", "-p", "no:cacheprovider",
+         "-p", "no:labgrid", "-p", "no:xdist",
          "--rootdir", str(tmp_path), "test_fail.py", "--rig-target=emu",
          f"--rig-report-dir={report}"],
         cwd=tmp_path, capture_output=True, text=True, timeout=280)

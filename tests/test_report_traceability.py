@@ -36,6 +36,7 @@ def test_clamp(measure):
 def _pytest(tmp: Path, *args: str) -> subprocess.CompletedProcess[str]:
     (tmp / "test_rules.py").write_text(TESTS)
     return subprocess.run([sys.executable, "-m", "pytest", "-p", "no:cacheprovider",
+                           "-p", "no:labgrid",
                            "--rootdir", str(tmp), "test_rules.py", *args], cwd=tmp,
                           capture_output=True, text=True, timeout=180)
 

@@ -26,6 +26,7 @@ unit = "ms"
 
 def _pytest(tmp: Path, *args: str) -> subprocess.CompletedProcess[str]:
     return subprocess.run([sys.executable, "-m", "pytest", "-p", "no:cacheprovider",
+                           "-p", "no:labgrid",
                            "--rootdir", str(tmp), *args], cwd=tmp, capture_output=True,
                           text=True, timeout=120)
 
