@@ -31,6 +31,7 @@ COMMANDS: dict[str, str] = {
     "wifi": "rig.commands.wifi:wifi",
     "console": "rig.commands.console:console",
     "lab": "rig.commands.lab:lab",
+    "scenarios": "rig.commands.scenarios:scenarios",
 }
 
 

@@ -58,6 +58,7 @@ def run_bench(
     suites: Path | None = None,
     progress: bool = True,
     env: dict[str, str] | None = None,
+    require_all: bool = True,
 ) -> BenchRun:
     """Run the suites in a pytest subprocess (so xdist and emulators stay apart from us)."""
     root = project_root()
@@ -70,7 +71,9 @@ def run_bench(
     cmd = [sys.executable, "-m", "pytest", str(suites), "-p", "no:cacheprovider",
            f"--rig-target={target}", f"--rig-clock={clock}", f"--rig-report-dir={run_dir}",
            f"--junitxml={run_dir / 'junit.xml'}", "-o", "junit_family=xunit2",
-           "--rootdir", str(root), "-q", "-rfEs", "--require-all"]
+           "--rootdir", str(root), "-q", "-rfEs"]
+    if require_all:
+        cmd += ["--require-all"]
     if credentials is not None:
         cmd += [f"--rig-credentials={credentials}"]
     if workers:
@@ -94,6 +97,76 @@ def run_bench(
     update_latest(reports_dir, run_dir)
     # one wall time, the report's (the plugin's session); ours only if pytest wrote none
     return BenchRun(run_dir, summary, summary.wall_time_s or wall, proc.returncode)
+
+
+# the suites' operators (rig.pytest_plugin.DEFAULT_OPERATORS), the default of --operator
+DEFAULT_OPERATORS = ("alice", "bob")
+# how long a board may take after provision-keys to answer a DTLS handshake with the new keys
+# (it reboots into them: boot, relay self-test, Wi-Fi join), generous for a busy bench
+PROVISIONED_DEADLINE_S = 60.0
+
+
+def provision_board(spec: str, credentials_out: Path,
+                    operators: tuple[str, ...] = DEFAULT_OPERATORS,
+                    deadline_s: float = PROVISIONED_DEADLINE_S) -> float:
+    """Provision a ``board:...`` target through its ROM port with the real provision-keys,
+    as the plugin does for the emulators it starts (new robot key, these operators, the
+    board's host and DTLS port recorded), writing the credentials file (0600); then wait
+    until the board answers a DTLS handshake with the new keys. Returns the wall time."""
+    from rig.links.dtls_client import DtlsLinkError, load_credentials
+    from rig.target import TargetError, parse_board_spec
+
+    kind, _, rest = spec.partition(":")
+    if kind != "board":
+        raise UserError(f"--provision is for a board target (board:...), not {spec!r}; the "
+                        "emulators the suites start are provisioned anyway")
+    info = parse_board_spec(rest)
+    if not info.rom:
+        raise UserError("--provision goes through the board's ROM loader port: add rom=PORT "
+                        "to the board target")
+    tool = Path(sys.executable).parent / "provision-keys"
+    cmd = [str(tool) if tool.exists() else "provision-keys", "--port", info.rom,
+           "--credentials-out", str(credentials_out), "--force", "--host", info.host,
+           "--dtls-port", str(info.dtls_port), "-q"]
+    for name in operators:
+        cmd += ["--operator", name]
+    start = time.monotonic()
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, check=False)
+    if proc.returncode != 0:
+        # provision-keys never prints a key; its last lines say what went wrong
+        raise UserError(f"provision-keys failed on {info.rom} (exit {proc.returncode}): "
+                        f"{proc.stderr.strip()[-300:] or proc.stdout.strip()[-300:]}")
+    os.chmod(credentials_out, 0o600)
+    credentials = load_credentials(credentials_out)
+    target_deadline = time.monotonic() + deadline_s
+    last = "no attempt"
+    from rig.target import BoardTarget
+
+    board = BoardTarget(info, credentials=credentials)
+    try:
+        while True:
+            try:
+                with board.dtls_client(credentials, role="operator", timeout_s=2.0) as client:
+                    client.connect()
+                break
+            except (DtlsLinkError, OSError) as exc:
+                last = f"{type(exc).__name__}: {exc}"[:200]
+            if time.monotonic() > target_deadline:
+                raise TargetError(
+                    f"the board did not answer a DTLS handshake with the new keys within "
+                    f"{deadline_s:g} s of provision-keys ({last}); is it on {info.host}?")
+            time.sleep(0.5)
+    finally:
+        board.close()
+    return time.monotonic() - start
+
+
+def private_credentials_path() -> Path:
+    """Where --provision writes the credentials when not told: a fresh 0700 directory."""
+    import tempfile
+
+    folder = Path(tempfile.mkdtemp(prefix="rig-bench-credentials-"))
+    return folder / "credentials.json"
 
 
 def format_measurement(m: dict[str, Any]) -> str:
@@ -120,7 +193,9 @@ def print_summary(run: BenchRun, console: Console) -> None:
                       figures[:90])
     console.print(table)
     counts = ", ".join(f"{v} {k}" for k, v in sorted(run.summary.counts.items()))
-    console.print(f"tests: {counts}; wall time {run.wall_time_s:.1f} s")
+    board_time = run.summary.target.get("board_time_s")
+    stepped = f"; simulated board time {board_time:.1f} s" if board_time is not None else ""
+    console.print(f"tests: {counts}; wall time {run.wall_time_s:.1f} s (real clock){stepped}")
     skips = skipped_tests(run)
     if skips:
         console.print(f"skipped ({len(skips)}):", markup=False)
@@ -170,10 +245,20 @@ def skip_share(run: BenchRun) -> float:
 @click.option("--allow-skips", is_flag=True,
               help=f"Pass even when more than {MAX_SKIP_SHARE:.0%} of the tests skipped.")
 @click.option("--quiet", is_flag=True, help="No per-test progress, only the summary.")
+@click.option("--provision", is_flag=True,
+              help="First provision the board target through its ROM port with provision-keys "
+              "(new keys; --operator names), then run the suites with the credentials it wrote.")
+@click.option("--operator", "operators", multiple=True, metavar="NAME",
+              help="An operator for --provision (repeatable; default: alice and bob, the "
+              "suites' two operators).")
+@click.option("--credentials-out", type=click.Path(dir_okay=False, path_type=Path),
+              default=None, help="Where --provision writes the credentials (0600; default: a "
+              "new private directory, printed).")
 def bench(targets: tuple[str, ...], credentials: tuple[Path, ...], coordinator: str | None,
           lg_env: str | None, place_wait: float, skip_busy: bool, clock: str, workers: int,
           reports_dir: Path | None, keyword: str | None, allow_skips: bool,
-          quiet: bool) -> None:
+          quiet: bool, provision: bool, operators: tuple[str, ...],
+          credentials_out: Path | None) -> None:
     """Run every HIL suite, write reports/<run-id>/ (HTML, JUnit XML, JSON) and print the
     verdict per requirement and every skip with its reason; exits non-zero if any requirement
     fails, or if more than 10% of the tests skipped without --allow-skips."""
@@ -181,11 +266,16 @@ def bench(targets: tuple[str, ...], credentials: tuple[Path, ...], coordinator: 
     reports = reports_dir or project_root() / "reports"
     extra: tuple[str, ...] = ("-k", keyword) if keyword else ()
     targets = targets or ("auto",)
+    if (operators or credentials_out) and not provision:
+        raise UserError("--operator and --credentials-out go with --provision")
     if any(t.startswith("labgrid:") for t in targets):
         from rig.lab.client import HeldPlaces, LabClient, coordinator_address
 
         if not all(t.startswith("labgrid:") and t.removeprefix("labgrid:") for t in targets):
             raise UserError("give every --target as labgrid:PLACE, or one non-labgrid target")
+        if provision:
+            raise UserError("--provision is for one board: target; provision a lab's boards "
+                            "before the run (docs/labgrid.md)")
         if len(credentials) not in (0, 1, len(targets)):
             raise UserError(f"{len(credentials)} --credentials for {len(targets)} places: give "
                             "one for all, or one per --target in order")
@@ -197,34 +287,49 @@ def bench(targets: tuple[str, ...], credentials: tuple[Path, ...], coordinator: 
                 console.print(f"rig bench: skipped {why}", markup=False)
             if not held.locks:
                 raise UserError("every place is held by someone else; nothing ran")
-            run = run_on_places(console, reports, held, places, credentials, extra, quiet)
-    else:
-        if len(targets) > 1:
-            raise UserError("only labgrid:PLACE targets can be given more than once")
-        if len(credentials) > 1:
-            raise UserError("one --credentials for one target")
-        target = targets[0]
-        cred = credentials[0] if credentials else None
-        if target == "auto":
-            from rig.target import resolve_auto
+            run = run_on_places(console, reports, held, places, credentials, extra, quiet,
+                                require_all=keyword is None)
+        judge(run, console, allow_skips, keyword)
+        return
+    if len(targets) > 1:
+        raise UserError("only labgrid:PLACE targets can be given more than once")
+    if len(credentials) > 1:
+        raise UserError("one --credentials for one target")
+    target = targets[0]
+    cred = credentials[0] if credentials else None
+    if target == "auto":
+        from rig.target import resolve_auto
 
-            choice = resolve_auto()
-            console.print(f"rig bench: --target auto: {choice.reason}", markup=False)
-            target = choice.spec
-        if target.startswith("board:"):
-            clock = "real"  # a board runs on its own wall clock
-            if cred is None:
-                raise UserError("a board target needs its credentials: pass --credentials "
-                                "FILE (the file provision-keys wrote)")
-        console.print(f"rig bench: suites against {target} ({clock} clock"
-                      f"{f', {workers} workers' if workers else ''})", markup=False)
-        run = run_bench(reports, target, clock, workers, cred, extra, progress=not quiet)
-    judge(run, console, allow_skips)
+        choice = resolve_auto()
+        console.print(f"rig bench: --target auto: {choice.reason}", markup=False)
+        target = choice.spec
+    if provision:
+        if cred is not None:
+            raise UserError("give either --credentials FILE or --provision (which writes new "
+                            "ones), not both")
+        out = credentials_out or private_credentials_path()
+        took = provision_board(target, out, operators or DEFAULT_OPERATORS)
+        # soft_wrap: a path is not broken across lines (it is copied to --credentials later)
+        console.print(f"rig bench: provisioned the board in {took:.1f} s; credentials in "
+                      f"{out}", markup=False, soft_wrap=True)
+        cred = out
+    if target.startswith("board:"):
+        clock = "real"  # a board runs on its own wall clock
+        if cred is None:
+            raise UserError("a board target needs its credentials: pass --credentials FILE "
+                            "(the file provision-keys wrote), or --provision")
+    console.print(f"rig bench: suites against {target} ({clock} clock"
+                  f"{f', {workers} workers' if workers else ''})", markup=False)
+    # a -k selection runs some rules by choice: those it leaves out are NOT RUN, said, and
+    # not a failure (the full run proves every rule: --require-all)
+    run = run_bench(reports, target, clock, workers, cred, extra, progress=not quiet,
+                    require_all=keyword is None)
+    judge(run, console, allow_skips, keyword)
 
 
 def run_on_places(console: Console, reports: Path, held: Any, places: list[str],
                   credentials: tuple[Path, ...], extra: tuple[str, ...],
-                  quiet: bool) -> BenchRun:
+                  quiet: bool, require_all: bool = True) -> BenchRun:
     """The suites spread over the held places: one xdist worker per place (a targets file
     the plugin reads), one merged report."""
     import tempfile
@@ -253,13 +358,19 @@ def run_on_places(console: Console, reports: Path, held: Any, places: list[str],
         pool.write_text(json.dumps(entries))
         return run_bench(reports, entries[0]["spec"], "real",
                          len(entries) if len(entries) > 1 else 0, None,
-                         (*extra, f"--rig-targets-file={pool}"), progress=not quiet)
+                         (*extra, f"--rig-targets-file={pool}"), progress=not quiet,
+                         require_all=require_all)
 
 
-def judge(run: BenchRun, console: Console, allow_skips: bool) -> None:
+def judge(run: BenchRun, console: Console, allow_skips: bool, keyword: str | None) -> None:
     """Print the summary; raise if a requirement failed or too much skipped."""
     print_summary(run, console)
-    failing = [r.id for r in run.summary.requirements if r.verdict in ("FAIL", "NOT RUN")]
+    selected = keyword is not None
+    unproven = ("FAIL",) if selected else ("FAIL", "NOT RUN")
+    failing = [r.id for r in run.summary.requirements if r.verdict in unproven]
+    if selected and run.summary.not_run:
+        console.print(f"rig bench: not run by -k {keyword!r}: {', '.join(run.summary.not_run)}",
+                      markup=False)
     failed = run.summary.counts.get("failed", 0) + run.summary.counts.get("error", 0)
     if failed or failing:
         raise BenchFailed(
@@ -267,7 +378,7 @@ def judge(run: BenchRun, console: Console, allow_skips: bool) -> None:
             f"{failed}; see {run.run_dir / 'report.html'}"
         )
     share = skip_share(run)
-    partial = [r.id for r in run.summary.requirements if r.verdict != "PASS"]
+    partial = [r.id for r in run.summary.requirements if r.verdict not in ("PASS", "NOT RUN")]
     if share > MAX_SKIP_SHARE:
         msg = (f"{share:.0%} of the suite tests skipped (more than {MAX_SKIP_SHARE:.0%}): "
                f"the run proves too little; the reasons are listed above")
