@@ -216,11 +216,24 @@ def skip_share(run: BenchRun) -> float:
 
 
 @click.command("bench")
-@click.option("--target", default="auto", show_default=True,
-              help="auto (rig-bench.toml / $RIG_BENCH, else an ESP32-S3 on USB, else the "
-              "emulator) | emu | emu-attach:READY_FILE | board:uart=...,host=...[,bench=H:P]")
+@click.option("--target", "targets", multiple=True,
+              help="auto (default: rig-bench.toml / $RIG_BENCH, else an ESP32-S3 on USB, else "
+              "the emulator) | emu | emu-attach:READY_FILE | board:uart=...,host=...[,bench=H:P]"
+              " | labgrid:PLACE (repeat it: one place per xdist worker, docs/labgrid.md)")
 @click.option("--credentials", type=click.Path(dir_okay=False, exists=True, path_type=Path),
-              default=None, help="provision-keys credentials JSON of an attached/board target.")
+              multiple=True, help="provision-keys credentials JSON of an attached/board "
+              "target (labgrid: one for all places, or one per --target in order; default: "
+              "the ones provision-keys saved for the board's MAC).")
+@click.option("--coordinator", default=None, metavar="HOST:PORT",
+              help="labgrid coordinator (default: --lg-env's coordinator_address, "
+              "$LG_COORDINATOR, 127.0.0.1:20408).")
+@click.option("--lg-env", default=None, metavar="FILE",
+              help="A labgrid environment file (default $LG_ENV): its imports: and options.")
+@click.option("--place-wait", type=click.FloatRange(0, 86400), default=0.0,
+              show_default=True, help="Seconds to wait for a labgrid place someone else holds.")
+@click.option("--skip-busy", is_flag=True,
+              help="Run on the places that are free, skipping those still held after "
+              "--place-wait (default: a held place fails the run; it is never taken).")
 @click.option("--clock", type=click.Choice(["stepped", "real"]), default="stepped",
               show_default=True, help="Clock of the emulators the suites start (a board "
               "always runs on the real clock).")
@@ -241,7 +254,8 @@ def skip_share(run: BenchRun) -> float:
 @click.option("--credentials-out", type=click.Path(dir_okay=False, path_type=Path),
               default=None, help="Where --provision writes the credentials (0600; default: a "
               "new private directory, printed).")
-def bench(target: str, credentials: Path | None, clock: str, workers: int,
+def bench(targets: tuple[str, ...], credentials: tuple[Path, ...], coordinator: str | None,
+          lg_env: str | None, place_wait: float, skip_busy: bool, clock: str, workers: int,
           reports_dir: Path | None, keyword: str | None, allow_skips: bool,
           quiet: bool, provision: bool, operators: tuple[str, ...],
           credentials_out: Path | None) -> None:
@@ -250,17 +264,47 @@ def bench(target: str, credentials: Path | None, clock: str, workers: int,
     fails, or if more than 10% of the tests skipped without --allow-skips."""
     console = Console()
     reports = reports_dir or project_root() / "reports"
-    extra = ("-k", keyword) if keyword else ()
+    extra: tuple[str, ...] = ("-k", keyword) if keyword else ()
+    targets = targets or ("auto",)
+    if (operators or credentials_out) and not provision:
+        raise UserError("--operator and --credentials-out go with --provision")
+    if any(t.startswith("labgrid:") for t in targets):
+        from rig.lab.client import HeldPlaces, LabClient, coordinator_address
+
+        if not all(t.startswith("labgrid:") and t.removeprefix("labgrid:") for t in targets):
+            raise UserError("give every --target as labgrid:PLACE, or one non-labgrid target")
+        if provision:
+            raise UserError("--provision is for one board: target; provision a lab's boards "
+                            "before the run (docs/labgrid.md)")
+        if len(credentials) not in (0, 1, len(targets)):
+            raise UserError(f"{len(credentials)} --credentials for {len(targets)} places: give "
+                            "one for all, or one per --target in order")
+        places = [t.removeprefix("labgrid:") for t in targets]
+        client = LabClient(coordinator_address(coordinator, lg_env))
+        with HeldPlaces(client, places, place_wait,
+                        "skip" if skip_busy else "fail") as held:
+            for why in held.skipped.values():
+                console.print(f"rig bench: skipped {why}", markup=False)
+            if not held.locks:
+                raise UserError("every place is held by someone else; nothing ran")
+            run = run_on_places(console, reports, held, places, credentials, extra, quiet,
+                                require_all=keyword is None)
+        judge(run, console, allow_skips, keyword)
+        return
+    if len(targets) > 1:
+        raise UserError("only labgrid:PLACE targets can be given more than once")
+    if len(credentials) > 1:
+        raise UserError("one --credentials for one target")
+    target = targets[0]
+    cred = credentials[0] if credentials else None
     if target == "auto":
         from rig.target import resolve_auto
 
         choice = resolve_auto()
         console.print(f"rig bench: --target auto: {choice.reason}", markup=False)
         target = choice.spec
-    if (operators or credentials_out) and not provision:
-        raise UserError("--operator and --credentials-out go with --provision")
     if provision:
-        if credentials is not None:
+        if cred is not None:
             raise UserError("give either --credentials FILE or --provision (which writes new "
                             "ones), not both")
         out = credentials_out or private_credentials_path()
@@ -268,20 +312,60 @@ def bench(target: str, credentials: Path | None, clock: str, workers: int,
         # soft_wrap: a path is not broken across lines (it is copied to --credentials later)
         console.print(f"rig bench: provisioned the board in {took:.1f} s; credentials in "
                       f"{out}", markup=False, soft_wrap=True)
-        credentials = out
+        cred = out
     if target.startswith("board:"):
         clock = "real"  # a board runs on its own wall clock
-        if credentials is None:
+        if cred is None:
             raise UserError("a board target needs its credentials: pass --credentials FILE "
                             "(the file provision-keys wrote), or --provision")
     console.print(f"rig bench: suites against {target} ({clock} clock"
                   f"{f', {workers} workers' if workers else ''})", markup=False)
     # a -k selection runs some rules by choice: those it leaves out are NOT RUN, said, and
     # not a failure (the full run proves every rule: --require-all)
-    selected = keyword is not None
-    run = run_bench(reports, target, clock, workers, credentials, extra, progress=not quiet,
-                    require_all=not selected)
+    run = run_bench(reports, target, clock, workers, cred, extra, progress=not quiet,
+                    require_all=keyword is None)
+    judge(run, console, allow_skips, keyword)
+
+
+def run_on_places(console: Console, reports: Path, held: Any, places: list[str],
+                  credentials: tuple[Path, ...], extra: tuple[str, ...],
+                  quiet: bool, require_all: bool = True) -> BenchRun:
+    """The suites spread over the held places: one xdist worker per place (a targets file
+    the plugin reads), one merged report."""
+    import tempfile
+
+    from rig.commands._target import default_credentials
+    from rig.lab.client import board_spec
+
+    infos = held.infos()
+    entries = []
+    for place, info in infos.items():
+        if len(credentials) == 1:
+            cred: Path | None = credentials[0]
+        elif credentials:
+            cred = credentials[places.index(place)]
+        else:
+            cred = default_credentials(info)
+        if cred is None:
+            raise UserError(f"place {place}: no credentials for board {info.mac or '?'}: pass "
+                            "--credentials FILE (the file provision-keys wrote)")
+        entries.append({"place": place, "spec": board_spec(info), "credentials": str(cred)})
+    names = ", ".join(e["place"] for e in entries)
+    console.print(f"rig bench: suites over labgrid places {names} (real clock, "
+                  f"{len(entries)} worker{'s' if len(entries) > 1 else ''})", markup=False)
+    with tempfile.TemporaryDirectory(prefix="rig-lab-") as tmp:
+        pool = Path(tmp) / "targets.json"
+        pool.write_text(json.dumps(entries))
+        return run_bench(reports, entries[0]["spec"], "real",
+                         len(entries) if len(entries) > 1 else 0, None,
+                         (*extra, f"--rig-targets-file={pool}"), progress=not quiet,
+                         require_all=require_all)
+
+
+def judge(run: BenchRun, console: Console, allow_skips: bool, keyword: str | None) -> None:
+    """Print the summary; raise if a requirement failed or too much skipped."""
     print_summary(run, console)
+    selected = keyword is not None
     unproven = ("FAIL",) if selected else ("FAIL", "NOT RUN")
     failing = [r.id for r in run.summary.requirements if r.verdict in unproven]
     if selected and run.summary.not_run:
