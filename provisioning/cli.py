@@ -187,6 +187,11 @@ CONTEXT = {"help_option_names": ["-h", "--help"], "max_content_width": 100}
                    "MAC come from it (instead of --port, --dtls-port, --host, --mac).")
 @click.option("--baud", "-b", type=click.IntRange(9600, 5_000_000), default=None,
               help="Switch to this baud rate after connecting (default: stay at 115200).")
+@click.option("--verify", "verify", type=click.Choice(["md5", "readback"]), default="md5",
+              show_default=True,
+              help="md5: the loader hashes the written partition on the board; readback: also "
+                   "read it all back and compare byte for byte (slower, independent of the "
+                   "loader's MD5).")
 @click.option("--wifi-ssid", metavar="SSID", help="Station SSID (1-32 bytes UTF-8).")
 @click.option("--wifi-password", metavar="PASS",
               help="WPA2 passphrase (8-63 printable ASCII) or 64 hex digits. Visible to other "
@@ -241,8 +246,9 @@ CONTEXT = {"help_option_names": ["-h", "--help"], "max_content_width": 100}
 def cli(ctx: click.Context, /, **opts: Any) -> None:
     """Provision an ESP32-S3 robot board: DTLS PSKs, Wi-Fi, operators, speed limit.
 
-    Builds the whole NVS image first, flashes it with esptool, reads it back and verifies
-    it. A failure leaves the board untouched or fully provisioned, and says which.
+    Builds the whole NVS image first, flashes it with esptool and verifies it by the
+    loader's MD5 (or --verify readback). A failure leaves the board untouched or fully
+    provisioned, and says which.
     """
     if ctx.invoked_subcommand is not None:
         if opts["port"] is not None or opts["dry_run"] or opts["target"] is not None:
@@ -318,6 +324,7 @@ def run_provision(**opts: Any) -> None:
         dtls_port=opts["dtls_port"],
         encrypt=bool(opts["encrypt"]),
         nvs_keys_file=opts["nvs_keys"],
+        verify=str(opts["verify"]),
     )
     if opts["nvs_keys"] is not None and not opts["encrypt"]:
         raise UsageError("--nvs-keys belongs to --encrypt")

@@ -55,6 +55,7 @@ from provisioning.image import (
     NS_OPERATORS,
     NS_SAFETY,
     NS_SECURITY,
+    PAGE_SIZE,
     Layout,
     NvsValue,
     ProvisioningPlan,
@@ -101,6 +102,9 @@ class ProvisionRequest:
     encrypt: bool = False
     # the host copy of the NVS keys (default: NAME-nvs-keys.bin beside credentials_out)
     nvs_keys_file: Path | None = None
+    # "md5": the loader hashes the written partition on the board (no bytes come back);
+    # "readback": also read the whole partition back and compare it byte for byte
+    verify: str = "md5"
 
     def check(self) -> None:
         check_key_bytes(self.key_bytes)
@@ -415,10 +419,54 @@ def read_nvs_partition(board: Board, reporter: Reporter) -> tuple[Partition, byt
     return part, current
 
 
+TABLE_FIRST_READ = 0x200  # 16 rows: a typical table and its MD5 row end well inside it
+_TABLE_ROW = 32
+_ERASED_PAGE_MD5 = md5_hex(b"\xff" * PAGE_SIZE)
+
+
+def read_partition_table(board: Board) -> bytes:
+    """The table's bytes up to its end row: a short read first, the rest of 0xC00 only if
+    the table runs on (every byte over the link costs, the blank tail is never needed)."""
+    head = board.read_flash(PARTITION_TABLE_OFFSET, TABLE_FIRST_READ)
+    for at in range(0, TABLE_FIRST_READ, _TABLE_ROW):
+        if head[at : at + 2] != b"\xaa\x50":  # end row, MD5 row or damage: the table ends
+            return head
+    rest = PARTITION_TABLE_MAX_LEN - TABLE_FIRST_READ
+    return head + board.read_flash(PARTITION_TABLE_OFFSET + TABLE_FIRST_READ, rest)
+
+
+def read_used_pages(
+    board: Board, offset: int, size: int, progress: ProgressFn | None = None
+) -> bytes:
+    """The partition's bytes, reading only its pages in use: the loader's MD5 of each page
+    says which are erased (all 0xFF), and those are filled in here instead of read."""
+    out = bytearray(b"\xff" * size)
+    used = [
+        at for at in range(0, size, PAGE_SIZE)
+        if board.flash_md5(offset + at, PAGE_SIZE) != _ERASED_PAGE_MD5
+    ]  # fmt: skip
+    runs: list[tuple[int, int]] = []  # adjacent used pages as one read each
+    for at in used:
+        if runs and runs[-1][0] + runs[-1][1] == at:
+            runs[-1] = (runs[-1][0], runs[-1][1] + PAGE_SIZE)
+        else:
+            runs.append((at, PAGE_SIZE))
+    # progress over the whole partition: erased pages are done once their MD5 is known
+    done = size - sum(n for _, n in runs)
+    if progress is not None:
+        progress(done, size)
+    for at, n in runs:
+        out[at : at + n] = board.read_flash(offset + at, n)
+        done += n
+        if progress is not None:
+            progress(done, size)
+    return bytes(out)
+
+
 def read_board_nvs(board: Board, reporter: Reporter) -> tuple[PartitionTable, Partition, bytes]:
     """The board's partition table at 0x8000, its NVS partition and that partition's bytes."""
     try:
-        table_bytes = board.read_flash(PARTITION_TABLE_OFFSET, PARTITION_TABLE_MAX_LEN)
+        table_bytes = read_partition_table(board)
     except BOARD_ERRORS as exc:
         raise BoardError(f"reading the partition table failed: {exc}") from None
     try:
@@ -437,7 +485,7 @@ def read_board_nvs(board: Board, reporter: Reporter) -> tuple[PartitionTable, Pa
         raise BoardError(str(exc)) from None
     reporter.step(f"nvs partition at {part.offset:#x}, {part.size:#x} bytes; reading it")
     try:
-        current = board.read_flash(part.offset, part.size, _progress(reporter, "reading"))
+        current = read_used_pages(board, part.offset, part.size, _progress(reporter, "reading"))
     except BOARD_ERRORS as exc:
         raise BoardError(f"reading the nvs partition failed: {exc}") from None
     return table, part, current
@@ -545,13 +593,13 @@ def provision_board(
         if enc is not None:
             seconds.update(_write_encryption(board, table, enc, rep))
             seconds.update(_flash_and_verify(
-                board, part, current, image, rep,
+                board, part, current, image, rep, request.verify,
                 image_plain=decrypt_partition(image, enc.keys),
                 current_plain=enc.current_plain,
                 current_unknown=enc.current_plain is None and current != b"\xff" * len(current),
             ))
         else:
-            seconds.update(_flash_and_verify(board, part, current, image, rep))
+            seconds.update(_flash_and_verify(board, part, current, image, rep, request.verify))
     except BaseException:
         if staged is not None:
             staged.discard()
@@ -753,6 +801,7 @@ def _flash_and_verify(
     current: bytes,
     image: bytes,
     rep: Reporter,
+    verify: str = "md5",
     image_plain: bytes | None = None,
     current_plain: bytes | None = None,
     current_unknown: bool = False,
@@ -775,9 +824,17 @@ def _flash_and_verify(
             raise BoardError("interrupted while writing", BoardState.PARTIAL) from None
         seconds["write"] += time.perf_counter() - t
         t = time.perf_counter()
+        want = md5_hex(image)
+        verifying = _progress(rep, "verifying")
         try:
-            back = board.read_flash(part.offset, part.size, _progress(rep, "verifying"))
             device_md5 = board.flash_md5(part.offset, part.size)
+            verifying(part.size, part.size)  # the board hashed every byte of the partition
+            # the bytes come back only when asked, or to find what differs
+            back = (
+                board.read_flash(part.offset, part.size, verifying)
+                if verify == "readback" or device_md5 != want
+                else image
+            )
         except BOARD_ERRORS as exc:
             raise BoardError(
                 f"reading the nvs partition back failed: {exc}", BoardState.PARTIAL
@@ -785,7 +842,6 @@ def _flash_and_verify(
         except KeyboardInterrupt:
             raise BoardError("interrupted while verifying", BoardState.PARTIAL) from None
         seconds["verify"] += time.perf_counter() - t
-        want = md5_hex(image)
         if back == image and device_md5 == want:
             return seconds
         current = back

@@ -16,6 +16,7 @@ from firmware_ref.partitions import (
     DEFAULT_NVS_OFFSET,
     DEFAULT_NVS_SIZE,
     DEFAULT_PARTITION_TABLE,
+    PARTITION_TABLE_OFFSET,
     Partition,
     PartitionTable,
     write_partition_table,
@@ -23,7 +24,7 @@ from firmware_ref.partitions import (
 from provisioning.credentials import load_credentials
 from provisioning.errors import BoardError, BoardState, ValidationError
 from provisioning.flasher import ProgressFn
-from provisioning.flow import ProvisionRequest, dry_run, provision_board
+from provisioning.flow import TABLE_FIRST_READ, ProvisionRequest, dry_run, provision_board
 from provisioning.identity import MacAddress
 from provisioning.image import NvsValue, read_layout
 from rig.sim.flash import MemoryFlash
@@ -43,7 +44,8 @@ class FakeBoard:
         self.writes = 0
         self.fail_write_after: int | None = None  # bytes into the write when the link drops
         self.corrupt_writes = 0  # how many writes flip a bit
-        self.fail_reads_at: int | None = None
+        self.fail_reads_at: int | None = None  # reads and MD5s at this offset time out
+        self.reads: list[tuple[int, int]] = []  # (offset, length) of every read_flash
 
     @property
     def mac(self) -> MacAddress:
@@ -52,6 +54,7 @@ class FakeBoard:
     def read_flash(self, offset: int, length: int, progress: ProgressFn | None = None) -> bytes:
         if self.fail_reads_at is not None and offset == self.fail_reads_at:
             raise OSError("read timed out")
+        self.reads.append((offset, length))
         if progress:
             progress(length, length)
         return self.flash.read(offset, length)
@@ -72,6 +75,8 @@ class FakeBoard:
                 progress(min(at + 1024, len(payload)), len(payload))
 
     def flash_md5(self, offset: int, length: int) -> str:
+        if self.fail_reads_at is not None and offset == self.fail_reads_at:
+            raise OSError("read timed out")
         return hashlib.md5(self.flash.read(offset, length)).hexdigest()
 
     def nvs(self) -> bytes:
@@ -317,6 +322,58 @@ def test_verify_that_keeps_failing_says_partial(tmp_path: Path) -> None:
     assert info.value.state is BoardState.PARTIAL
     assert f"first differing byte at {DEFAULT_NVS_OFFSET + 100:#x}" in str(info.value)
     assert not (tmp_path / "robot.json").exists()
+
+
+def _nvs_reads(board: FakeBoard) -> list[tuple[int, int]]:
+    end = DEFAULT_NVS_OFFSET + DEFAULT_NVS_SIZE
+    return [(o, n) for o, n in board.reads if DEFAULT_NVS_OFFSET <= o < end]
+
+
+def test_a_blank_board_is_provisioned_without_reading_a_byte_of_nvs(tmp_path: Path) -> None:
+    board = FakeBoard()
+    provision_board(board, full_request(tmp_path))
+    # erased pages are known by their MD5, and the write is verified by the board's MD5
+    assert _nvs_reads(board) == []
+    assert board.reads == [(PARTITION_TABLE_OFFSET, TABLE_FIRST_READ)]  # the table's head only
+    assert read_layout(board.nvs())["security"]["dtls_id"] == NvsValue("string", IDENTITY)
+
+
+def test_only_the_nvs_pages_in_use_are_read(tmp_path: Path) -> None:
+    board = FakeBoard()
+    provision_board(board, full_request(tmp_path))
+    used = [
+        at for at in range(0, DEFAULT_NVS_SIZE, 0x1000)
+        if board.nvs()[at : at + 0x1000] != b"\xff" * 0x1000
+    ]  # fmt: skip
+    assert 0 < len(used) < DEFAULT_NVS_SIZE // 0x1000
+    board.reads.clear()
+    before = board.nvs()
+    provision_board(board, full_request(tmp_path, force=True, rotate=True, operator_names=(),
+                                         speed_lim_mm_s=None, wifi_ssid=None, wifi_password=None,
+                                         host=None))  # fmt: skip
+    read = sorted({(o - DEFAULT_NVS_OFFSET) // 0x1000 for o, n in _nvs_reads(board)
+                   for o in range(o, o + n, 0x1000)})  # fmt: skip
+    assert read == used  # every page in use, and none of the erased ones
+    # what was read is what the board held: --rotate kept every other key from it
+    old, new = read_layout(before), read_layout(board.nvs())
+    assert new["operators"] == old["operators"] and new["wifi"] == old["wifi"]
+    assert new["security"]["dtls_psk"] != old["security"]["dtls_psk"]
+
+
+def test_readback_verify_reads_the_whole_partition_back(tmp_path: Path) -> None:
+    board = FakeBoard()
+    provision_board(board, full_request(tmp_path, verify="readback"))
+    assert (DEFAULT_NVS_OFFSET, DEFAULT_NVS_SIZE) in _nvs_reads(board)
+
+
+def test_a_long_partition_table_is_read_to_its_end(tmp_path: Path) -> None:
+    rows = [Partition(f"app{n}", 0x00, 0x10 + n, 0x200000 + n * 0x10000, 0x10000)
+            for n in range(20)]  # fmt: skip
+    table = PartitionTable((*DEFAULT_PARTITION_TABLE.partitions, *rows))
+    board = FakeBoard(table)
+    provision_board(board, full_request(tmp_path))
+    assert (PARTITION_TABLE_OFFSET + TABLE_FIRST_READ, 0xC00 - TABLE_FIRST_READ) in board.reads
+    assert read_layout(board.nvs())["security"]["dtls_id"] == NvsValue("string", IDENTITY)
 
 
 # -- dry run ------------------------------------------------------------------------
