@@ -8,7 +8,10 @@ data it was given.
 
 from __future__ import annotations
 
+import array
+import fcntl
 import hashlib
+import termios
 import zlib
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager, suppress
@@ -21,6 +24,7 @@ from esp_pylib.logger import EspLog, EspLogBase
 from esptool.cmds import attach_flash, connect_esp, detect_flash_size, run_stub
 from esptool.loader import ESPLoader
 from esptool.util import FatalError, flash_size_bytes
+from serial.urlhandler import protocol_socket
 
 from provisioning.errors import BoardError
 from provisioning.identity import MacAddress
@@ -113,6 +117,25 @@ def captured_esptool_log(sink: LogFn | None) -> Iterator[None]:
         EspLog.instance = previous
 
 
+class _SocketPort(protocol_socket.Serial):
+    """pyserial's ``socket://`` port, but ``in_waiting`` counts the bytes queued (FIONREAD).
+
+    pyserial's own answers 1 whenever anything is there, so esptool's SLIP reader takes a
+    reply a byte per call: reading 24 KiB of flash cost seconds of host CPU."""
+
+    @property
+    def in_waiting(self) -> int:
+        sock = getattr(self, "_socket", None)
+        if sock is None:
+            return 0
+        queued = array.array("i", [0])
+        try:
+            fcntl.ioctl(sock.fileno(), termios.FIONREAD, queued)
+        except OSError:
+            return int(super().in_waiting)
+        return int(queued[0])
+
+
 @dataclass(frozen=True)
 class BoardInfo:
     mac: MacAddress
@@ -193,6 +216,8 @@ class EsptoolBoard:
                 f"cannot connect to an ESP32-S3 ROM loader on {self.port}: {_describe(exc)}; "
                 "check the port and that the board is in download mode"
             ) from None
+        if type(esp._port) is protocol_socket.Serial:
+            esp._port.__class__ = _SocketPort
         return esp
 
     def _connect(self) -> None:
