@@ -14,10 +14,8 @@ Pure functions over bytes and files; knows nothing of esptool.
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import hmac
-import os
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
@@ -46,6 +44,7 @@ from firmware_ref.partitions import (
 )
 from provisioning.errors import ImageBuildError, ProvisioningError
 from provisioning.image import Layout, read_layout
+from provisioning.secret_file import write_secret
 
 KEYS_LABEL = "nvs_key"  # the label of ESP-IDF's partitions_*_encr_nvs.csv tables
 KEY_BYTES = 32
@@ -99,19 +98,7 @@ def read_keys_file(path: Path) -> NvsSecurityKeys:
 
 def write_keys_file(path: Path, keys: NvsSecurityKeys) -> None:
     """Create or replace ``path`` with ``keys`` (0600, written whole, then renamed)."""
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
-        try:
-            os.write(fd, keys.keys_partition())
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-        os.replace(tmp, path)
-    except OSError as exc:
-        with contextlib.suppress(OSError):
-            tmp.unlink()
-        raise ProvisioningError(f"cannot write {path}: {exc.strerror or exc}") from None
+    write_secret(path, keys.keys_partition())
 
 
 class _SoftwareHmac:

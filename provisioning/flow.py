@@ -74,6 +74,7 @@ from provisioning.resume import (
     install,
     remove_stale,
 )
+from provisioning.secret_file import write_secret
 from provisioning.validate import validate_operators
 from provisioning.write_order import write_plan
 
@@ -337,20 +338,7 @@ def write_secret_file(path: Path, data: bytes, force: bool) -> None:
     """An image holds the keys: create it 0600, never over an existing file unless forced."""
     if path.exists() and not force:
         raise ProvisioningError(f"{path} already exists: choose another name or add --force")
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
-        try:
-            os.fchmod(fd, 0o600)
-            os.write(fd, data)
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-        os.replace(tmp, path)
-    except OSError as exc:
-        with contextlib.suppress(OSError):
-            tmp.unlink()
-        raise ProvisioningError(f"cannot write {path}: {exc.strerror or exc}") from None
+    write_secret(path, data)
 
 
 def dry_run(

@@ -18,6 +18,7 @@ import pytest
 
 from rig.pytest_plugin import spawn_emulator
 from rig.pytest_plugin.links import PlaintextControl
+from rig.pytest_plugin.recorder import TimelineSample
 
 # docs/safety.md: duty = rim speed / 1.35 m/s (full-duty rim speed on the nominal pack)
 FULL_DUTY_RIM_MPS = 1.35
@@ -140,11 +141,29 @@ def board_state(target: Any, client: Any | None = None) -> str:
 
 
 def state_within(target: Any, client: Any, wanted: str, within_ms: float,
-                 step_ms: float = 1.0, clock: Stopwatch | None = None) -> float | None:
+                 step_ms: float = 1.0, clock: Stopwatch | None = None,
+                 timeline: Any | None = None) -> float | None:
     """Board time (ms) at which the board's DTLS replies first say ``wanted``; None if not
-    within ``within_ms``."""
-    return wait_until(target, lambda: board_state(target, client) == wanted, within_ms,
-                      step_ms, clock)
+    within ``within_ms``. With a ``timeline`` (the plugin's fixture) every reply is plotted
+    with the drive the bench saw at that moment (see :func:`seen_drive`)."""
+    watch = clock or Stopwatch(target)
+
+    def reached() -> bool:
+        seen = board_state(target, client)
+        if timeline is not None:
+            timeline.samples.append(TimelineSample(watch.elapsed_ms, seen, seen_drive(target)))
+        return seen == wanted
+
+    return wait_until(target, reached, within_ms, step_ms, watch)
+
+
+def seen_drive(target: Any) -> float:
+    """The drive a timeline plots: the duty meter's largest |duty| on a stepped emulator;
+    on a board the direction senses (1 driven, 0 not), one fast read that keeps a 1 ms poll
+    close to 1 ms where the duty meter's conversions would not."""
+    if target.stepped:
+        return drive(target)
+    return 1.0 if driven(target) else 0.0
 
 
 # How long after a command the suites look for its effect at the motors: the firmware applies

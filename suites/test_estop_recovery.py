@@ -50,14 +50,18 @@ def _driving(board: Any, client: Any) -> None:
     assert moved_within(board), "the motors did not move on an accepted velocity"
 
 
-def _press(board: Any, client: Any | None) -> float:
+def _press(board: Any, client: Any | None, timeline: Any | None = None) -> float:
     """Press the button; board time (ms) until the board says SAFETY_ESTOPPED (its DTLS
-    replies with a client, 1 ms steps; else its telemetry)."""
+    replies with a client, 1 ms steps; else its telemetry). A ``timeline`` gets the press
+    as its mark and every reply as a sample."""
     watch = Stopwatch(board)
     board.actions.estop_press()
     within = 200 + timing_slack_ms(board)
+    if timeline is not None:
+        timeline.marks.append((0.0, "button pressed"))
     if client is not None:
-        delay = state_within(board, client, "SAFETY_ESTOPPED", within, clock=watch)
+        delay = state_within(board, client, "SAFETY_ESTOPPED", within, clock=watch,
+                             timeline=timeline)
     else:
         delay = wait_until(board, lambda: board_state(board) == "SAFETY_ESTOPPED", within,
                            step_ms=5.0, clock=watch)
@@ -68,11 +72,11 @@ def _press(board: Any, client: Any | None) -> float:
 @pytest.mark.req("SAFE-ESTOP")
 @needs_duty
 def test_button_press_estops_after_the_debounce_and_stops_motors(
-    board: Any, operator: Any, measure: Any
+    board: Any, operator: Any, measure: Any, timeline: Any
 ) -> None:
     _driving(board, operator)
     board.wait(30)
-    delay = _press(board, operator)
+    delay = _press(board, operator, timeline("E-stop press: debounce then SAFETY_ESTOPPED"))
     tolerance = CONTROL_PERIOD_MS + timing_slack_ms(board)
     measure("button press -> SAFETY_ESTOPPED", delay, ESTOP_DEBOUNCE_MS, "ms", tolerance)
     assert abs(delay - ESTOP_DEBOUNCE_MS) <= tolerance

@@ -138,13 +138,15 @@ def test_the_generator_finds_a_mutation_and_writes_a_test_that_fails_on_it(
 
     def pytest_on(tree: Path) -> subprocess.CompletedProcess[str]:
         env = {**os.environ, "PYTHONPATH": str(tree)}
+        # outside the checkout no pyproject applies: labgrid's pytest plugin would skip the
+        # written test for want of --lg-env (a skip exits 0), so it is kept off
         return subprocess.run(
             [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-p", "no:xdist",
-             str(path)],
+             "-p", "no:labgrid", str(path)],
             cwd=tree, env=env, capture_output=True, text=True, timeout=300)
 
     healthy = pytest_on(ROOT)
-    assert healthy.returncode == 0, healthy.stdout[-2000:]
+    assert healthy.returncode == 0 and "1 passed" in healthy.stdout, healthy.stdout[-2000:]
     broken = pytest_on(slot.folder)
     assert broken.returncode == 1, broken.stdout[-2000:]
     assert "first divergence" in broken.stdout

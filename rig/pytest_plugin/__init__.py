@@ -540,6 +540,20 @@ def measure(record: TestRecord, request: pytest.FixtureRequest) -> Callable[...,
 
 
 @pytest.fixture
+def timeline(record: TestRecord) -> Callable[..., Timeline]:
+    """``timeline(title, req=None)``: an empty :class:`Timeline` the test fills with what it
+    observed (board time, the state the board reported, the motors' drive as the bench saw
+    it) and a mark at the stimulus; it is plotted in the report on any target."""
+
+    def make(title: str, req: str | None = None) -> Timeline:
+        tl = Timeline(title, req or (record.reqs[0] if record.reqs else None))
+        record.timelines.append(tl)
+        return tl
+
+    return make
+
+
+@pytest.fixture
 def probe(board: Any, record: TestRecord) -> Callable[..., Any]:
     """``probe(title)``: a :class:`~rig.pytest_plugin.links.Probe` whose timeline (motor drive
     and safety state against board time) goes into the report."""
