@@ -279,12 +279,15 @@ def test_hostile_datagrams_on_dtls_and_command_ports_move_nothing(tmp_path: Path
                 sock.sendto(data, ("127.0.0.1", ready["command_port"]))
         b.act.advance_ms(50)
         counters: dict[str, int] = {}
-        for _ in range(100):  # the net thread drains its sockets on its own
+        n = len(_hostile_datagrams())
+        # the net thread drains each socket on its own, in wall time: wait for both
+        deadline = time.monotonic() + 30.0
+        while time.monotonic() < deadline:
             counters = b.act.counters()["net"]
-            if counters["plaintext.received"] >= len(_hostile_datagrams()):
+            if (counters["plaintext.received"] >= n
+                    and counters["dtls.dropped_unprovisioned"] >= n):
                 break
             b.act.advance_ms(10)
-        n = len(_hostile_datagrams())
         assert counters["plaintext.received"] == n
         assert counters["plaintext.dropped_disabled"] == n
         assert counters["dtls.dropped_unprovisioned"] == n
@@ -305,7 +308,8 @@ def test_hostile_datagrams_with_plaintext_enabled_are_decoded_and_counted(tmp_pa
             for data in hostile:
                 sock.sendto(data, ("127.0.0.1", emu.ready["command_port"]))
         counters: dict[str, int] = {}
-        for _ in range(100):
+        deadline = time.monotonic() + 30.0  # the net thread drains its socket in wall time
+        while time.monotonic() < deadline:
             counters = b.act.counters()["net"]
             if counters["plaintext.received"] >= len(hostile):
                 break
