@@ -194,6 +194,9 @@ def test_confirm_from_a_non_authority_client_is_refused(board: Any, operator: An
 
 @pytest.mark.req("SAFE-RECOVERY")
 def test_uros_confirm_service_completes_recovery(board: Any, uros: Any) -> None:
+    # the node's graph first: a link that must wait out a re-login after the release could
+    # spend the 10 s window on it, and the confirm would then be (rightly) too late
+    uros.wait_graph()
     _estop_and_release(board, None)
     assert uros.call("/safety/confirm_reset")["success"] is True
     at = wait_until(board, lambda: board_state(board) == "SAFETY_NORMAL",

@@ -21,6 +21,7 @@ from websockets.sync.client import ClientConnection, connect
 from rig.companion.rosbridge import auth_mac
 from rig.companion.server import CompanionThread
 from rig.uros.agent import DEFAULT_BAUD
+from suites.board_timing import stop_after_command
 from suites.conftest import (
     CONTROL_PERIOD_MS,
     DEFAULT_LIMIT_MPS,
@@ -165,15 +166,28 @@ def _timeout_window(board: Any) -> tuple[float, float]:
             CMD_VEL_TIMEOUT_MS + CONTROL_PERIOD_MS + slack + transit)
 
 
+def _stop_time(board: Any, watch: Stopwatch) -> tuple[float, float, float]:
+    """(when the motors stopped after the last command, the window it must lie in).
+
+    Stepped: from when the command was seen at the motors, on the stepped clock. Board: the
+    board's own age of its last command in the first telemetry datagram that shows the
+    motors stopped (its clock, not the host's: a busy bench host reads the terminals late),
+    to the spacing of the datagrams around the stop."""
+    if board.stepped:
+        return (_stopped_after(board, watch), *_timeout_window(board))
+    stop = stop_after_command(board, CMD_VEL_TIMEOUT_MS)
+    return (stop.at_ms, CMD_VEL_TIMEOUT_MS,
+            CMD_VEL_TIMEOUT_MS + CONTROL_PERIOD_MS + stop.resolution_ms)
+
+
 @pytest.mark.req("SAFE-CMDVEL-TIMEOUT")
 @needs_duty
 def test_rosbridge_client_that_stops_publishing_stops_the_robot(
     board: Any, bridge: Bridge, measure: Any
 ) -> None:
     watch = bridge.cmd_vel(0.4)
-    waited = _stopped_after(board, watch)
-    low, high = _timeout_window(board)
-    measure("last rosbridge /cmd_vel (seen at the motors) -> motors stopped", waited,
+    waited, low, high = _stop_time(board, watch)
+    measure("last rosbridge /cmd_vel -> motors stopped", waited,
             CMD_VEL_TIMEOUT_MS, "ms", high - CMD_VEL_TIMEOUT_MS)
     assert low <= waited <= high
 
@@ -183,8 +197,7 @@ def test_rosbridge_client_that_stops_publishing_stops_the_robot(
 def test_rosbridge_socket_drop_stops_the_robot(board: Any, bridge: Bridge) -> None:
     watch = bridge.cmd_vel(0.4)
     bridge.ws.socket.close()  # the browser tab dies: no close handshake
-    waited = _stopped_after(board, watch)
-    low, high = _timeout_window(board)
+    waited, low, high = _stop_time(board, watch)
     assert low <= waited <= high
 
 
