@@ -102,6 +102,9 @@ def test_fault_injection_observed_through_instruments_and_dtls(
         # a power cycle through the DUT supply switch: the board boots again
         boots = r.board.boots
         target.actions.power_cycle(off_ms=200)
+        # the DUT boots on its own thread once the supply switch closes, as a real one does
+        # after the bench host's I2C write returned
+        until(lambda: r.board.boots == boots + 1, what="the board to boot again")
         assert r.board.boots == boots + 1
         assert target.wait_telemetry_state("SAFETY_NORMAL", 20.0) == "SAFETY_NORMAL"
 
