@@ -363,7 +363,9 @@ def _s_client(
         ],
         stdin=subprocess.DEVNULL,
         capture_output=True,
-        text=True,
+        # s_client prints what the board sends: telemetry datagrams once the session is up,
+        # binary, so undecodable bytes are replaced instead of failing the decode
+        encoding="utf-8", errors="replace",
         timeout=20,
         check=False,
     )  # fmt: skip
