@@ -47,9 +47,10 @@ from provisioning.inspect import (
     render_text,
 )
 from provisioning.keys import DEFAULT_KEY_BYTES
+from provisioning.labgrid import lab_options
 from provisioning.paths import HOME_ENV, default_credentials, default_image
 from provisioning.resume import InterruptedRunFound
-from provisioning.target import parse_target
+from provisioning.target import lab_ports, parse_target
 from provisioning.validate import (
     read_operators_file,
     validate_passphrase,
@@ -182,7 +183,8 @@ CONTEXT = {"help_option_names": ["-h", "--help"], "max_content_width": 100}
 
 @click.group(invoke_without_command=True, context_settings=CONTEXT)
 @click.option("--port", "-p", metavar="PORT", help="Serial device or pyserial URL (socket://HOST:N).")
-@click.option("--target", metavar="emu-attach:FILE|board:uart=..,host=..,rom=PORT",
+@lab_options
+@click.option("--target", metavar="emu-attach:FILE|board:uart=..,host=..,rom=PORT|labgrid:PLACE",
               help="The board as the rig commands name it: its ROM port, DTLS port, host and "
                    "MAC come from it (instead of --port, --dtls-port, --host, --mac).")
 @click.option("--baud", "-b", type=click.IntRange(9600, 5_000_000), default=None,
@@ -401,7 +403,8 @@ def _finish_interrupted(
 
 @cli.command("inspect", context_settings=CONTEXT)
 @click.argument("target", metavar="IMAGE_OR_PORT", required=False)
-@click.option("--target", "target_spec", metavar="emu-attach:FILE|board:...,rom=PORT",
+@lab_options
+@click.option("--target", "target_spec", metavar="emu-attach:FILE|board:...,rom=PORT|labgrid:PLACE",
               help="Read the board's ROM port named by this target (instead of IMAGE_OR_PORT).")
 @click.option("--json", "as_json", is_flag=True,
               help="One JSON object {namespace: {key: {type, value}}}.")
@@ -552,8 +555,10 @@ class BatchLines:
 
 @cli.command("batch", context_settings=CONTEXT)
 @click.option("--port", "-p", "ports", multiple=True, required=True, metavar="PORT",
-              help="A board's serial device or socket:// URL, or a glob such as '/dev/ttyUSB*'; "
-                   "repeatable. (labgrid places are not supported yet.)")
+              help="A board's serial device or socket:// URL, a glob such as '/dev/ttyUSB*', "
+                   "or labgrid:PLACE (also labgrid:'bench-*', labgrid:tag=KEY=VALUE: held "
+                   "for the batch, their rom ports used); repeatable.")
+@lab_options
 @click.option("--operator", "operators", multiple=True, metavar="NAME",
               help="Provision operator NAME on every board (own key per board); repeatable.")
 @click.option("--ledger", "ledger_path", required=True,
@@ -594,7 +599,7 @@ def batch_cmd(
         raise UsageError("give --rotate or --reprovision, not both")
     check_rotate_alone(rotate, bool(operators))
     request = BatchRequest(
-        ports=tuple(expand_ports(ports)),
+        ports=tuple(expand_ports(lab_ports(ports))),
         template=ProvisionRequest(operator_names=operators, rotate=rotate, key_bytes=key_bytes,
                                   encrypt=encrypt),
         credentials_dir=credentials_dir,

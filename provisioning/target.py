@@ -1,8 +1,9 @@
 """``provision-keys --target``: the board's ROM port, DTLS port, host and MAC from the same
 target string the ``rig`` commands take, so nobody copies a port out of a ready line.
 
-``emu-attach:FILE`` (FILE holds ``rig emulate``'s JSON ready line) or
-``board:uart=/dev/ttyUSB0,host=IP,rom=PORT[,dtls_port=N][,mac=MAC]...``. provisioning
+``emu-attach:FILE`` (FILE holds ``rig emulate``'s JSON ready line),
+``board:uart=/dev/ttyUSB0,host=IP,rom=PORT[,dtls_port=N][,mac=MAC]...`` or ``labgrid:PLACE``
+(held until the command ends: its ``rom`` serial port and ``RigBoardNetwork``). provisioning
 stands alone (it must not import ``rig``), so this reads only the keys it needs; the rig's
 parser (rig.target) is checked against it by tests/test_prov_target.py.
 """
@@ -10,8 +11,10 @@ parser (rig.target) is checked against it by tests/test_prov_target.py.
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from provisioning.errors import ValidationError
 
@@ -38,9 +41,71 @@ def parse_target(spec: str) -> ProvisionTarget:
         return _from_ready_file(Path(rest))
     if kind == "board" and sep and rest:
         return _from_board(rest)
+    if kind == "labgrid" and sep and rest:
+        return _from_place(rest)
     raise ValidationError(
-        f"--target {spec!r}: use emu-attach:READY_FILE or board:uart=...,host=...,rom=PORT"
+        f"--target {spec!r}: use emu-attach:READY_FILE, board:uart=...,host=...,rom=PORT or "
+        "labgrid:PLACE"
     )
+
+
+def _from_place(spec: str) -> ProvisionTarget:
+    """A labgrid place, acquired until the command ends (provisioning.labgrid)."""
+    from provisioning.labgrid import env_entries, hold_for_command
+
+    client, held = hold_for_command([spec], one=True)
+    place = held.locks[0].place
+    return place_target(place, env_entries(client, place))
+
+
+def place_target(place: str, resources: dict[str, tuple[str, dict[str, Any]]]) -> ProvisionTarget:
+    """A place's resources (name -> (labgrid class, attributes)) -> what provisioning needs:
+    the ``rom`` NetworkSerialPort as a pyserial URL, the board's host, DTLS port and MAC from
+    the rig's ``RigBoardNetwork`` (docs/labgrid.md)."""
+    from provisioning.labgrid import LabError, network_serial_url
+
+    networks = [args for cls, args in resources.values() if cls == "RigBoardNetwork"]
+    if len(networks) != 1:
+        raise LabError(f"place {place} needs one RigBoardNetwork resource; it has "
+                       f"{sorted(resources)} (docs/labgrid.md)")
+    net = networks[0]
+    rom = None
+    if "rom" in resources:
+        cls, args = resources["rom"]
+        if cls != "NetworkSerialPort":
+            raise LabError(f"place {place}: its rom port is a {cls}, not a NetworkSerialPort")
+        try:
+            rom = network_serial_url("rom", str(args["host"]), int(args["port"]),
+                                     str(args.get("protocol", "rfc2217")))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise LabError(f"place {place}: its rom port lacks a host or port ({exc})") from None
+    try:
+        return ProvisionTarget(rom=rom, host=str(net["host"]),
+                               dtls_port=int(net.get("dtls_port", DEFAULT_DTLS_PORT)),
+                               mac=str(net["mac"]) if net.get("mac") else None, emulator=False)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise LabError(f"place {place}: RigBoardNetwork lacks a host or port ({exc})") from None
+
+
+def lab_ports(ports: Sequence[str]) -> list[str]:
+    """``provision-keys batch --port``: each ``labgrid:PLACE`` (or pattern, tag match) held
+    until the command ends and replaced by its place's ROM port URL; other ports as given."""
+    specs = [p.removeprefix("labgrid:") for p in ports if p.startswith("labgrid:")]
+    if not specs:
+        return list(ports)
+    from provisioning.labgrid import LabError, env_entries, hold_for_command
+
+    client, held = hold_for_command(specs)
+    roms: list[str] = []
+    for lock in held.locks:
+        rom = place_target(lock.place, env_entries(client, lock.place)).rom
+        if rom is None:
+            raise LabError(f"place {lock.place} exports no rom port (docs/labgrid.md)")
+        roms.append(rom)
+    # the places in the order given, where the first labgrid --port stood
+    first = next(i for i, p in enumerate(ports) if p.startswith("labgrid:"))
+    rest = [p for p in ports if not p.startswith("labgrid:")]
+    return rest[:first] + roms + rest[first:]
 
 
 def _from_ready_file(path: Path) -> ProvisionTarget:

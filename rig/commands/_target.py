@@ -24,12 +24,17 @@ TARGET_METAVAR = "emu-attach:FILE|board:uart=..,host=..|labgrid:PLACE"
 TARGET_HELP = (
     "The board to talk to: emu-attach:FILE (FILE holds `rig emulate`'s ready line), "
     "board:uart=/dev/ttyUSB0,host=IP[,rom=PORT] (docs/bench-wiring.md) or labgrid:PLACE "
-    "(acquired until the command exits; $LG_COORDINATOR, docs/labgrid.md)."
+    "(acquired until the command ends, never taken from someone else; PLACE may be a "
+    "pattern 'bench-*' or tag=KEY=VALUE naming one place; docs/labgrid.md)."
 )
 
 
 def target_option(fn: F) -> F:
-    """``--target`` (stored as ``target_spec``) with the shared metavar and help."""
+    """``--target`` (stored as ``target_spec``) with the shared metavar and help, and the
+    labgrid options a ``labgrid:PLACE`` target reads (--coordinator, --lg-env, --place-wait)."""
+    from provisioning.labgrid import lab_options
+
+    fn = lab_options(fn)
     return click.option("--target", "target_spec", metavar=TARGET_METAVAR, help=TARGET_HELP)(fn)
 
 
@@ -41,10 +46,10 @@ def resolve_target(spec: str) -> ReadyInfo:
     if kind == "board" and sep and rest:
         return parse_board_spec(rest)
     if kind == "labgrid" and sep and rest:
-        # held until this command exits ($LG_COORDINATOR / $LG_ENV name the coordinator)
-        from rig.lab.client import hold_for_process
+        # held until this command ends (--coordinator / $LG_COORDINATOR / $LG_ENV)
+        from rig.lab.client import resolve_place
 
-        return hold_for_process(rest)
+        return resolve_place(rest)
     raise UsageError(f"--target {spec!r}: use emu-attach:READY_FILE, board:uart=...,host=... "
                      "or labgrid:PLACE")
 

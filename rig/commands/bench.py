@@ -219,7 +219,8 @@ def skip_share(run: BenchRun) -> float:
 @click.option("--target", "targets", multiple=True,
               help="auto (default: rig-bench.toml / $RIG_BENCH, else an ESP32-S3 on USB, else "
               "the emulator) | emu | emu-attach:READY_FILE | board:uart=...,host=...[,bench=H:P]"
-              " | labgrid:PLACE (repeat it: one place per xdist worker, docs/labgrid.md)")
+              " | labgrid:PLACE (repeat it, or a pattern labgrid:'bench-*' / "
+              "labgrid:tag=KEY=VALUE: one place per xdist worker, docs/labgrid.md)")
 @click.option("--credentials", type=click.Path(dir_okay=False, exists=True, path_type=Path),
               multiple=True, help="provision-keys credentials JSON of an attached/board "
               "target (labgrid: one for all places, or one per --target in order; default: "
@@ -269,18 +270,28 @@ def bench(targets: tuple[str, ...], credentials: tuple[Path, ...], coordinator: 
     if (operators or credentials_out) and not provision:
         raise UserError("--operator and --credentials-out go with --provision")
     if any(t.startswith("labgrid:") for t in targets):
-        from rig.lab.client import HeldPlaces, LabClient, coordinator_address
+        from rig.lab.client import (
+            HeldPlaces,
+            LabClient,
+            coordinator_address,
+            expand_places,
+            is_pattern,
+        )
 
         if not all(t.startswith("labgrid:") and t.removeprefix("labgrid:") for t in targets):
             raise UserError("give every --target as labgrid:PLACE, or one non-labgrid target")
         if provision:
             raise UserError("--provision is for one board: target; provision a lab's boards "
                             "before the run (docs/labgrid.md)")
-        if len(credentials) not in (0, 1, len(targets)):
+        specs = [t.removeprefix("labgrid:") for t in targets]
+        # a pattern (labgrid:'bench-*') or tag match (labgrid:tag=K=V) names several places;
+        # with several --credentials each board takes the file of its MAC
+        if not any(is_pattern(s) for s in specs) and len(credentials) not in (
+                0, 1, len(targets)):
             raise UserError(f"{len(credentials)} --credentials for {len(targets)} places: give "
                             "one for all, or one per --target in order")
-        places = [t.removeprefix("labgrid:") for t in targets]
         client = LabClient(coordinator_address(coordinator, lg_env))
+        places = expand_places(client, specs)
         with HeldPlaces(client, places, place_wait,
                         "skip" if skip_busy else "fail") as held:
             for why in held.skipped.values():
@@ -335,15 +346,15 @@ def run_on_places(console: Console, reports: Path, held: Any, places: list[str],
     import tempfile
 
     from rig.commands._target import default_credentials
-    from rig.lab.client import board_spec
+    from rig.lab.client import board_spec, credential_for, infos
 
-    infos = held.infos()
     entries = []
-    for place, info in infos.items():
+    for place, info in infos(held.client, held).items():
         if len(credentials) == 1:
             cred: Path | None = credentials[0]
         elif credentials:
-            cred = credentials[places.index(place)]
+            cred = credential_for(place, info, credentials,
+                                  places.index(place) if len(credentials) == len(places) else None)
         else:
             cred = default_credentials(info)
         if cred is None:

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import click
 
+from provisioning.labgrid import lab_options
 from rig.commands._target import default_credentials, resolve_target
 from rig.errors import UsageError
 from rig.target import AttachedEmulator, BoardTarget, SpawnedEmulator, Target, parse_board_spec
@@ -43,9 +44,11 @@ def target_factory(spec: str | None) -> tuple[Callable[[], Target], str]:
 
 @click.command("console")
 @click.option("--target", "target_spec",
-              metavar="auto|emu|emu-attach:FILE|board:uart=..,host=..",
+              metavar="auto|emu|emu-attach:FILE|board:uart=..,host=..|labgrid:PLACE",
               help="What to drive (default auto: rig-bench.toml / $RIG_BENCH, else an ESP32-S3 "
-                   "on USB, else a loopback emulator in real time).")
+                   "on USB, else a loopback emulator in real time; labgrid:PLACE is held until "
+                   "the console closes, docs/labgrid.md).")
+@lab_options
 @click.option("--credentials", type=click.Path(dir_okay=False, path_type=Path),
               help="provision-keys credentials file (DTLS control; default: the one "
                    "provision-keys saved for the --target's MAC); else provision from the "
@@ -62,6 +65,11 @@ def console(target_spec: str | None, credentials: Path | None, log_dir: Path,
     from rig.console.backend import LiveBackend
     from rig.links.dtls_client import load_credentials
 
+    if target_spec is not None and target_spec.startswith("labgrid:"):
+        # acquired once, held until the command ends; the console drives it as a board
+        from rig.lab.client import board_spec, resolve_place
+
+        target_spec = board_spec(resolve_place(target_spec.removeprefix("labgrid:")))
     if credentials is None and target_spec not in (None, "emu"):
         assert target_spec is not None
         credentials = default_credentials(resolve_target(target_spec))
