@@ -29,6 +29,7 @@ from typing import IO
 from rig.errors import UserError
 from rig.lab.client import LabClient, LabError, labgrid_tool
 from rig.lab.config import exporter_config
+from rig.lab.romline import RomLine
 from rig.target import ReadyInfo
 
 START_TIMEOUT_S = 90.0
@@ -129,6 +130,7 @@ class DemoLab:
     children: list[Child] = field(default_factory=list)
     coordinator: str = ""
     placed: list[Board] = field(default_factory=list)
+    rom_lines: list[RomLine] = field(default_factory=list)
 
     def start(self) -> DemoLab:
         if self.boards < 1:
@@ -201,8 +203,15 @@ class DemoLab:
                          info.telemetry_port, None, info.host, {**info.extra, "bench": bench})
         credentials = folder / "credentials.json"
         provision(info, credentials)
+        # the ROM loader socket as a serial device, which the exporter serves through ser2net
+        # as RFC 2217 like the UART (rig/lab/romline.py says what a pty cannot carry)
+        rom_host, _, rom_port = (info.rom or "").removeprefix("socket://").rpartition(":")
+        line = RomLine(rom_host, int(rom_port)).start()
+        self.rom_lines.append(line)
+        exported = ReadyInfo(info.mac, info.uart, line.path, info.dtls_port, info.command_port,
+                             info.telemetry_port, None, info.host, info.extra)
         config = folder / "exporter.yaml"
-        config.write_text(exporter_config({place: info}))
+        config.write_text(exporter_config({place: exported}))
         os.chmod(config, 0o600)
         env_child = spawn(f"labgrid-exporter {place}",
                           [labgrid_tool("labgrid-exporter"), "-c", self.coordinator,
@@ -224,6 +233,9 @@ class DemoLab:
         for child in reversed(self.children):
             child.stop()
         self.children.clear()
+        for line in self.rom_lines:
+            line.stop()
+        self.rom_lines.clear()
 
 
 def read_ready_line(child: Child, timeout_s: float) -> str:
