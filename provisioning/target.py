@@ -14,9 +14,12 @@ import json
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from provisioning.errors import ValidationError
+
+if TYPE_CHECKING:
+    from provisioning.labgrid import LabClient
 
 BOARD_KEYS = frozenset(
     {"uart", "host", "rom", "faults", "mac", "dtls_port", "command_port", "telemetry_port"}
@@ -87,7 +90,7 @@ def place_target(place: str, resources: dict[str, tuple[str, dict[str, Any]]]) -
         raise LabError(f"place {place}: RigBoardNetwork lacks a host or port ({exc})") from None
 
 
-def lab_ports(ports: Sequence[str]) -> list[str]:
+def lab_ports(ports: Sequence[str], client: LabClient | None = None) -> list[str]:
     """``provision-keys batch --port``: each ``labgrid:PLACE`` (or pattern, tag match) held
     until the command ends and replaced by its place's ROM port URL; other ports as given."""
     specs = [p.removeprefix("labgrid:") for p in ports if p.startswith("labgrid:")]
@@ -95,7 +98,7 @@ def lab_ports(ports: Sequence[str]) -> list[str]:
         return list(ports)
     from provisioning.labgrid import LabError, env_entries, hold_for_command
 
-    client, held = hold_for_command(specs)
+    client, held = hold_for_command(specs, client=client)
     roms: list[str] = []
     for lock in held.locks:
         rom = place_target(lock.place, env_entries(client, lock.place)).rom

@@ -399,3 +399,33 @@ def test_the_demo_rom_line_opens_the_loader_socket_on_use_and_closes_it_on_hang_
             assert line.sessions == 1
         finally:
             line.stop()
+
+
+def test_provision_keys_batch_holds_its_labgrid_places_and_uses_their_rom_ports() -> None:
+    import click
+
+    from provisioning.target import lab_ports
+
+    class EnvClient(TaggedClient):
+        def target_config(self, place: str) -> list[dict[str, Any]]:
+            n = place.rpartition("-")[2]
+            return [{"RigBoardNetwork": {"name": "network", "host": "10.0.0.5",
+                                         "mac": f"7C:DF:A1:00:00:0{n[-1]}"}},
+                    {"NetworkSerialPort": {"name": "rom", "host": "10.0.0.2",
+                                           "port": 4000 + int(n)}}]
+
+    client = EnvClient({})
+    got: list[list[str]] = []
+
+    @click.command()
+    def cmd() -> None:
+        got.append(lab_ports(["/dev/ttyUSB0", "labgrid:tag=board=s3", "socket://h:1"],
+                             client=client))
+        assert ("release", "bench-1") not in client.calls  # held while the batch runs
+
+    cmd.main([], standalone_mode=False)
+    assert got == [["/dev/ttyUSB0", "rfc2217://10.0.0.2:4001?ign_set_control",
+                    "rfc2217://10.0.0.2:4002?ign_set_control", "socket://h:1"]]
+    assert [c for c in client.calls if c[0] == "release"] == [("release", "bench-1"),
+                                                               ("release", "bench-2")]
+    assert lab_ports(["/dev/ttyUSB0"]) == ["/dev/ttyUSB0"]

@@ -1,7 +1,9 @@
 """A two-board labgrid lab on this machine (``rig lab demo``), the suites spread over both
-places by ``rig bench``, labgrid refusing a second client, and every place released after the
-run and after a run killed with SIGINT; the lab stops on SIGTERM with status 0, leaving
-nothing running. Real processes and the real clock: one test, so one lab."""
+places by ``rig bench`` (a place pattern), labgrid refusing a second client, and every place
+released after the run and after a run killed with SIGINT; provision-keys, ``rig send`` and
+``rig telemetry`` through a place (the ROM port over RFC 2217, through ser2net), provision-keys
+batch over a tag match; the lab stops on SIGTERM with status 0, leaving nothing running. Real
+processes and the real clock: one test, so one lab."""
 
 from __future__ import annotations
 
@@ -20,7 +22,6 @@ import serial
 
 from rig.lab.client import LabClient, held_place
 from rig.lab.demo import ser2net_binary
-from rig.target import esptool_chip_name
 
 ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
@@ -64,14 +65,21 @@ def leftovers(marks: list[str]) -> list[str]:
     return found
 
 
-def bench(coordinator: str, creds: dict[str, str], places: list[str],
+def bench(coordinator: str, creds: list[str], targets: list[str],
           reports: Path) -> subprocess.Popen[str]:
     cmd = [str(BIN / "rig"), "bench", "--coordinator", coordinator, "--reports", str(reports),
            "-k", SUBSET, "--quiet"]
-    for place in places:
-        cmd += ["--target", f"labgrid:{place}", "--credentials", creds[place]]
+    for target in targets:
+        cmd += ["--target", f"labgrid:{target}"]
+    for cred in creds:
+        cmd += ["--credentials", cred]
     return subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                             text=True, start_new_session=True)
+
+
+def tool(*args: str, timeout_s: float = 300) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([str(BIN / args[0]), *args[1:]], cwd=ROOT, capture_output=True,
+                          text=True, timeout=timeout_s, stdin=subprocess.DEVNULL, check=False)
 
 
 @pytest.mark.slow
@@ -93,8 +101,10 @@ def test_a_demo_lab_runs_the_suites_over_two_places_and_releases_every_lock(
         client = LabClient(coordinator)
         intruder = LabClient(coordinator, env={**os.environ, "LG_USERNAME": "intruder"})
 
-        # the suites over both places, one worker each
-        run = bench(coordinator, creds, PLACES, tmp_path / "reports")
+        # the suites over both places by a pattern, one worker each (each board takes the
+        # credentials file of its MAC)
+        run = bench(coordinator, [creds[p] for p in reversed(PLACES)], ["board-*"],
+                    tmp_path / "reports")
         wait_for("rig bench acquired both places",
                  lambda: run.poll() is not None
                  or all(client.acquired_by(p) for p in PLACES), 180)
@@ -115,8 +125,10 @@ def test_a_demo_lab_runs_the_suites_over_two_places_and_releases_every_lock(
         assert 'id="board-board-1"' in html and 'id="board-board-2"' in html
         assert [client.acquired_by(p) for p in PLACES] == [None, None]
 
-        # a run killed with SIGINT (Ctrl-C to its process group) releases its place
-        run = bench(coordinator, creds, ["board-2"], tmp_path / "reports-int")
+        # a run killed with SIGINT (Ctrl-C to its process group) releases its place; the
+        # place named by a labgrid tag
+        assert client.run("set-tags", "role=spare", place="board-2").returncode == 0
+        run = bench(coordinator, [creds["board-2"]], ["tag=role=spare"], tmp_path / "reports-int")
         wait_for("rig bench acquired board-2",
                  lambda: run.poll() is not None or client.acquired_by("board-2") is not None,
                  180)
@@ -126,14 +138,40 @@ def test_a_demo_lab_runs_the_suites_over_two_places_and_releases_every_lock(
         assert run.returncode != 0
         assert client.acquired_by("board-2") is None
 
-        # --target labgrid:PLACE resolved: the UART through labgrid's ser2net as RFC 2217 and
-        # the ROM loader, opened by pyserial and esptool as the rig opens them
+        # --target labgrid:PLACE resolved: the UART and the ROM port through labgrid's ser2net
+        # as RFC 2217 (pyserial opens the UART as the rig does; esptool the ROM port below)
         with held_place("board-1", coordinator) as board:
             assert client.acquired_by("board-1") is not None
             assert board.uart.startswith("rfc2217://127.0.0.1:")
             serial.serial_for_url(board.uart, baudrate=921600, timeout=1).close()
-            assert board.rom is not None and esptool_chip_name(board.rom) == "ESP32-S3"
+            assert board.rom is not None and board.rom.startswith("rfc2217://127.0.0.1:")
         assert client.acquired_by("board-1") is None
+
+        # provision-keys through the place: the ROM port over RFC 2217 through ser2net, esptool's
+        # default-reset, the robot's host and DTLS port from the place's RigBoardNetwork
+        fresh = tmp_path / "board-1.json"
+        done = tool("provision-keys", "--coordinator", coordinator, "--target",
+                    "labgrid:board-1", "--before", "default-reset", "--operator", "alice",
+                    "--credentials-out", str(fresh))
+        assert done.returncode == 0, done.stderr[-3000:]
+        assert "connected: ESP32-S3" in done.stderr + done.stdout
+        assert fresh.stat().st_mode & 0o777 == 0o600
+        assert json.loads(fresh.read_text())["host"] == "127.0.0.1"
+        assert client.acquired_by("board-1") is None
+
+        # rig telemetry through the place until Ctrl-C: telemetry flows again (the board left
+        # download mode when provision-keys let go of the ROM port), and SIGINT releases it
+        watch = subprocess.Popen([str(BIN / "rig"), "telemetry", "--coordinator", coordinator,
+                                  "--target", "labgrid:board-1", "--json", "--timeout", "60"],
+                                 cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                 text=True, start_new_session=True)
+        assert watch.stdout is not None
+        first = watch.stdout.readline()  # blocks until a datagram arrived (or it exited)
+        assert first.startswith("{"), watch.communicate(timeout=60)[1][-2000:]
+        assert client.acquired_by("board-1") is not None
+        os.killpg(watch.pid, signal.SIGINT)
+        watch.communicate(timeout=120)
+        assert [client.acquired_by(p) for p in PLACES] == [None, None]
     finally:
         if lab.poll() is None:
             lab.send_signal(signal.SIGTERM)
