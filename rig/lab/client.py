@@ -1,10 +1,9 @@
-"""Targets from labgrid places: acquire a place through the coordinator, turn its resources
-into the rig's board target, release it on every way out.
+"""Targets from labgrid places: a held place's resources turned into the rig's board target.
 
-Locks go through ``labgrid-client acquire`` / ``release`` (labgrid's own checks and
-messages, never ``--kick``: a place someone else holds is waited for or skipped, never
-stolen). The resources come from ``labgrid-client env`` and are built with labgrid's target
-factory, so every class (the rig's ``RigBoardNetwork`` included, registered by importing
+The locks themselves (acquire through the coordinator, release on every way out, patterns
+and tag matches) are :mod:`provisioning.labgrid`'s, shared with provision-keys. The
+resources come from ``labgrid-client env`` and are built with labgrid's target factory, so
+every class (the rig's ``RigBoardNetwork`` included, registered by importing
 :mod:`rig.lab.resources`, or by an environment file's ``imports:``) is checked the labgrid way.
 """
 
