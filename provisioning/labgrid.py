@@ -126,6 +126,19 @@ class LabClient:
         # a line is the name, then its aliases and comment
         return [line.split()[0] for line in self.check("places").splitlines() if line.strip()]
 
+    def holders(self) -> dict[str, str | None]:
+        """Every place with who holds it (``host/user``) or None, in one call."""
+        out: dict[str, str | None] = {}
+        current = None
+        for line in self.check("-v", "places").splitlines():
+            if line.startswith("Place '") and line.rstrip().endswith("':"):
+                current = line.rstrip()[len("Place '"):-2]
+                out[current] = None
+            elif current is not None and line.strip().startswith("acquired:"):
+                value = line.strip().removeprefix("acquired:").strip()
+                out[current] = None if value in ("", "None") else value
+        return out
+
     def place_tags(self) -> dict[str, dict[str, str]]:
         """Every place with its tags (``labgrid-client -v places``, one call)."""
         out: dict[str, dict[str, str]] = {}

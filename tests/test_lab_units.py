@@ -248,6 +248,7 @@ def test_places_and_their_tags_are_read_from_labgrid_clients_own_output() -> Non
                            ("-v", "places"): verbose})
     assert client.places() == ["bench-1", "bench-2"]
     assert client.place_tags() == {"bench-1": {"board": "s3", "rack": "a"}, "bench-2": {}}
+    assert client.holders() == {"bench-1": None, "bench-2": "host/alice"}
 
 
 @pytest.mark.parametrize("ending", [None, RuntimeError("crash"), KeyboardInterrupt(),

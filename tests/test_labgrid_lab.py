@@ -77,12 +77,8 @@ def bench(coordinator: str, creds: list[str], targets: list[str],
                             text=True, start_new_session=True)
 
 
-def tool(*args: str, timeout_s: float = 300) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([str(BIN / args[0]), *args[1:]], cwd=ROOT, capture_output=True,
-                          text=True, timeout=timeout_s, stdin=subprocess.DEVNULL, check=False)
-
-
 @pytest.mark.slow
+@pytest.mark.timeout(900)  # real processes; each labgrid-client call is seconds on a busy host
 def test_a_demo_lab_runs_the_suites_over_two_places_and_releases_every_lock(
         tmp_path: Path) -> None:
     if ser2net_binary() is None:
@@ -92,6 +88,9 @@ def test_a_demo_lab_runs_the_suites_over_two_places_and_releases_every_lock(
                             str(state)], cwd=ROOT, stdout=subprocess.PIPE,
                            stderr=(tmp_path / "lab.err").open("w"), text=True,
                            start_new_session=True)
+    # the lab's clients, stopped (Ctrl-C) if an assertion fails while they run
+    prov: subprocess.Popen[str] | None = None
+    watch: subprocess.Popen[str] | None = None
     try:
         info = ready_line(lab, 300)
         assert info["places"] == PLACES
@@ -123,7 +122,18 @@ def test_a_demo_lab_runs_the_suites_over_two_places_and_releases_every_lock(
         assert all(b["tests"] for b in boards.values()), boards
         html = (tmp_path / "reports" / "latest" / "report.html").read_text()
         assert 'id="board-board-1"' in html and 'id="board-board-2"' in html
-        assert [client.acquired_by(p) for p in PLACES] == [None, None]
+        assert client.holders() == {p: None for p in PLACES}
+
+        # provision-keys through board-1 while a run on board-2 is killed (in parallel: the
+        # lab test is slow enough): the ROM port over RFC 2217 through ser2net, esptool's
+        # default-reset, the robot's host and DTLS port from the place's RigBoardNetwork
+        fresh = tmp_path / "board-1.json"
+        prov = subprocess.Popen(
+            [str(BIN / "provision-keys"), "--coordinator", coordinator, "--target",
+             "labgrid:board-1", "--before", "default-reset", "--operator", "alice",
+             "--credentials-out", str(fresh)],
+            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+            stdin=subprocess.DEVNULL, start_new_session=True)
 
         # a run killed with SIGINT (Ctrl-C to its process group) releases its place; the
         # place named by a labgrid tag
@@ -138,26 +148,20 @@ def test_a_demo_lab_runs_the_suites_over_two_places_and_releases_every_lock(
         assert run.returncode != 0
         assert client.acquired_by("board-2") is None
 
+        done = prov.communicate(timeout=300)[0]
+        assert prov.returncode == 0, done[-3000:]
+        assert "connected: ESP32-S3" in done
+        assert fresh.stat().st_mode & 0o777 == 0o600
+        assert json.loads(fresh.read_text())["host"] == "127.0.0.1"
+
         # --target labgrid:PLACE resolved: the UART and the ROM port through labgrid's ser2net
-        # as RFC 2217 (pyserial opens the UART as the rig does; esptool the ROM port below)
+        # as RFC 2217 (pyserial opens the UART as the rig does; esptool opened the ROM port)
         with held_place("board-1", coordinator) as board:
-            assert client.acquired_by("board-1") is not None
             assert board.uart.startswith("rfc2217://127.0.0.1:")
             serial.serial_for_url(board.uart, baudrate=921600, timeout=1).close()
             assert board.rom is not None and board.rom.startswith("rfc2217://127.0.0.1:")
-        assert client.acquired_by("board-1") is None
-
-        # provision-keys through the place: the ROM port over RFC 2217 through ser2net, esptool's
-        # default-reset, the robot's host and DTLS port from the place's RigBoardNetwork
-        fresh = tmp_path / "board-1.json"
-        done = tool("provision-keys", "--coordinator", coordinator, "--target",
-                    "labgrid:board-1", "--before", "default-reset", "--operator", "alice",
-                    "--credentials-out", str(fresh))
-        assert done.returncode == 0, done.stderr[-3000:]
-        assert "connected: ESP32-S3" in done.stderr + done.stdout
-        assert fresh.stat().st_mode & 0o777 == 0o600
-        assert json.loads(fresh.read_text())["host"] == "127.0.0.1"
-        assert client.acquired_by("board-1") is None
+            assert client.acquired_by("board-1") is not None
+        assert client.holders() == {p: None for p in PLACES}
 
         # rig telemetry through the place until Ctrl-C: telemetry flows again (the board left
         # download mode when provision-keys let go of the ROM port), and SIGINT releases it
@@ -171,8 +175,12 @@ def test_a_demo_lab_runs_the_suites_over_two_places_and_releases_every_lock(
         assert client.acquired_by("board-1") is not None
         os.killpg(watch.pid, signal.SIGINT)
         watch.communicate(timeout=120)
-        assert [client.acquired_by(p) for p in PLACES] == [None, None]
+        assert client.holders() == {p: None for p in PLACES}
     finally:
+        for proc in (prov, watch):
+            if proc is not None and proc.poll() is None:
+                os.killpg(proc.pid, signal.SIGINT)
+                proc.communicate(timeout=120)
         if lab.poll() is None:
             lab.send_signal(signal.SIGTERM)
         status = lab.wait(120)
