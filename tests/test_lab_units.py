@@ -430,3 +430,13 @@ def test_provision_keys_batch_holds_its_labgrid_places_and_uses_their_rom_ports(
     assert [c for c in client.calls if c[0] == "release"] == [("release", "bench-1"),
                                                                ("release", "bench-2")]
     assert lab_ports(["/dev/ttyUSB0"]) == ["/dev/ttyUSB0"]
+
+
+def test_the_console_drives_a_resolved_place_as_a_board_target() -> None:
+    from rig.commands.console import target_factory
+    from rig.lab.client import board_spec
+
+    info = board_info("board-1", env_entries())
+    factory, name = target_factory(board_spec(info))
+    assert name == "board:rfc2217://127.0.0.1:4002?ign_set_control"
+    assert callable(factory)
