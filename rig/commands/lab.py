@@ -22,9 +22,10 @@ def lab() -> None:
               help="Where the coordinator, boards, exporters and their logs live (0700).")
 def demo(boards: int, state_dir: Path) -> None:
     """A labgrid lab on this machine: a coordinator, BOARDS emulators posing as boards with
-    their bench hosts, one labgrid exporter each (UART through ser2net as RFC 2217) and a
-    place per board. Prints one JSON ready line {"coordinator": "127.0.0.1:PORT", "places":
-    [...]}, runs until SIGINT/SIGTERM, then stops everything and exits 0."""
+    their bench hosts, one labgrid exporter each (UART and ROM port through ser2net as
+    RFC 2217) and a place per board. Prints one JSON ready line {"coordinator":
+    "127.0.0.1:PORT", "places": [...]}, runs until SIGINT/SIGTERM, then stops everything and
+    exits 0."""
     from rig.lab.demo import run_demo
 
     status = run_demo(state_dir, boards)

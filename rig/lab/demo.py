@@ -2,9 +2,10 @@
 
 A labgrid coordinator; per board an emulator posing as a board (``rig emulate --as-board``,
 its bench host inside), provisioned with provision-keys; one ``labgrid-exporter`` per board
-exporting the board's UART (a pty, served by the exporter's own ser2net as RFC 2217), its ROM
-loader and its network side; a place per board matching that exporter's group. Every
-process runs in its own process group, so stopping the lab leaves nothing behind.
+exporting the board's UART and its ROM loader (ptys, the loader's in front of its socket,
+both served by the exporter's own ser2net as RFC 2217) and its network side; a place per
+board matching that exporter's group. Every process runs in its own process group, so
+stopping the lab leaves nothing behind.
 """
 
 from __future__ import annotations
