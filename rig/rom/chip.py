@@ -11,6 +11,7 @@ import struct
 from dataclasses import dataclass
 
 from firmware_ref.hal import Flash
+from rig.sim import efuse as efc
 from rig.sim.efuse import Efuses
 
 IMAGE_CHIP_ID = 9  # what GET_SECURITY_INFO reports on an ESP32-S3
@@ -250,7 +251,8 @@ class RamArea:
 class ChipRegisters:
     """Word-addressed view of the chip for READ_REG / WRITE_REG.
 
-    eFuse words are read-only; SPI1 runs a user command when ``SPI_CMD_USR`` is written;
+    eFuse read words change only through the eFuse controller (PGM_DATA/CHECK_VALUE, CONF,
+    CMD: :mod:`rig.sim.efuse`); SPI1 runs a user command when ``SPI_CMD_USR`` is written;
     other peripheral words just hold what was written (the ROM flow only needs them to
     read back). Unmapped addresses raise :class:`RegisterAccessError`, which the loader
     turns into an error status instead of the crash a real chip would have.
@@ -264,11 +266,17 @@ class ChipRegisters:
         self.spi_flash = spi_flash
         self.ram = RamArea()
         self._efuse_words = efuse.words()
+        self._efuse_pgm: dict[int, int] = {}
+        self._efuse_ctrl: dict[int, int] = {}
         self._words: dict[int, int] = {}
 
     def reset(self) -> None:
         """A chip reset: peripherals back to their reset values, RAM contents kept."""
         self._words.clear()
+        self._efuse_pgm.clear()
+        self._efuse_ctrl.clear()
+        if self.efuses is not None:
+            self.efuses.reload()  # a reset loads the read registers from the fuses
         self.spi_flash.reset()
 
     @staticmethod
@@ -279,12 +287,7 @@ class ChipRegisters:
         if address % 4:
             raise RegisterAccessError(f"0x{address:08x} is not word-aligned")
         if EFUSE_BASE <= address < EFUSE_END:
-            if self.efuses is not None:
-                # read now: a key burned since (the bootloader's first boot) shows
-                word = self.efuses.words(EFUSE_BASE).get(address)
-                if word is not None:
-                    return word
-            return self._efuse_words.get(address, 0)
+            return self._read_efuse(address - EFUSE_BASE)
         if RamArea.region_of(address, 4) is not None:
             return self.ram.read_word(address)
         if self._is_peripheral(address) or any(s <= address < e for s, e in ROM_REGIONS):
@@ -296,7 +299,8 @@ class ChipRegisters:
             raise RegisterAccessError(f"0x{address:08x} is not word-aligned")
         value &= 0xFFFFFFFF
         if EFUSE_BASE <= address < EFUSE_END:
-            return  # eFuse read registers ignore writes; burning needs the eFuse controller
+            self._write_efuse(address - EFUSE_BASE, value, mask)
+            return
         if RamArea.region_of(address, 4) is not None:
             old = self.ram.read_word(address)
             self.ram.write(address, ((old & ~mask) | (value & mask)).to_bytes(4, "little"))
@@ -308,6 +312,45 @@ class ChipRegisters:
         self._words[address] = new & 0xFFFFFFFF
         if address == SPI1_BASE + SPI_CMD and new & SPI_CMD_USR:
             self._run_spi_user_command()
+
+    # -- the eFuse controller ------------------------------------------------------------
+    def _read_efuse(self, offset: int) -> int:
+        if offset < efc.RD_WR_DIS:  # PGM_DATA0..7, PGM_CHECK_VALUE0..2: what was written
+            return self._efuse_pgm.get(offset, 0)
+        if offset in efc.CONTROL_REGISTERS:
+            return self._efuse_ctrl.get(offset, 0)
+        if offset == efc.DATE:
+            return efc.DATE_VALUE
+        if offset == efc.STATUS:
+            return 0  # idle: a command completes as it is written
+        # BLOCK1/BLOCK2 are the factory's words (the MAC); the rest is the fuse model
+        factory = efc.RD_BLOCK_BASE[1] <= offset < efc.RD_BLOCK_BASE[3]
+        if self.efuses is not None and not factory and offset in self.efuses.read_words():
+            return self.efuses.read_words()[offset]
+        return self._efuse_words.get(EFUSE_BASE + offset, 0)
+
+    def _write_efuse(self, offset: int, value: int, mask: int) -> None:
+        if offset < efc.RD_WR_DIS:
+            old = self._efuse_pgm.get(offset, 0)
+            self._efuse_pgm[offset] = (old & ~mask) | (value & mask)
+            return
+        if offset not in efc.CONTROL_REGISTERS:
+            return  # the read registers ignore writes: bits are burned through PGM_CMD
+        old = self._efuse_ctrl.get(offset, 0)
+        new = (old & ~mask) | (value & mask)
+        self._efuse_ctrl[offset] = new
+        if offset != efc.CMD:
+            return
+        conf = self._efuse_ctrl.get(efc.CONF, 0)
+        if new & efc.PGM_CMD and conf == efc.WRITE_OP_CODE:
+            words = [self._efuse_pgm.get(4 * i, 0) for i in range(11)]
+            if self.efuses is not None:
+                self.efuses.program((new >> 2) & 0xF, words)
+        elif new & efc.READ_CMD and conf == efc.READ_OP_CODE and self.efuses is not None:
+            self.efuses.reload()
+        # the controller clears the command bits when done (instantly here); a command
+        # with the wrong opcode in EFUSE_CONF does nothing, as on the chip
+        self._efuse_ctrl[offset] = new & ~(efc.PGM_CMD | efc.READ_CMD)
 
     def _run_spi_user_command(self) -> None:
         w = self._words
