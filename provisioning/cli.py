@@ -20,7 +20,12 @@ import click
 
 from firmware_ref.partitions import DEFAULT_NVS_SIZE
 from provisioning import ledger as ledger_mod
-from provisioning.encryption import read_hmac_key_file, read_keys_file
+from provisioning.encryption import (
+    DEFAULT_SCHEME,
+    SCHEMES,
+    read_hmac_key_file,
+    read_keys_file,
+)
 from provisioning.errors import ProvisioningError, UsageError, UserError, ValidationError, run_cli
 from provisioning.flasher import AFTER_MODES, BEFORE_MODES, EsptoolBoard
 from provisioning.flow import (
@@ -157,7 +162,10 @@ def _summary(result: ProvisionResult, dry: bool) -> str:
             "credentials: not exported (no --credentials-out); read them back later with "
             "`provision-keys inspect PORT --show-secrets`"
         )
-    if result.encrypted and not dry and result.keys_path is not None:
+    if result.scheme == "hmac" and not dry and result.keys_path is not None:
+        lines.append(f"NVS encrypted (HMAC scheme, eFuse BLOCK_KEY{result.hmac_block}); its "
+                     f"HMAC key (for inspect, --rotate): {result.keys_path} (mode 0600)")
+    elif result.encrypted and not dry and result.keys_path is not None:
         lines.append(f"NVS encrypted; its keys (for inspect, --rotate): {result.keys_path} "
                      "(mode 0600)")
     return "\n".join(lines)
@@ -237,6 +245,13 @@ CONTEXT = {"help_option_names": ["-h", "--help"], "max_content_width": 100}
 @click.option("--nvs-keys", type=click.Path(dir_okay=False, path_type=Path),
               help="With --encrypt: the host copy of the board's NVS keys (default: "
                    "NAME-nvs-keys.bin beside the credentials file).")
+@click.option("--scheme", type=click.Choice(SCHEMES), default=DEFAULT_SCHEME, show_default=True,
+              help="With --encrypt: where the NVS keys come from at boot: flash-enc (an "
+                   "nvs_keys partition through flash encryption) or hmac (derived from an "
+                   "eFuse HMAC_UP key this run burns with espefuse).")
+@click.option("--hmac-key-file", type=click.Path(dir_okay=False, path_type=Path),
+              help="With --scheme hmac: the 32-byte HMAC key to burn (or the one the board "
+                   "holds); default: a fresh key, kept in NAME-hmac-key.bin (0600).")
 @click.option("--ledger", type=click.Path(dir_okay=False, path_type=Path),
               help="Append this provisioning to the ledger FILE (JSON lines, hash-chained; key "
                    "fingerprints and the SSID, never a key or the password).")
@@ -324,10 +339,15 @@ def run_provision(**opts: Any) -> None:
         dtls_port=opts["dtls_port"],
         encrypt=bool(opts["encrypt"]),
         nvs_keys_file=opts["nvs_keys"],
+        scheme=str(opts["scheme"]),
+        hmac_key_file=opts["hmac_key_file"],
         verify=str(opts["verify"]),
     )
     if opts["nvs_keys"] is not None and not opts["encrypt"]:
         raise UsageError("--nvs-keys belongs to --encrypt")
+    if dry and request.scheme == "hmac":
+        raise UsageError("--scheme hmac burns the board's eFuse key: it needs --port, not "
+                         "--dry-run")
     if dry:
         assert mac_text is not None and image_out is not None
         result = dry_run(request, MacAddress.parse(mac_text), image_out, opts["nvs_size"])
@@ -409,7 +429,8 @@ def _finish_interrupted(
 @click.option("--nvs-keys", type=click.Path(dir_okay=False, path_type=Path),
               help="Decrypt an encrypted NVS with this keys file (NAME-nvs-keys.bin, or the "
                    "generator's keys file).")
-@click.option("--hmac-key", type=click.Path(dir_okay=False, path_type=Path),
+@click.option("--hmac-key-file", "--hmac-key", "hmac_key",
+              type=click.Path(dir_okay=False, path_type=Path),
               help="Decrypt an encrypted NVS (HMAC scheme) with the 32-byte eFuse HMAC key in "
                    "this file.")
 @click.option("--baud", "-b", type=click.IntRange(9600, 5_000_000), default=None,
@@ -448,7 +469,7 @@ def inspect_cmd(
             "serial port / socket:// URL"
         )
     if nvs_keys is not None and hmac_key is not None:
-        raise UsageError("give the key material once: --nvs-keys or --hmac-key")
+        raise UsageError("give the key material once: --nvs-keys or --hmac-key-file")
     keys = (read_keys_file(nvs_keys) if nvs_keys is not None
             else read_hmac_key_file(hmac_key) if hmac_key is not None else None)
     if keys is not None:
@@ -568,6 +589,9 @@ class BatchLines:
 @click.option("--encrypt", is_flag=True,
               help="Encrypted NVS on every board (as provision-keys --encrypt); each board's "
                    "NVS keys go to IDENTITY-nvs-keys.bin in --credentials-dir.")
+@click.option("--scheme", type=click.Choice(SCHEMES), default=DEFAULT_SCHEME, show_default=True,
+              help="With --encrypt: flash-enc or hmac (each board gets its own eFuse HMAC "
+                   "key, kept in IDENTITY-hmac-key.bin in --credentials-dir).")
 @click.option("--key-bytes", type=int, default=DEFAULT_KEY_BYTES, show_default=True,
               help="PSK length in bytes (16..64).")
 @click.option("--baud", "-b", type=click.IntRange(9600, 5_000_000), default=None,
@@ -578,8 +602,8 @@ class BatchLines:
 @click.option("--quiet", "-q", is_flag=True, help="Only the final table and errors.")
 def batch_cmd(
     ports: tuple[str, ...], operators: tuple[str, ...], ledger_path: Path,
-    credentials_dir: Path, rotate: bool, reprovision: bool, encrypt: bool, key_bytes: int,
-    baud: int | None, no_stub: bool, before: str, after: str, quiet: bool,
+    credentials_dir: Path, rotate: bool, reprovision: bool, encrypt: bool, scheme: str,
+    key_bytes: int, baud: int | None, no_stub: bool, before: str, after: str, quiet: bool,
 ) -> None:
     """Provision several boards at once: a thread and an esptool connection per port.
 
@@ -596,7 +620,7 @@ def batch_cmd(
     request = BatchRequest(
         ports=tuple(expand_ports(ports)),
         template=ProvisionRequest(operator_names=operators, rotate=rotate, key_bytes=key_bytes,
-                                  encrypt=encrypt),
+                                  encrypt=encrypt, scheme=scheme),
         credentials_dir=credentials_dir,
         ledger=ledger_path,
         reprovision=reprovision,

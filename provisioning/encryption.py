@@ -9,6 +9,11 @@ flash-encryption ciphertext. The host keeps its own copy of the keys (the genera
 and the relay-latch carry-over need them to read the board's store, which the host otherwise
 cannot (that is the point).
 
+The HMAC-based scheme (``--scheme hmac``): no ``nvs_keys`` partition; the board derives the
+XTS keys at boot with its HMAC peripheral from a 256-bit eFuse key of purpose HMAC_UP, which
+provisioning burns (read-protected) with espefuse. The host keeps that HMAC key
+(``NAME-hmac-key.bin``, 0600), from which it derives the same XTS keys.
+
 Pure functions over bytes and files; knows nothing of esptool.
 """
 
@@ -114,6 +119,15 @@ class _SoftwareHmac:
 
 def read_hmac_key_file(path: Path) -> NvsSecurityKeys:
     """The XTS keys the HMAC scheme derives from the 32-byte eFuse key in ``path``."""
+    return hmac_nvs_keys(read_hmac_key(path))
+
+
+SCHEMES = ("flash-enc", "hmac")
+DEFAULT_SCHEME = "flash-enc"
+
+
+def read_hmac_key(path: Path) -> bytes:
+    """The 32-byte eFuse HMAC key in ``path`` (raw, as espefuse burn-key takes it)."""
     try:
         key = path.read_bytes()
     except OSError as exc:
@@ -122,7 +136,20 @@ def read_hmac_key_file(path: Path) -> NvsSecurityKeys:
         raise ProvisioningError(
             f"{path} holds {len(key)} bytes: an eFuse HMAC key is {KEY_BYTES} bytes"
         )
+    if key == bytes(KEY_BYTES):
+        raise ProvisioningError(f"{path} holds an all-zero key: not an HMAC key")
+    return key
+
+
+def hmac_nvs_keys(key: bytes) -> NvsSecurityKeys:
+    """The XTS keys the board's HMAC peripheral derives from eFuse key ``key`` at boot
+    (nvs_sec_provider's seeds; the generator's --key_protect_hmac derives the same)."""
     return keys_from_hmac(_SoftwareHmac(key), 0)
+
+
+def hmac_key_path_for(credentials: Path) -> Path:
+    """Where the host copy of a board's eFuse HMAC key goes: ``NAME-hmac-key.bin``."""
+    return credentials.with_name(f"{credentials.stem}-hmac-key.bin")
 
 
 def keys_path_for(credentials: Path) -> Path:

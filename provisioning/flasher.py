@@ -11,6 +11,7 @@ from __future__ import annotations
 import array
 import fcntl
 import hashlib
+import io
 import termios
 import zlib
 from collections.abc import Callable, Iterator
@@ -33,6 +34,9 @@ CHIP = "esp32s3"
 ROM_BAUD = 115200
 BEFORE_MODES = ("default-reset", "usb-reset", "no-reset", "no-reset-no-sync")
 AFTER_MODES = ("no-reset", "hard-reset", "soft-reset")
+
+KEY_BLOCK_COUNT = 6
+FIRST_KEY_BLOCK = 4  # espefuse's block number of BLOCK_KEY0
 
 ProgressFn = Callable[[int, int], None]
 """Called with (bytes done, bytes total) while flashing or reading back."""
@@ -61,6 +65,25 @@ class Board(Protocol):
     ) -> None:
         """Write through the chip's flash-encryption engine (esptool's ``--encrypt``)."""
         ...
+
+    def efuse_key_blocks(self) -> tuple[KeyBlockState, ...]:
+        """The six eFuse key blocks as espefuse reads them."""
+        ...
+
+    def burn_hmac_key(self, block: int, key: bytes) -> None:
+        """espefuse ``burn-key BLOCK_KEYn KEY HMAC_UP`` (read- and write-protected)."""
+        ...
+
+
+@dataclass(frozen=True)
+class KeyBlockState:
+    """What espefuse reads of eFuse key block BLOCK_KEY``index`` (never its bits)."""
+
+    index: int
+    purpose: str  # espefuse's name: USER, HMAC_UP, XTS_AES_128_KEY, ...
+    unused: bool  # purpose USER, no bit set, neither read- nor write-protected
+    read_protected: bool
+    reads_as_zeros: bool
 
 
 class _CaptureLog(EspLogBase):
@@ -356,6 +379,38 @@ class EsptoolBoard:
 
     def flash_md5(self, offset: int, length: int) -> str:
         return str(self._loader().flash_md5sum(offset, length)).lower()
+
+    def _efuse_commands(self) -> Any:
+        """espefuse's commands on this connection (it reads every eFuse block first)."""
+        from espefuse import init_commands  # imported only when eFuses are needed
+
+        return init_commands(esp=self._loader(), do_not_confirm=True)
+
+    def efuse_key_blocks(self) -> tuple[KeyBlockState, ...]:
+        efuses = self._efuse_commands().efuses
+        out = []
+        for n in range(KEY_BLOCK_COUNT):
+            block = efuses.blocks[FIRST_KEY_BLOCK + n]
+            purpose = efuses[f"KEY_PURPOSE_{n}"]
+            zeros = bool(block.get_bitstring().all(False))
+            readable = bool(block.is_readable())
+            name = str(purpose.get())
+            out.append(KeyBlockState(
+                index=n,
+                purpose=name,
+                unused=name == "USER" and zeros and readable and bool(block.is_writeable())
+                and bool(purpose.is_writeable()),
+                read_protected=not readable,
+                reads_as_zeros=zeros,
+            ))  # fmt: skip
+        return tuple(out)
+
+    def burn_hmac_key(self, block: int, key: bytes) -> None:
+        # espefuse prints "??" for every key byte unless asked to show it; its output is
+        # captured anyway
+        self._efuse_commands().burn_key(
+            [f"BLOCK_KEY{block}"], [io.BytesIO(key)], ["HMAC_UP"], show_sensitive_info=False
+        )
 
 
 def md5_hex(data: bytes) -> str:

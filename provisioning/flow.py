@@ -31,11 +31,15 @@ from firmware_ref.partitions import (
 from firmware_ref.settings import PskIdentity
 from provisioning.credentials import CredentialEntry, Credentials, StagedCredentials, check_target
 from provisioning.encryption import (
+    KEY_BYTES,
     generate_nvs_keys,
+    hmac_key_path_for,
+    hmac_nvs_keys,
     keys_partition_of,
     keys_path_for,
     plain_layout,
     previous_keys_path,
+    read_hmac_key,
     read_keys_file,
     read_with_keys,
     table_path_for,
@@ -49,7 +53,7 @@ from provisioning.errors import (
     ProvisioningError,
     ValidationError,
 )
-from provisioning.flasher import BOARD_ERRORS, Board, ProgressFn, md5_hex
+from provisioning.flasher import BOARD_ERRORS, Board, KeyBlockState, ProgressFn, md5_hex
 from provisioning.identity import MacAddress, robot_identity
 from provisioning.image import (
     NS_OPERATORS,
@@ -103,6 +107,11 @@ class ProvisionRequest:
     encrypt: bool = False
     # the host copy of the NVS keys (default: NAME-nvs-keys.bin beside credentials_out)
     nvs_keys_file: Path | None = None
+    # "flash-enc" (keys in nvs_keys) or "hmac" (keys derived from an eFuse HMAC_UP key)
+    scheme: str = "flash-enc"
+    # --scheme hmac: the HMAC key to burn (or the board's, already burned); default: a fresh
+    # one, kept in NAME-hmac-key.bin beside credentials_out
+    hmac_key_file: Path | None = None
     # "md5": the loader hashes the written partition on the board (no bytes come back);
     # "readback": also read the whole partition back and compare it byte for byte
     verify: str = "md5"
@@ -122,6 +131,24 @@ class ProvisionRequest:
         check_rotate_alone(self.rotate, any(o not in ((), None) for o in others))
         if self.credentials_out is not None:
             check_target(self.credentials_out, self.force)
+        if self.scheme not in ("flash-enc", "hmac"):
+            raise ValidationError(f"--scheme {self.scheme}: use flash-enc or hmac")
+        if (self.scheme == "hmac" or self.hmac_key_file is not None) and not self.encrypt:
+            raise ValidationError("--scheme hmac and --hmac-key-file belong to --encrypt")
+        if self.hmac_key_file is not None and self.scheme != "hmac":
+            raise ValidationError("--hmac-key-file belongs to --scheme hmac")
+        if self.scheme == "hmac" and self.nvs_keys_file is not None:
+            raise ValidationError(
+                "--nvs-keys is the flash-encryption scheme's keys file; with --scheme hmac "
+                "the key material is the eFuse key (--hmac-key-file)"
+            )
+
+    @property
+    def hmac_key_path(self) -> Path | None:
+        """Where the host copy of the board's eFuse HMAC key is (or goes)."""
+        if self.hmac_key_file is not None:
+            return self.hmac_key_file
+        return None if self.credentials_out is None else hmac_key_path_for(self.credentials_out)
 
     @property
     def keys_file(self) -> Path | None:
@@ -167,6 +194,8 @@ class ProvisionResult:
     replaced: tuple[CredentialEntry, ...] = field(default=(), repr=False)
     encrypted: bool = False
     keys_path: Path | None = None  # the host copy of the NVS keys (encrypted)
+    scheme: str | None = None  # "flash-enc" or "hmac" when encrypted
+    hmac_block: int | None = None  # the eFuse key block holding the HMAC key (hmac)
 
 
 def ledger_entry(
@@ -192,6 +221,7 @@ def ledger_entry(
         wifi_ssid=request.wifi_ssid,
         speed_lim_mm_s=request.speed_lim_mm_s,
         encrypted=result.encrypted,
+        scheme=result.scheme,
         verify="offline" if offline else "passed",
         image_sha256=hashlib.sha256(result.image).hexdigest(),
         replaced_keys=tuple(KeyPrint(e.identity, e.role, fingerprint(e.key))
@@ -521,7 +551,10 @@ def provision_board(
 
     t = time.perf_counter()
     enc: _Encryption | None = None
-    if request.encrypt:
+    if request.encrypt and request.scheme == "hmac":
+        enc = _prepare_hmac(board, table, current, request, rep, source)
+        existing = enc.existing
+    elif request.encrypt:
         enc = _prepare_encryption(board, table, current, request, rep, source)
         existing = enc.existing
     else:
@@ -579,7 +612,10 @@ def provision_board(
     seconds["build"] = time.perf_counter() - t
     try:
         if enc is not None:
-            seconds.update(_write_encryption(board, table, enc, rep))
+            if enc.hmac_key is not None:
+                seconds.update(_burn_hmac_key(board, enc, rep))
+            else:
+                seconds.update(_write_encryption(board, table, enc, rep))
             seconds.update(_flash_and_verify(
                 board, part, current, image, rep, request.verify,
                 image_plain=decrypt_partition(image, enc.keys),
@@ -615,6 +651,8 @@ def provision_board(
         replaced=keys_in_layout(existing),
         encrypted=enc is not None,
         keys_path=None if enc is None else enc.keys_path,
+        scheme=None if enc is None else request.scheme,
+        hmac_block=None if enc is None else enc.hmac_block,
     )
 
 
@@ -629,6 +667,133 @@ class _Encryption:
     new_table: PartitionTable | None
     existing: Layout | None
     current_plain: bytes | None = field(repr=False)
+    # the HMAC scheme: the eFuse key, its block, and whether this run burns it
+    hmac_key: bytes | None = field(default=None, repr=False)
+    hmac_block: int | None = None
+    burn: bool = False
+    save_key: bool = False  # the key is new here: its host copy is written before the burn
+
+
+def _read_key_blocks(board: Board) -> tuple[KeyBlockState, ...]:
+    try:
+        return board.efuse_key_blocks()
+    except BOARD_ERRORS as exc:
+        raise BoardError(f"reading the board's eFuses failed: {exc}") from None
+
+
+def _prepare_hmac(
+    board: Board,
+    table: PartitionTable,
+    current: bytes,
+    request: ProvisionRequest,
+    rep: Reporter,
+    source: RandomSource | None,
+) -> _Encryption:
+    """The HMAC scheme's plan: which eFuse key (the board's, or a new one to burn in the
+    first unused key block) and what the store holds now. Writes nothing."""
+    key_path = request.hmac_key_path
+    if key_path is None:
+        raise ValidationError("--scheme hmac needs --credentials-out or --hmac-key-file (where "
+                              "the host copy of the eFuse HMAC key is)")
+    if keys_partition_of(table) is not None:
+        raise BoardError(
+            "the board's table has an nvs_keys partition (the flash-encryption scheme): its "
+            "firmware reads the NVS keys from there; use --scheme flash-enc"
+        )
+    blocks = _read_key_blocks(board)
+    burned = next((b for b in blocks if b.purpose == "HMAC_UP"), None)
+    candidates: list[bytes] = []
+    paths = [key_path] if request.hmac_key_file is not None else [
+        key_path, previous_keys_path(key_path)]
+    for path in paths:
+        if path.exists() or path == request.hmac_key_file:
+            try:
+                candidates.append(read_hmac_key(path))
+            except ProvisioningError as exc:
+                if path == request.hmac_key_file:
+                    raise ValidationError(str(exc)) from None
+                rep.step(f"warning: {exc}; not used")
+    blank = current == b"\xff" * len(current)
+    found = None if blank else read_with_keys(current, [hmac_nvs_keys(k) for k in candidates])
+    key: bytes
+    existing: Layout | None
+    current_plain: bytes | None = None
+    if found is not None:
+        existing = found[0]
+        current_plain = decrypt_partition(current, found[1])
+        key = next(k for k in candidates if hmac_nvs_keys(k) == found[1])
+    else:
+        plain = None if blank else plain_layout(current)
+        existing = {} if blank else plain
+        if plain is not None:
+            current_plain = current  # a plain store being converted: its latch survives
+        elif not blank and not request.rotate:
+            rep.step(
+                "warning: the board's NVS is encrypted with keys this host does not hold; a "
+                "relay-fault latch on it (if any) cannot be carried over"
+            )
+        if burned is not None:
+            if not candidates:
+                raise BoardError(
+                    f"the board's eFuse BLOCK_KEY{burned.index} already holds an HMAC_UP key "
+                    "and this host has no copy of it (give --hmac-key-file FILE); eFuse bits "
+                    "are write-once, so it cannot be replaced"
+                )
+            key = candidates[0]
+            if not blank:
+                rep.step(
+                    f"warning: the board's store does not decrypt with {paths[0]}; using it "
+                    f"as the key in BLOCK_KEY{burned.index}, which cannot be read back to "
+                    "check (read-protected): if it is not that key the board boots "
+                    "unprovisioned"
+                )
+        else:
+            key = candidates[0] if request.hmac_key_file is not None else (
+                source or secrets.token_bytes)(KEY_BYTES)
+    if burned is not None:
+        rep.step(f"the board's HMAC key is in eFuse BLOCK_KEY{burned.index}: kept")
+        return _Encryption(hmac_nvs_keys(key), key_path, False, None, existing, current_plain,
+                           key, burned.index, burn=False)
+    free = next((b for b in blocks if b.unused), None)
+    if free is None:
+        raise BoardError(
+            "every eFuse key block of this board is used (none is free for the HMAC key): "
+            "it cannot take the HMAC scheme; use --scheme flash-enc"
+        )
+    return _Encryption(hmac_nvs_keys(key), key_path, False, None, existing, current_plain,
+                       key, free.index, burn=True,
+                       save_key=request.hmac_key_file is None)
+
+
+def _burn_hmac_key(board: Board, enc: _Encryption, rep: Reporter) -> dict[str, float]:
+    """The host copy first (it may be the only one anywhere), then espefuse's burn-key, then
+    a read of the eFuses: the block must now be HMAC_UP, read-protected, reading zeros."""
+    t = time.perf_counter()
+    if not enc.burn:
+        return {}
+    assert enc.hmac_key is not None and enc.hmac_block is not None
+    if enc.save_key:
+        if enc.keys_path.exists():
+            with contextlib.suppress(OSError):
+                os.replace(enc.keys_path, previous_keys_path(enc.keys_path))
+        write_secret(enc.keys_path, enc.hmac_key)
+    rep.step(f"burning the HMAC key into eFuse BLOCK_KEY{enc.hmac_block} (purpose HMAC_UP, "
+             "read-protected; this cannot be undone)")
+    try:
+        board.burn_hmac_key(enc.hmac_block, enc.hmac_key)
+        after = _read_key_blocks(board)[enc.hmac_block]
+    except BOARD_ERRORS as exc:
+        raise BoardError(f"burning the HMAC key failed: {exc}", BoardState.PARTIAL) from None
+    except KeyboardInterrupt:
+        raise BoardError("interrupted while burning the HMAC key", BoardState.PARTIAL
+                         ) from None
+    if after.purpose != "HMAC_UP" or not after.read_protected or not after.reads_as_zeros:
+        raise BoardError(
+            f"eFuse BLOCK_KEY{enc.hmac_block} did not read back as a read-protected HMAC_UP "
+            f"key (purpose {after.purpose}, read-protected {after.read_protected}): do not "
+            "use this board for the HMAC scheme", BoardState.PARTIAL
+        )
+    return {"efuse": time.perf_counter() - t}
 
 
 def _prepare_encryption(

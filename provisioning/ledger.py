@@ -87,9 +87,10 @@ class Entry:
     verify: str
     image_sha256: str
     replaced_keys: tuple[KeyPrint, ...] = ()
+    scheme: str | None = None  # the NVS encryption scheme: "flash-enc" or "hmac"
 
     def body(self) -> dict[str, Any]:
-        return {
+        out = {
             "action": self.action,
             "mac": self.mac,
             "identity": self.identity,
@@ -102,6 +103,9 @@ class Entry:
             "verify": self.verify,
             "image_sha256": self.image_sha256,
         }
+        if self.encrypted:
+            out["scheme"] = self.scheme or "flash-enc"
+        return out
 
 
 @dataclass(frozen=True)

@@ -44,7 +44,7 @@ from dataclasses import dataclass, field
 from enum import IntEnum
 from pathlib import Path
 
-import reedsolo  # type: ignore[import-untyped]
+import reedsolo
 from cryptography.hazmat.primitives.ciphers import Cipher, algorithms, modes
 
 KEY_BLOCKS = 6
