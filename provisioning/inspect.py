@@ -82,7 +82,8 @@ def render_clear(summary: dict[str, Any], description: str) -> str:
     lines = [
         f"{description}",
         "  encrypted NVS (XTS-AES): namespaces, keys and values need the key material; give "
-        "--nvs-keys FILE (the NAME-nvs-keys.bin provision-keys wrote) or --hmac-key FILE",
+        "--nvs-keys FILE (the NAME-nvs-keys.bin provision-keys wrote) or --hmac-key-file FILE "
+        "(the NAME-hmac-key.bin of --scheme hmac)",
         f"  in the clear: {summary['entries_written']} entries written",
     ]
     for page in summary["pages"]:
