@@ -21,6 +21,7 @@ from provisioning.encryption import hmac_nvs_keys, read_hmac_key, table_with_key
 from provisioning.errors import BoardError, ValidationError
 from provisioning.flasher import KeyBlockState
 from provisioning.flow import ProvisionRequest, ledger_entry, provision_board
+from provisioning.identity import MacAddress
 from rig.sim import efuse as efc
 from rig.sim.efuse import Efuses, KeyPurpose
 
@@ -187,3 +188,51 @@ def test_nvs_partition_is_where_the_store_is(tmp_path: Path) -> None:
     provision_board(board, hmac_request(tmp_path))
     nvs = board.flash.read(DEFAULT_NVS_OFFSET, DEFAULT_NVS_SIZE)
     assert b"robot-" not in nvs and nvs != b"\xff" * len(nvs)
+
+
+class MacHmacBoard(HmacBoard):
+    def __init__(self, mac: str) -> None:
+        super().__init__()
+        self._mac = MacAddress.parse(mac)
+
+    @property
+    def mac(self) -> MacAddress:
+        return self._mac
+
+
+def test_batch_hmac_gives_each_board_its_own_efuse_key_and_a_rerun_finishes(
+    tmp_path: Path,
+) -> None:
+    import contextlib
+    from collections.abc import Iterator
+
+    from provisioning import ledger
+    from provisioning.batch import BatchRequest, run_batch
+    from provisioning.flasher import Board
+    from provisioning.flow import SilentReporter
+
+    boards = {f"p{i}": MacHmacBoard(f"AA:BB:CC:00:00:{i:02X}") for i in range(3)}
+    boards["p1"].fail_write_after = 3000  # the link drops writing the store (after the burn)
+
+    @contextlib.contextmanager
+    def open_board(port: str) -> Iterator[Board]:
+        yield boards[port]
+
+    request = BatchRequest(ports=tuple(boards), template=ProvisionRequest(
+        operator_names=("alice",), encrypt=True, scheme="hmac"),
+        credentials_dir=tmp_path / "creds", ledger=tmp_path / "L.jsonl")
+    rows = {r.port: r for r in run_batch(request, open_board, lambda _p: SilentReporter())}
+    assert [rows[p].ok for p in boards] == [True, False, True]
+    boards["p1"].fail_write_after = None
+    again = {r.port: r for r in run_batch(request, open_board, lambda _p: SilentReporter())}
+    assert again["p0"].result == "already done" and again["p1"].ok
+    creds = tmp_path / "creds"
+    keys = [read_hmac_key(creds / f"robot-AABBCC00000{i}-hmac-key.bin") for i in range(3)]
+    assert len(set(keys)) == 3
+    for i in range(3):
+        board = boards[f"p{i}"]
+        assert board.burns == [0]  # the re-run kept p1's burned key
+        assert keys_from_hmac(board.efuses, 0) == hmac_nvs_keys(keys[i])
+        assert board.boot().provisioned
+    records = ledger.read_records(tmp_path / "L.jsonl")
+    assert len(records) == 3 and all(r["scheme"] == "hmac" for r in records)
