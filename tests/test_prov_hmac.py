@@ -95,7 +95,11 @@ def test_hmac_provision_burns_once_boots_and_the_flash_holds_no_secret(tmp_path:
     assert settings.robot_psk.key == creds.psk_store()[settings.robot_psk.identity]
     assert {op.identity for op in settings.operator_psks} == {"op-alice", "op-bob"}
     derived = hmac_nvs_keys(key)
-    flash = board.flash.read(0, 0x400000)
+    # every sector of the flash that is not erased (the rest cannot hold a byte of anything)
+    erased = b"\xff" * 0x1000
+    flash = b"".join(sector for at in range(0, board.flash.size, 0x1000)
+                     if (sector := board.flash.read(at, 0x1000)) != erased)
+    assert len(flash) >= 0x2000  # the table and the store at least
     for secret in [e.key for e in creds.identities] + [key, derived.eky, derived.tky,
                                                        b"correct horse"]:
         assert not any(w in flash for w in windows(secret))
