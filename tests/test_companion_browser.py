@@ -11,11 +11,9 @@ from __future__ import annotations
 
 import functools
 import http.server
-import json
 import os
 import shutil
 import subprocess
-import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -23,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from emulators import emulator_process
 
 from rig.emulator.bench_api import BenchClient
 from rig.pytest_plugin.links import motor_drive
@@ -92,21 +91,8 @@ def http_root(site: Path) -> Iterator[str]:
 @pytest.fixture(scope="module")
 def emulator(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
     tmp = tmp_path_factory.mktemp("companion-browser")
-    log = (tmp / "emulator.log").open("w")
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "rig", "emulate", "--state-dir", str(tmp / "board"),
-         "--port-base", "0", "--companion"],
-        stdout=subprocess.PIPE, stderr=log, stdin=subprocess.DEVNULL, text=True,
-    )  # fmt: skip
-    try:
-        assert proc.stdout is not None
-        line = proc.stdout.readline()
-        assert line, f"no ready line: {(tmp / 'emulator.log').read_text()}"
-        yield json.loads(line)
-    finally:
-        proc.terminate()
-        assert proc.wait(30) == 0
-        log.close()
+    with emulator_process(tmp, "--companion") as ready:
+        yield ready
 
 
 @pytest.mark.req("NET-ROSBRIDGE")

@@ -5,14 +5,12 @@ publishing, and a reconnect."""
 
 from __future__ import annotations
 
-import json
-import subprocess
-import sys
 import time
 from collections.abc import Callable, Iterator
 from typing import Any
 
 import pytest
+from emulators import emulator_process
 
 from rig.emulator.bench_api import BenchClient
 from rig.pytest_plugin.links import motor_drive
@@ -41,21 +39,8 @@ def until(done: Callable[[], Any], what: str, timeout_s: float = DEADLINE_S) -> 
 @pytest.fixture(scope="module")
 def emulator(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
     tmp = tmp_path_factory.mktemp("companion")
-    log = (tmp / "emulator.log").open("w")
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "rig", "emulate", "--state-dir", str(tmp / "board"),
-         "--port-base", "0", "--companion"],
-        stdout=subprocess.PIPE, stderr=log, stdin=subprocess.DEVNULL, text=True,
-    )  # fmt: skip
-    try:
-        assert proc.stdout is not None
-        line = proc.stdout.readline()
-        assert line, f"no ready line: {(tmp / 'emulator.log').read_text()}"
-        yield json.loads(line)
-    finally:
-        proc.terminate()
-        assert proc.wait(30) == 0
-        log.close()
+    with emulator_process(tmp, "--companion") as ready:
+        yield ready
 
 
 def connect(url: str) -> Any:

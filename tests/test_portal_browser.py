@@ -10,14 +10,13 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import subprocess
-import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import pytest
+from emulators import emulator_process
 
 from rig.emulator.bench_api import BenchClient
 
@@ -54,28 +53,12 @@ def emulator(tmp_path: Path) -> Iterator[dict[str, Any]]:
         {"ssid": "HomeNet", "passphrase": PASSWORD, "rssi_dbm": -48},
         {"ssid": "<img src=x onerror=alert(1)>", "passphrase": "whatever1", "rssi_dbm": -77},
     ]}))  # fmt: skip
-    log_path = tmp_path / "emulator.log"
-    log = log_path.open("w")
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "rig", "emulate", "--state-dir", str(tmp_path / "board"),
-         "--port-base", "0", "--clock", "real", "--mac", "7C:DF:A1:A2:B3:C4",
-         "--wifi-aps", str(aps), "--verbose"],
-        stdout=subprocess.PIPE, stderr=log, stdin=subprocess.DEVNULL, text=True,
-    )  # fmt: skip
-    try:
-        assert proc.stdout is not None
-        line = proc.stdout.readline()
-        assert line, (
-            f"rig emulate printed no ready line: {proc.stderr.read() if proc.stderr else ''}"
-        )
-        yield json.loads(line)
-    finally:
-        proc.terminate()
-        assert proc.wait(20) == 0
-        log.close()
-        text = log_path.read_text()
-        assert "wifi: joining 'HomeNet'" in text  # the log is there, and has no password
-        assert PASSWORD not in text
+    with emulator_process(tmp_path, "--clock", "real", "--mac", "7C:DF:A1:A2:B3:C4",
+                          "--wifi-aps", str(aps), "--verbose") as ready:
+        yield ready
+    text = (tmp_path / "emulator.log").read_text()
+    assert "wifi: joining 'HomeNet'" in text  # the log is there, and has no password
+    assert PASSWORD not in text
 
 
 def _wait_state(bench: BenchClient, state: str, timeout_s: float = 20.0) -> dict[str, Any]:

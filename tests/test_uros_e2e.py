@@ -15,11 +15,11 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+from emulators import strongest_duty, uros_board
 
 from firmware_ref.safety.state import SafetyState
 from rig.emulator.api_ops import make_handlers
-from rig.emulator.board import EmulatedBoard, EmulatorOptions, PortPlan
-from rig.emulator.uros_service import UrosService
+from rig.emulator.board import EmulatedBoard
 from rig.uros.agent import BackgroundAgent, NoClient, SerialAgent, UnknownName, UrosError
 
 S = SafetyState
@@ -35,20 +35,8 @@ TOPICS = {
 
 @pytest.fixture(scope="module")
 def board(tmp_path_factory: pytest.TempPathFactory) -> Iterator[EmulatedBoard]:
-    options = EmulatorOptions(
-        tmp_path_factory.mktemp("uros-e2e"), clock="real", ports=PortPlan.from_base(0)
-    )
-    b = EmulatedBoard(options, services=[UrosService()])
-    b.start(make_handlers(b))
-    try:
+    with uros_board(tmp_path_factory.mktemp("uros-e2e")) as b:
         yield b
-    finally:
-        b.stop()
-
-
-def duties(board: EmulatedBoard) -> float:
-    with board.lock:
-        return max(abs(d) for d in board.sim.motor_drive_duties())
 
 
 def state(board: EmulatedBoard) -> SafetyState:
@@ -147,9 +135,9 @@ def test_drive_timeout_estop_and_confirm_over_the_pty(board: EmulatedBoard) -> N
             last = time.monotonic()  # the board takes this sample at this time or later
             agent.publish("/cmd_vel", {"linear": {"x": 0.4}})
             agent.run_for(0.1)
-        assert duties(board) > 0.1
+        assert strongest_duty(board) > 0.1
         timeouts = board.firmware.core.counters.cmd_vel_timeouts if board.firmware else 0
-        assert agent.run_until(lambda: duties(board) == 0.0, LONG_S)
+        assert agent.run_until(lambda: strongest_duty(board) == 0.0, LONG_S)
         # not before 500 ms after the last command reached the board, which was no earlier
         # than ``last`` (a starved run_for may have taken far more than its 0.1 s); how much
         # later depends on the host's load, so only the stepped suites bound it from above
@@ -163,7 +151,7 @@ def test_drive_timeout_estop_and_confirm_over_the_pty(board: EmulatedBoard) -> N
         assert estop == [{"data": True}]
         agent.publish("/cmd_vel", {"linear": {"x": 0.4}})
         agent.run_for(0.1)
-        assert duties(board) == 0.0
+        assert strongest_duty(board) == 0.0
         with board.lock:
             board.sim.release_button()
         assert agent.run_until(lambda: state(board) is S.SAFETY_RECOVERY_PENDING, LONG_S)
@@ -215,14 +203,14 @@ def test_bit_errors_on_the_pty_are_repaired(board: EmulatedBoard) -> None:
                     agent.publish("/cmd_vel", {"linear": {"x": 0.3}}, timeout_s=0.5)
                 agent.run_for(0.1)
                 periods += 1
-                moved += duties(board) > 0
+                moved += strongest_duty(board) > 0
             assert moved >= 10, f"the motors moved in {moved} of {periods} periods"
             assert list(agent.echo("/safety_state", 1, LONG_S)) == [{"data": "SAFETY_NORMAL"}]
             stats = agent.link_stats()
             assert stats["crc_errors"] > 0
         finally:
             board.uart.set_faults()
-        assert agent.run_until(lambda: duties(board) == 0.0, LONG_S)
+        assert agent.run_until(lambda: strongest_duty(board) == 0.0, LONG_S)
 
 
 def test_no_client_is_a_clear_error() -> None:
@@ -293,7 +281,7 @@ def test_a_link_pause_stops_the_motors_by_the_timeout_and_driving_resumes(
             sent = time.monotonic()
             agent.publish("/cmd_vel", {"linear": {"x": 0.3}})
             agent.run_for(0.1)
-        assert duties(board) > 0
+        assert strongest_duty(board) > 0
         # the cable stops carrying anything for 2.5 s: five cmd_vel timeouts, so even a
         # loaded host sees the motors stop while it lasts
         pause_s = 2.5
@@ -305,7 +293,7 @@ def test_a_link_pause_stops_the_motors_by_the_timeout_and_driving_resumes(
             with contextlib.suppress(UrosError):
                 agent.publish("/cmd_vel", {"linear": {"x": 0.3}}, timeout_s=0.05)
             agent.run_for(0.05)
-            if duties(board) == 0.0:
+            if strongest_duty(board) == 0.0:
                 stopped_at = time.monotonic()
         assert stopped_at is not None, "the motors kept running while the link was paused"
         # not before 500 ms after the last command that got through (sent before the pause)
@@ -313,11 +301,11 @@ def test_a_link_pause_stops_the_motors_by_the_timeout_and_driving_resumes(
         assert agent.run_until(lambda: time.monotonic() - paused > pause_s + 0.2, LONG_S)
         # driving resumes once the link is back (the session may have to catch up first)
         resume_by = time.monotonic() + LONG_S
-        while duties(board) == 0.0 and time.monotonic() < resume_by:
+        while strongest_duty(board) == 0.0 and time.monotonic() < resume_by:
             with contextlib.suppress(UrosError):
                 agent.publish("/cmd_vel", {"linear": {"x": 0.3}}, timeout_s=0.5)
             agent.run_for(0.1)
-        assert duties(board) > 0
+        assert strongest_duty(board) > 0
 
 
 @pytest.mark.req("NET-UROS")
@@ -329,8 +317,8 @@ def test_background_agent_keeps_latest_samples_and_serves_calls(board: EmulatedB
         assert bg.wait_for("/safety_state", now, LONG_S) == {"data": "SAFETY_NORMAL"}
         assert bg.wait_for("/imu/data", now, LONG_S)["header"]["frame_id"] == "imu_link"
         assert bg.publish("/cmd_vel", {"linear": {"x": 0.3}}) == 1
-        assert wait(lambda: duties(board) > 0, LONG_S)
+        assert wait(lambda: strongest_duty(board) > 0, LONG_S)
         assert bg.call("/safety/get_speed_limit", {})["hard_cap_mps"] == pytest.approx(1.2)
-        assert wait(lambda: duties(board) == 0.0, LONG_S)  # the timeout, with the thread pumping
+        assert wait(lambda: strongest_duty(board) == 0.0, LONG_S)
         assert bg.link_stats()["frames_in"] > 0
         assert bg.error is None

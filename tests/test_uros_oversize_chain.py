@@ -9,10 +9,11 @@ from __future__ import annotations
 from collections.abc import Iterator
 
 import pytest
+from emulators import strongest_duty, uros_board
 
 from firmware_ref.xrce.types import TWIST
 from rig.emulator.api_ops import make_handlers
-from rig.emulator.board import EmulatedBoard, EmulatorOptions, PortPlan
+from rig.emulator.board import EmulatedBoard
 from rig.emulator.uros_service import UrosService
 from rig.uros.agent import SerialAgent, UrosError
 
@@ -24,20 +25,8 @@ OVERSIZE = TWIST.encode({"linear": {"x": 0.9}}) + bytes(range(256)) * 11 + bytes
 
 @pytest.fixture(scope="module")
 def board(tmp_path_factory: pytest.TempPathFactory) -> Iterator[EmulatedBoard]:
-    options = EmulatorOptions(
-        tmp_path_factory.mktemp("uros-oversize"), clock="real", ports=PortPlan.from_base(0)
-    )
-    b = EmulatedBoard(options, services=[UrosService()])
-    b.start(make_handlers(b))
-    try:
+    with uros_board(tmp_path_factory.mktemp("uros-oversize")) as b:
         yield b
-    finally:
-        b.stop()
-
-
-def duties(board: EmulatedBoard) -> float:
-    with board.lock:
-        return max(abs(d) for d in board.sim.motor_drive_duties())
 
 
 def test_the_default_agent_refuses_a_sample_the_client_cannot_take(board: EmulatedBoard) -> None:
@@ -62,7 +51,7 @@ def test_an_oversize_chain_is_dropped_counted_and_the_next_twist_drives(
         for _ in range(3):
             agent.publish("/cmd_vel", {"linear": {"x": 0.4}})
             agent.run_for(0.05)
-        assert agent.run_until(lambda: duties(board) > 0.1, 2.0)
+        assert agent.run_until(lambda: strongest_duty(board) > 0.1, 2.0)
         uros = counters({})["uros"]
         assert uros["discarded_chains"] == 1 and uros["session"] == "established"
         node = next(s for s in board.services if isinstance(s, UrosService)).node
