@@ -544,7 +544,8 @@ def provision_board(
     try:
         table, part, current = read_board_nvs(board, rep)
     except BoardError:
-        if not request.encrypt or not _finish_table_write(board, request, rep):
+        flash_enc = request.encrypt and request.scheme != "hmac"
+        if not flash_enc or not _finish_table_write(board, request, rep):
             raise
         table, part, current = read_board_nvs(board, rep)
     seconds["read"] = time.perf_counter() - t
@@ -634,8 +635,8 @@ def provision_board(
             path = staged.commit()
         except ProvisioningError as exc:
             raise ProvisioningError(f"{exc} ({BoardState.PROVISIONED.value})") from None
-    if enc is not None:
-        # the board verified on these keys: the previous copy is no longer needed
+    if enc is not None and request.hmac_key_file is None:
+        # the board verified on these keys: the previous copy (ours) is no longer needed
         with contextlib.suppress(OSError):
             previous_keys_path(enc.keys_path).unlink()
     return ProvisionResult(
