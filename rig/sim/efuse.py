@@ -127,9 +127,12 @@ def _protected_fields(wr_dis: int) -> list[tuple[int, int]]:
     return out
 
 
+_RS = reedsolo.RSCodec(RS_CHECK_BYTES)  # built once: its tables cost more than a block
+
+
 def rs_check(data: bytes) -> bytes:
     """The 12 RS check bytes of a 32-byte block, as espefuse writes them to PGM_CHECK_VALUE."""
-    return bytes(reedsolo.RSCodec(RS_CHECK_BYTES).encode(data)[len(data):])
+    return bytes(_RS.encode(data)[len(data):])
 
 
 class KeyPurpose(IntEnum):
@@ -198,7 +201,7 @@ def _decode(data: bytes, check: bytes) -> tuple[bytes, int, bool]:
     if rs_check(data) == check:
         return data, 0, False
     try:
-        fixed, _full, errata = reedsolo.RSCodec(RS_CHECK_BYTES).decode(data + check)
+        fixed, _full, errata = _RS.decode(data + check)
     except reedsolo.ReedSolomonError:
         return data, 7, True
     return bytes(fixed), min(len(errata), 7), False
