@@ -252,6 +252,9 @@ CONTEXT = {"help_option_names": ["-h", "--help"], "max_content_width": 100}
 @click.option("--hmac-key-file", type=click.Path(dir_okay=False, path_type=Path),
               help="With --scheme hmac: the 32-byte HMAC key to burn (or the one the board "
                    "holds); default: a fresh key, kept in NAME-hmac-key.bin (0600).")
+@click.option("--hmac-key-block", type=click.IntRange(0, 5), default=None, metavar="N",
+              help="With --scheme hmac: burn into eFuse BLOCK_KEYN (what the firmware's "
+                   "CONFIG_NVS_SEC_HMAC_EFUSE_KEY_ID names); default the first unused block.")
 @click.option("--ledger", type=click.Path(dir_okay=False, path_type=Path),
               help="Append this provisioning to the ledger FILE (JSON lines, hash-chained; key "
                    "fingerprints and the SSID, never a key or the password).")
@@ -341,6 +344,7 @@ def run_provision(**opts: Any) -> None:
         nvs_keys_file=opts["nvs_keys"],
         scheme=str(opts["scheme"]),
         hmac_key_file=opts["hmac_key_file"],
+        hmac_key_block=opts["hmac_key_block"],
         verify=str(opts["verify"]),
     )
     if opts["nvs_keys"] is not None and not opts["encrypt"]:

@@ -112,6 +112,9 @@ class ProvisionRequest:
     # --scheme hmac: the HMAC key to burn (or the board's, already burned); default: a fresh
     # one, kept in NAME-hmac-key.bin beside credentials_out
     hmac_key_file: Path | None = None
+    # --scheme hmac: the eFuse key block (0..5) the firmware's CONFIG_NVS_SEC_HMAC_EFUSE_KEY_ID
+    # names; default the board's HMAC_UP block, else its first unused one
+    hmac_key_block: int | None = None
     # "md5": the loader hashes the written partition on the board (no bytes come back);
     # "readback": also read the whole partition back and compare it byte for byte
     verify: str = "md5"
@@ -135,6 +138,10 @@ class ProvisionRequest:
             raise ValidationError(f"--scheme {self.scheme}: use flash-enc or hmac")
         if (self.scheme == "hmac" or self.hmac_key_file is not None) and not self.encrypt:
             raise ValidationError("--scheme hmac and --hmac-key-file belong to --encrypt")
+        if self.hmac_key_block is not None and not (
+            self.scheme == "hmac" and 0 <= self.hmac_key_block <= 5
+        ):
+            raise ValidationError("--hmac-key-block is 0..5 and belongs to --scheme hmac")
         if self.hmac_key_file is not None and self.scheme != "hmac":
             raise ValidationError("--hmac-key-file belongs to --scheme hmac")
         if self.scheme == "hmac" and self.nvs_keys_file is not None:
@@ -703,6 +710,20 @@ def _prepare_hmac(
         )
     blocks = _read_key_blocks(board)
     burned = next((b for b in blocks if b.purpose == "HMAC_UP"), None)
+    wanted = request.hmac_key_block
+    if wanted is not None:
+        if burned is not None and burned.index != wanted:
+            raise BoardError(
+                f"the board's HMAC_UP key is in eFuse BLOCK_KEY{burned.index}, not the "
+                f"--hmac-key-block {wanted} asked for; eFuse bits are write-once: build the "
+                f"firmware with CONFIG_NVS_SEC_HMAC_EFUSE_KEY_ID={burned.index}"
+            )
+        if burned is None and not blocks[wanted].unused:
+            raise BoardError(
+                f"eFuse BLOCK_KEY{wanted} is already used (purpose {blocks[wanted].purpose}"
+                f"{', read-protected' if blocks[wanted].read_protected else ''}): it cannot "
+                "take the HMAC key; choose another --hmac-key-block"
+            )
     candidates: list[bytes] = []
     paths = [key_path] if request.hmac_key_file is not None else [
         key_path, previous_keys_path(key_path)]
@@ -755,7 +776,7 @@ def _prepare_hmac(
         rep.step(f"the board's HMAC key is in eFuse BLOCK_KEY{burned.index}: kept")
         return _Encryption(hmac_nvs_keys(key), key_path, False, None, existing, current_plain,
                            key, burned.index, burn=False)
-    free = next((b for b in blocks if b.unused), None)
+    free = blocks[wanted] if wanted is not None else next((b for b in blocks if b.unused), None)
     if free is None:
         raise BoardError(
             "every eFuse key block of this board is used (none is free for the HMAC key): "

@@ -240,3 +240,19 @@ def test_batch_hmac_gives_each_board_its_own_efuse_key_and_a_rerun_finishes(
         assert board.boot().provisioned
     records = ledger.read_records(tmp_path / "L.jsonl")
     assert len(records) == 3 and all(r["scheme"] == "hmac" for r in records)
+
+
+def test_hmac_key_block_burns_that_block_and_refuses_a_used_one(tmp_path: Path) -> None:
+    board = HmacBoard()
+    board.efuses.burn_key(1, bytes([7]) * 32, KeyPurpose.XTS_AES_128_KEY)  # used, hidden
+    _untouched(board, hmac_request(tmp_path, hmac_key_block=1),
+               "BLOCK_KEY1 is already used .purpose XTS_AES_128_KEY, read-protected")
+    result = provision_board(board, hmac_request(tmp_path, hmac_key_block=4))
+    assert result.hmac_block == 4 and board.burns == [4] and board.boot().provisioned
+    # the key is in block 4 now: a firmware configured for another block is refused
+    _untouched(board, hmac_request(tmp_path, force=True, hmac_key_block=2),
+               "CONFIG_NVS_SEC_HMAC_EFUSE_KEY_ID=4")
+    provision_board(board, hmac_request(tmp_path, force=True, hmac_key_block=4))
+    assert board.burns == [4] and board.boot().provisioned
+    with pytest.raises(ValidationError, match=r"is 0\.\.5"):
+        ProvisionRequest(encrypt=True, scheme="hmac", hmac_key_block=6).check()
