@@ -9,6 +9,7 @@ and a board whose eFuse key this host lost is refused, untouched."""
 from __future__ import annotations
 
 import json
+import struct
 import subprocess
 import sys
 import time
@@ -70,8 +71,9 @@ def test_hmac_scheme_end_to_end(tmp_path: Path, board: SpawnedEmulator) -> None:
     rom = str(board.info.rom)
     creds = tmp_path / "robot.json"
     ledger = tmp_path / "L.jsonl"
+    # --verbose: espefuse's own messages are shown too, and must not carry the key either
     out = run(*PROVISION, "--port", rom, "--encrypt", "--scheme", "hmac", "--operator", "alice",
-              "--credentials-out", str(creds), "--ledger", str(ledger))
+              "--credentials-out", str(creds), "--ledger", str(ledger), "--verbose")
     assert out.returncode == 0, out.stdout + out.stderr
     assert "BLOCK_KEY0" in out.stdout and "HMAC scheme" in out.stdout
     key = read_hmac_key(tmp_path / "robot-hmac-key.bin")
@@ -100,8 +102,12 @@ def test_hmac_scheme_end_to_end(tmp_path: Path, board: SpawnedEmulator) -> None:
                  "no-reset", "dump")
     line = next(ln for ln in dumped.stdout.splitlines() if ln.startswith("BLOCK_KEY0"))
     assert line.split("dump:")[1].split() == ["00000000"] * 8
+    assert "esptool: BURN BLOCK4" in out.stdout + out.stderr  # espefuse's messages shown
     for secret in secrets:
-        assert secret.hex() not in text + dumped.stdout + out.stdout + out.stderr
+        shown = (text + dumped.stdout + out.stdout + out.stderr).lower()
+        assert secret.hex() not in shown
+        # nor as the little-endian register words espefuse writes
+        assert not any(f"{w:08x}" in shown for (w,) in struct.iter_unpack("<I", secret))
 
     # inspect: nothing without the key, everything (redacted) with it
     blind = run(*PROVISION, "inspect", rom, "--json")
