@@ -596,7 +596,8 @@ def provision_board(
         if existing is None:
             raise BoardError(
                 "--rotate cannot read the board's encrypted NVS: this host has no keys file "
-                "that decrypts it (give --nvs-keys FILE), or provision it without --rotate"
+                "that decrypts it (give --nvs-keys FILE, or --hmac-key-file FILE with "
+                "--scheme hmac), or provision it without --rotate"
             )
         layout = plan_rotation(request, mac, existing, source)
         kept = tuple(
