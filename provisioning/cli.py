@@ -487,6 +487,88 @@ def _read_board(port: str, baud: int | None, stub: bool, before: str) -> Source:
                   keys_partition_of(table) is not None)
 
 
+@cli.group("service", context_settings=CONTEXT)
+def service_group() -> None:
+    """A technician's service actions on a board, through its ROM port (the USB cable)."""
+
+
+@service_group.command("clear-relay-fault", context_settings=CONTEXT)
+@click.option("--port", "-p", metavar="PORT", help="Serial device or pyserial URL (socket://HOST:N).")
+@click.option("--target", "target_spec", metavar="emu-attach:FILE|board:...,rom=PORT",
+              help="The board as the rig commands name it (its ROM port), instead of --port.")
+@click.option("--nvs-keys", type=click.Path(dir_okay=False, path_type=Path),
+              help="Encrypted NVS: the keys file provision-keys --encrypt wrote.")
+@click.option("--hmac-key", type=click.Path(dir_okay=False, path_type=Path),
+              help="Encrypted NVS (HMAC scheme): the 32-byte eFuse HMAC key file.")
+@click.option("--ledger", type=click.Path(dir_okay=False, path_type=Path),
+              help="Append the service to this ledger FILE (key fingerprints only).")
+@click.option("--json", "as_json", is_flag=True,
+              help="One JSON object: {mac, identity, before: {relay_faults, relay_latch}, "
+                   "written, after: {relay_faults: 0, relay_latch: 0}}.")
+@click.option("--baud", "-b", type=click.IntRange(9600, 5_000_000), default=None,
+              help="Switch to this baud rate after connecting.")
+@click.option("--no-stub", is_flag=True, help="ROM loader only (no flasher stub).")
+@click.option("--before", type=click.Choice(BEFORE_MODES), default="no-reset", show_default=True,
+              help="esptool reset before connecting (default-reset for auto-reset boards).")
+@click.option("--after", type=click.Choice(AFTER_MODES), default="hard-reset", show_default=True,
+              help="esptool reset when done (hard-reset: the board boots and self-tests).")
+@click.option("--quiet", "-q", is_flag=True, help="Only the final summary and errors.")
+def service_clear_relay_fault(
+    port: str | None, target_spec: str | None, nvs_keys: Path | None, hmac_key: Path | None,
+    ledger: Path | None, as_json: bool, baud: int | None, no_stub: bool, before: str,
+    after: str, quiet: bool,
+) -> None:
+    """Clear the relay fault count and the SAFETY_RELAY_FAULT latch (SAFE-RELAY "Service").
+
+    Only after the relay is repaired: reads the board's NVS through its ROM loader, rewrites
+    safety/relay_faults and safety/relay_latch to 0 (every other key kept, in the same
+    power-cut-safe write order as provisioning), verifies it and resets the board, which
+    boots afresh: its relay self-test decides whether it reaches SAFETY_NORMAL.
+    """
+    from provisioning import service
+
+    if target_spec is not None:
+        if port is not None:
+            raise UsageError("give the board once: --port or --target")
+        chosen = parse_target(target_spec)
+        if chosen.rom is None:
+            raise UsageError(f"--target {target_spec}: it names no ROM port (add rom=PORT)")
+        port = chosen.rom
+    if port is None:
+        raise UsageError("give --port PORT or --target TARGET (the board's ROM port)")
+    if nvs_keys is not None and hmac_key is not None:
+        raise UsageError("give the key material once: --nvs-keys or --hmac-key")
+    keys = (read_keys_file(nvs_keys) if nvs_keys is not None
+            else read_hmac_key_file(hmac_key) if hmac_key is not None else None)
+    reporter = ConsoleReporter(quiet=quiet)
+    reporter.step(f"connecting to {port}")
+    with EsptoolBoard(port, baud, stub=not no_stub, before=before, after=after) as board:
+        result = service.clear_relay_fault(board, keys, reporter)
+    was = {"relay_faults": result.before.count, "relay_latch": int(result.before.latched)}
+    if as_json:
+        click.echo(json.dumps({"mac": str(result.mac), "identity": result.identity,
+                               "before": was, "written": result.written,
+                               "after": {"relay_faults": 0, "relay_latch": 0}}))
+    elif result.written:
+        click.echo(f"cleared the relay fault of {result.identity}: relay faults "
+                   f"{was['relay_faults']} -> 0, latch {was['relay_latch']} -> 0; nvs "
+                   f"{result.partition.offset:#x}+{result.partition.size:#x} written and "
+                   "verified, every other key kept")
+    else:
+        click.echo(f"{result.identity}: no relay fault recorded (count 0, no latch); nothing "
+                   "written")
+    if after != "no-reset" and not as_json:
+        click.echo("board reset: it boots afresh and runs its relay self-test")
+    if ledger is not None:
+        try:
+            doc = ledger_mod.append(ledger, service.ledger_entry(result))
+        except ledger_mod.LedgerError as exc:
+            raise ProvisioningError(f"{exc} (the relay fault is cleared; add its record by "
+                                    "hand)") from None
+        click.echo(f"ledger: record {doc['seq']} in {ledger} ({doc['action']})",
+                   err=as_json)
+
+
 class BatchLines:
     """The batch's progress: each board's latest step on one line of a live table (a
     terminal), else lines prefixed with the port (a line per quarter of each phase)."""
