@@ -416,9 +416,12 @@ def _finish_interrupted(
               help="Baud rate after connecting (a port only).")
 @click.option("--no-stub", is_flag=True, help="ROM loader only (a port only).")
 @click.option("--before", type=click.Choice(BEFORE_MODES), default="no-reset", show_default=True)
+@click.option("--after", type=click.Choice(AFTER_MODES), default="no-reset", show_default=True,
+              help="esptool reset when the read is done (hard-reset boots the firmware again).")
 def inspect_cmd(
     target: str | None, target_spec: str | None, as_json: bool, show_secrets: bool,
     nvs_keys: Path | None, hmac_key: Path | None, baud: int | None, no_stub: bool, before: str,
+    after: str,
 ) -> None:
     """Dump every namespace and key of an NVS image, a flash dump or a board.
 
@@ -440,8 +443,8 @@ def inspect_cmd(
     if path.is_file():
         source = load_file(path)
     elif looks_like_port(target):
-        click.echo(_reset_note(target, emulator, before), err=True)
-        source = _read_board(target, baud, not no_stub, before)
+        click.echo(_reset_note(target, emulator, before, after), err=True)
+        source = _read_board(target, baud, not no_stub, before, after)
     else:
         raise ProvisioningError(
             f"{target} is neither a file nor a port: give an NVS image, a flash dump or a "
@@ -467,21 +470,25 @@ def inspect_cmd(
         click.echo(render_text(layout, source.description, show_secrets))
 
 
-def _reset_note(port: str, emulator: bool | None, before: str) -> str:
+def _reset_note(port: str, emulator: bool | None, before: str, after: str = "no-reset") -> str:
     """Said before touching the port: reading the ROM port stops the board's firmware."""
     if emulator:
         return (f"reading {port}: the emulated board is held in its ROM loader meanwhile "
                 "(firmware stopped, DTLS sessions lost) and boots again when this is done")
     how = "resets it into" if before != "no-reset" else "needs it in"
+    if after != "no-reset":
+        return (f"reading {port}: this {how} the board's ROM loader, so the firmware stops "
+                f"until the {after} when the read is done (a boot: the relay self-test runs)")
     return (f"reading {port}: this {how} the board's ROM loader, so the firmware stops; it "
             "stays there until reset (esptool --after hard-reset, or the EN button)")
 
 
-def _read_board(port: str, baud: int | None, stub: bool, before: str) -> Source:
+def _read_board(port: str, baud: int | None, stub: bool, before: str,
+                after: str = "no-reset") -> Source:
     from provisioning.encryption import keys_partition_of
     from provisioning.flow import SilentReporter, read_board_nvs
 
-    with EsptoolBoard(port, baud, stub=stub, before=before) as board:
+    with EsptoolBoard(port, baud, stub=stub, before=before, after=after) as board:
         table, part, data = read_board_nvs(board, SilentReporter())
     return Source(f"{port} (MAC {board.mac}, nvs at {part.offset:#x}, {part.size:#x} bytes)", data,
                   keys_partition_of(table) is not None)

@@ -16,7 +16,9 @@ from pathlib import Path
 from provisioning.errors import ValidationError
 
 BOARD_KEYS = frozenset(
-    {"uart", "host", "rom", "faults", "mac", "dtls_port", "command_port", "telemetry_port"}
+    {"uart", "host", "rom", "faults", "mac", "dtls_port", "command_port", "telemetry_port",
+     # the bench host and the test-hook build flag: the rig's, read past here
+     "bench", "hooks"}
 )
 DEFAULT_DTLS_PORT = 5684
 
