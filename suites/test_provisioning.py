@@ -1,12 +1,20 @@
-"""PROV-PSK, PROV-WIFI, PROV-OPS on a fresh emulator with the real provision-keys (esptool over
-the emulated ROM loader): identity from the eFuse MAC, key length and randomness, NVS layout
-read back from the board, rotation, operator allow-list, Wi-Fi credentials."""
+"""PROV-PSK, PROV-WIFI, PROV-OPS on a fresh board with the real provision-keys (esptool over
+its ROM port): identity from the eFuse MAC, key length and randomness, NVS layout read back
+from the board, rotation, operator allow-list, Wi-Fi credentials.
+
+``fresh_board`` is an emulator of the test's own with ``--rig-target emu``, and on any other
+target with a ROM port that target with its NVS erased for the test and restored after it.
+Every observation is one a bench has: the board's DTLS replies (a handshake answered or not),
+its NVS read back through the ROM port (``provision-keys inspect``), the tool's own output.
+"""
 
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
+import time
 import urllib.error
 import urllib.parse
 import urllib.request
@@ -16,54 +24,75 @@ from typing import Any
 import pytest
 
 from firmware_ref.net.control_proto import ReplyFlag, ResultCode
-from rig.links.dtls_client import DtlsControlClient, DtlsLinkError, load_credentials
-from rig.pytest_plugin import provision_emulator
+from rig.links.dtls_client import DtlsLinkError, DtlsTimeout, load_credentials
+from rig.pytest_plugin.rom import RESET_ARGS, inspect_nvs, wait_booted
 
 TOOL = str(Path(sys.executable).parent / "provision-keys")
 WIFI_PASSWORD = "bench-wifi-secret-77"
+# wall time a freshly booted board (or a busy host) may take to answer its first handshake
+HANDSHAKE_DEADLINE_S = 30.0
 
 
-
-def _inspect(emu: Any) -> dict[str, Any]:
-    out = subprocess.run([TOOL, "inspect", "--json", emu.info.rom], capture_output=True,
-                         text=True, timeout=120)
-    assert out.returncode == 0, out.stderr
-    _wait_booted(emu)  # the board reboots once esptool lets go of the port
-    doc: dict[str, Any] = json.loads(out.stdout)
-    return doc
-
-
-BOOT_DEADLINE_S = 60.0  # wall time: the reboot after esptool runs on the emulator's threads
+def _provision_keys(board: Any, out: Path, *args: str,
+                    env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
+    """The real provision-keys through the board's ROM port (reset into the ROM loader,
+    reset after: the board boots into what it wrote); the board's DTLS address recorded."""
+    cmd = [TOOL, "--port", board.info.rom, *RESET_ARGS, "--host", board.info.host,
+           "--dtls-port", str(board.info.dtls_port), "--credentials-out", str(out), "--force",
+           *args]
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=180, env=env)
 
 
-def _wait_booted(emu: Any) -> None:
-    import time
+def _provision(board: Any, out: Path, *args: str, env: dict[str, str] | None = None
+               ) -> subprocess.CompletedProcess[str]:
+    done = _provision_keys(board, out, *args, env=env)
+    wait_booted(board)  # the board reboots once esptool lets go of the port
+    assert done.returncode == 0, done.stderr[-2000:]
+    return done
 
-    deadline = time.monotonic() + BOOT_DEADLINE_S
+
+def _connected(board: Any, creds: Any, **who: Any) -> Any:
+    """A DTLS client with ``creds`` connected to the board, retried while it boots."""
+    deadline = time.monotonic() + HANDSHAKE_DEADLINE_S
     while True:
-        gt = emu.ground_truth()
-        if not gt["download_mode"] and gt["safety"] is not None:
-            break
-        assert time.monotonic() < deadline, f"the board did not boot within {BOOT_DEADLINE_S} s"
-        time.sleep(0.02)
-    emu.wait(300)
+        client = board.dtls_client(creds, timeout_s=3.0, **who)
+        try:
+            client.connect()
+            return client
+        except DtlsTimeout:
+            client.close()
+            if time.monotonic() > deadline:
+                raise
+
+
+def _refused(board: Any, creds: Any, **who: Any) -> bool:
+    """Whether a handshake with ``creds`` fails (no reply, or refused)."""
+    client = board.dtls_client(creds, timeout_s=1.5, **who)
+    try:
+        client.connect()
+    except DtlsLinkError:
+        return True
+    finally:
+        client.close()
+    return False
 
 
 @pytest.mark.req("PROV-PSK")
 @pytest.mark.req("PROV-OPS")
-def test_provisioned_identity_key_and_allowlist(fresh_emulator: Any, tmp_path: Path,
+def test_provisioned_identity_key_and_allowlist(fresh_board: Any, tmp_path: Path,
                                                 measure: Any) -> None:
-    emu = fresh_emulator
+    board = fresh_board
     creds_path = tmp_path / "creds.json"
-    took = provision_emulator(emu, creds_path, ("alice", "bob"))
-    measure("provision-keys on the emulator (wall)", took * 1000, None, "ms")
-    _wait_booted(emu)
+    start = time.monotonic()
+    _provision(board, creds_path, "--operator", "alice", "--operator", "bob", "-q")
+    measure("provision-keys through the ROM port (wall, with the reboot)",
+            (time.monotonic() - start) * 1000, None, "ms")
     creds = load_credentials(creds_path)
     robot = creds.choose(role="robot")
-    assert robot.identity == "robot-" + emu.info.mac.replace(":", "").upper()
+    assert robot.identity == "robot-" + board.info.mac.replace(":", "").upper()
     keys = [c.key for c in creds.identities]
     assert all(len(k) >= 16 for k in keys) and len(set(keys)) == len(keys)
-    nvs = _inspect(emu)
+    nvs = inspect_nvs(board)
     assert "dtls_psk" in nvs["security"]
     # PROV-OPS: the allow-list entry itself, naming exactly the provisioned operators (the
     # operators' PSKs alone would let any authenticated identity claim)
@@ -73,71 +102,51 @@ def test_provisioned_identity_key_and_allowlist(fresh_emulator: Any, tmp_path: P
     assert sorted(str(allow["value"]).split("\n")) == ["op-alice", "op-bob"], allow
     # the board enforces it: the robot's own identity authenticates but is not an operator,
     # asked first while authority is free (so NOT_AUTHORITY cannot stand in for it) ...
-    with DtlsControlClient.from_credentials(creds, role="robot", host="127.0.0.1",
-                                            port=emu.info.dtls_port) as robot_client:
-        robot_client.connect()
+    with _connected(board, creds, role="robot") as robot_client:
         assert robot_client.velocity(0.2).result == ResultCode.NOT_OPERATOR
     # ... while a listed operator claims authority
-    with DtlsControlClient.from_credentials(creds, identity="op-bob", host="127.0.0.1",
-                                            port=emu.info.dtls_port) as bob:
-        bob.connect()
+    with _connected(board, creds, identity="op-bob") as bob:
         reply = bob.velocity(0.2)
         assert reply.result == ResultCode.ACCEPTED and reply.flags & ReplyFlag.HOLDS_AUTHORITY
+        assert bob.velocity(0.0).result == ResultCode.ACCEPTED
+        bob.release()
 
 
 @pytest.mark.req("PROV-PSK")
-def test_rotation_replaces_only_the_robot_key(fresh_emulator: Any, tmp_path: Path) -> None:
-    emu = fresh_emulator
+def test_rotation_replaces_only_the_robot_key(fresh_board: Any, tmp_path: Path) -> None:
+    board = fresh_board
     first = tmp_path / "first.json"
-    provision_emulator(emu, first, ("alice",))
-    _wait_booted(emu)
+    _provision(board, first, "--operator", "alice", "-q")
     second = tmp_path / "second.json"
-    out = subprocess.run([TOOL, "--port", emu.info.rom, "--rotate", "--credentials-out",
-                          str(second), "-q"], capture_output=True, text=True, timeout=120)
-    assert out.returncode == 0, out.stderr
-    _wait_booted(emu)
+    _provision(board, second, "--rotate", "-q")
     old, new = load_credentials(first), load_credentials(second)
     assert old.choose(role="robot").key != new.choose(role="robot").key
     assert old.choose("op-alice").key == new.choose("op-alice").key
-    stale = DtlsControlClient.from_credentials(old, role="robot", host="127.0.0.1",
-                                               port=emu.info.dtls_port, timeout_s=1.5)
-    try:
-        with pytest.raises(DtlsLinkError):
-            stale.connect()
-    finally:
-        stale.close()
-    with DtlsControlClient.from_credentials(new, role="robot", host="127.0.0.1",
-                                            port=emu.info.dtls_port) as fresh:
-        fresh.connect()
+    with _connected(board, new, role="robot") as fresh:
         assert fresh.ping(1).token == 1
+    assert _refused(board, old, role="robot"), "the rotated-out robot key still authenticates"
 
 
 @pytest.mark.req("PROV-PSK")
-def test_too_short_keys_are_refused_and_the_board_untouched(fresh_emulator: Any,
+def test_too_short_keys_are_refused_and_the_board_untouched(fresh_board: Any,
                                                            tmp_path: Path) -> None:
     for short in ("8", "15"):  # 15: one byte under the 16-byte minimum
-        out = subprocess.run([TOOL, "--port", fresh_emulator.info.rom, "--key-bytes", short,
-                              "--credentials-out", str(tmp_path / "c.json")],
-                             capture_output=True, text=True, timeout=60)
+        out = _provision_keys(fresh_board, tmp_path / "c.json", "--key-bytes", short)
         assert out.returncode != 0 and "16" in out.stderr, (short, out.stderr[-300:])
         assert not (tmp_path / "c.json").exists()
-        assert fresh_emulator.actions.hello()["provisioned"] is False
+    # refused before the port was opened: the board's NVS, read back, is still blank
+    assert inspect_nvs(fresh_board) == {}
 
 
 @pytest.mark.req("PROV-WIFI")
 def test_wifi_credentials_land_in_the_wifi_namespace_and_never_in_output(
-    fresh_emulator: Any, tmp_path: Path
+    fresh_board: Any, tmp_path: Path
 ) -> None:
-    emu = fresh_emulator
-    out = subprocess.run([TOOL, "--port", emu.info.rom, "--wifi-ssid", "BenchNet",
-                          "--credentials-out", str(tmp_path / "c.json")],
-                         capture_output=True, text=True, timeout=120,
-                         env={**__import__("os").environ,
-                              "PROVISION_KEYS_WIFI_PASSWORD": WIFI_PASSWORD})
-    assert out.returncode == 0, out.stderr
+    board = fresh_board
+    out = _provision(board, tmp_path / "c.json", "--wifi-ssid", "BenchNet",
+                     env={**os.environ, "PROVISION_KEYS_WIFI_PASSWORD": WIFI_PASSWORD})
     assert WIFI_PASSWORD not in out.stdout + out.stderr
-    _wait_booted(emu)
-    nvs = _inspect(emu)
+    nvs = inspect_nvs(board)
     assert "wifi" in nvs and "BenchNet" in json.dumps(nvs["wifi"])
     assert WIFI_PASSWORD not in json.dumps(nvs)  # redacted without --show-secrets
 
@@ -168,15 +177,19 @@ PORTAL_APS = (
 
 
 @pytest.mark.req("PROV-WIFI")
-def test_first_boot_without_credentials_opens_the_captive_portal_ap(fresh_emulator: Any,
+# simulated_radio: the portal test puts access points on the air and reads the board's Wi-Fi
+# state; the bench host has no test access point, no scan and no Wi-Fi client to reach the
+# board's portal, so a bench cannot see any of it
+@pytest.mark.needs("simulated_radio")
+def test_first_boot_without_credentials_opens_the_captive_portal_ap(fresh_board: Any,
                                                                    tmp_path: Path) -> None:
-    emu = fresh_emulator
+    emu = fresh_board
     for ap in PORTAL_APS:
         emu.bench().call("wifi_ap_set", **ap)
     # the networks are on the air before this boot's AP-mode scan (the portal lists what it
     # heard; it rescans every 15 s)
     emu.actions.power_cycle()
-    _wait_booted(emu)
+    wait_booted(emu)
     suffix = emu.info.mac.replace(":", "")[-4:].upper()
     ap_ssid = f"RobotPlatform_{suffix}"
     assert emu.info.extra["ap_ssid"] == ap_ssid  # the ready line
@@ -210,10 +223,12 @@ def test_first_boot_without_credentials_opens_the_captive_portal_ap(fresh_emulat
 
 
 @pytest.mark.req("PROV-PSK")
-def test_unprovisioned_board_serves_no_dtls_at_all(fresh_emulator: Any) -> None:
-    counters = fresh_emulator.actions.counters()["net"]
-    assert fresh_emulator.actions.hello()["provisioned"] is False
-    assert counters.get("dtls.sessions", 0) == 0
+def test_unprovisioned_board_serves_no_dtls_at_all(fresh_board: Any, credentials: Any) -> None:
+    # the run's own keys (on a board: the keys this very board held until its NVS was erased)
+    # get no session from it, for the robot's identity and an operator's alike
+    assert _refused(fresh_board, credentials, role="robot")
+    assert _refused(fresh_board, credentials, identity="op-alice")
+    assert inspect_nvs(fresh_board) == {}  # nothing in its NVS to serve DTLS with
 
 
 # -- the target's own provisioning (a board too) -----------------------------------------------

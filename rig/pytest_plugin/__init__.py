@@ -575,17 +575,39 @@ def probe(board: Any, record: TestRecord) -> Callable[..., Any]:
 
 
 @pytest.fixture
-def fresh_emulator(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[Any]:
-    """An unprovisioned emulator of its own (provisioning tests)."""
-    if str(request.config.getoption("rig_target")) != "emu":
-        pytest.skip("needs an emulator the plugin starts (--rig-target emu): an "
-                    "unprovisioned board of the test's own")
-    emu = spawn_emulator(request.config, tmp_path, provision=False)
-    try:
-        yield emu
-    finally:
-        emu.close()
-        emu.log_file.close()
+def fresh_board(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[Any]:
+    """An unprovisioned board for the test (provisioning tests): with ``--rig-target emu`` an
+    emulator of its own, never provisioned; on any other target with a ROM port the target
+    itself, its NVS partition snapshotted and erased through the ROM port and, after the
+    test, written back and the target brought to NORMAL with the run's credentials again
+    (rig/pytest_plugin/rom.py)."""
+    from rig.target import PROVISIONING
+
+    if str(request.config.getoption("rig_target")) == "emu" and not pooled_target(request.config):
+        emu = spawn_emulator(request.config, tmp_path, provision=False)
+        try:
+            yield emu
+        finally:
+            emu.close()
+            emu.log_file.close()
+        return
+    from rig.pytest_plugin import rom
+
+    target = request.getfixturevalue("rig_target")
+    if PROVISIONING not in target.capabilities:
+        pytest.skip(f"needs {PROVISIONING!r}: an unprovisioned board is made by erasing its "
+                    f"NVS through the ROM port, which the {target.kind} target lacks")
+    credentials = request.getfixturevalue("credentials")
+    target.strategy().to_normal(credentials)
+    with rom.fresh_board(target):
+        yield target
+    target.strategy().to_normal(credentials)
+
+
+@pytest.fixture
+def fresh_emulator(fresh_board: Any) -> Any:
+    """The older name of :func:`fresh_board`."""
+    return fresh_board
 
 
 def load_json(path: Path) -> Any:
