@@ -1,14 +1,16 @@
 """Fault injection: SAFE-RELAY (each channel, each failure mode, 3-fault escalation, latch
-across power cycles, service), SAFE-NFAULT (2 cycles ignored, 3 stop), SAFE-THERMAL (ramp to
-warning, to critical, hysteresis back)."""
+across power cycles, service through the ROM port), SAFE-NFAULT (2 cycles ignored, 3 stop),
+SAFE-THERMAL (ramp to warning, to critical, hysteresis back)."""
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from typing import Any
 
 import pytest
 
 from firmware_ref.net.control_proto import ResultCode
+from rig.pytest_plugin import rom
 from suites.board_timing import (
     board_now_us,
     next_telemetry,
@@ -24,8 +26,6 @@ from suites.conftest import (
     CONTROL_PERIOD_MS,
     driven,
     duty_for,
-    safety,
-    state,
 )
 
 RELAY_FAULT_LIMIT = 3
@@ -37,16 +37,47 @@ BOARD_COOLING_C = 1.0
 
 
 # -- SAFE-RELAY ------------------------------------------------------------------------------
+# Each relay fault is counted in NVS and only physical service clears the count (and, at the
+# third, the SAFETY_RELAY_FAULT latch): `provision-keys service clear-relay-fault` through the
+# ROM port, the same command on an emulator and on a bench. Every relay test ends serviced, so
+# the next one starts at count 0. Each ROM command resets the board: a boot with a self-test,
+# so the relay fault is released before one (a stuck contact would count again).
+
+
+class RelayService:
+    """The technician with the USB cable: the relay repaired, then the service action."""
+
+    def __init__(self, board: Any, faults: Any) -> None:
+        self.board, self.faults = board, faults
+        self.done = False
+
+    def repair_and_service(self) -> dict[str, Any]:
+        """Relay fault released, then the service (its JSON: what NVS held ``before``)."""
+        self.faults.clear("relay")
+        self.done = True
+        return rom.service_relay(self.board)
+
+
+@pytest.fixture
+def relay_service(board: Any, faults: Any) -> Iterator[RelayService]:
+    service = RelayService(board, faults)
+    yield service
+    if not service.done:  # the test stopped early: later tests still start at count 0
+        service.repair_and_service()
+
+
+def boot_state(board: Any) -> Any:
+    """The first telemetry of a boot past its relay self-test (listening from now)."""
+    return telemetry_until(board, lambda m: m.state.name != "SAFETY_SELF_TEST").after
+
 
 @pytest.mark.req("SAFE-RELAY")
 @pytest.mark.parametrize("channel", ["K1", "K2"])
 @pytest.mark.parametrize("mode", ["stuck_open", "stuck_closed", "welded"])
-# firmware_internals: each relay fault is counted in NVS and only the technician's service
-# action clears the count; a bench without it would latch SAFETY_RELAY_FAULT after three
-# of these and fail everything after them
-@pytest.mark.needs("fault:relay", "instruments", "firmware_internals")
+@pytest.mark.needs("fault:relay", "instruments", "provisioning")
 def test_relay_feedback_mismatch_stops_motors_as_one_fault(
-    board: Any, operator: Any, faults: Any, channel: str, mode: str
+    board: Any, operator: Any, faults: Any, relay_service: RelayService, channel: str,
+    mode: str
 ) -> None:
     assert operator.velocity(0.4).result == ResultCode.ACCEPTED
     board.wait(20)
@@ -66,6 +97,10 @@ def test_relay_feedback_mismatch_stops_motors_as_one_fault(
     message = next_telemetry(board)
     assert message.state.name == "SAFETY_ESTOPPED", message.state.name
     assert "RELAY" in message.reason.upper(), message.reason
+    # the count the board persisted, read from its NVS by the service action that clears it
+    serviced = relay_service.repair_and_service()
+    assert serviced["before"] == {"relay_faults": 1, "relay_latch": 0}, serviced
+    assert serviced["written"] is True
 
 
 @pytest.mark.req("SAFE-RELAY")
@@ -80,24 +115,27 @@ def test_healthy_relays_pass_the_boot_self_test(board: Any) -> None:
 
 
 @pytest.mark.req("SAFE-RELAY")
-@pytest.mark.needs("ground_truth", "firmware_internals", "fault:relay")
+@pytest.mark.needs("fault:relay", "power_control", "estop_actuator", "instruments",
+                   "provisioning")
 def test_third_fault_latches_relay_fault_across_power_cycles_until_service(
-    board: Any, faults: Any, dtls: Any, probe: Any
+    board: Any, faults: Any, dtls: Any, relay_service: RelayService
 ) -> None:
-    p = probe("relay K1 stuck open: three faults -> RELAY_FAULT")
-    faults.relay("K1", "stuck_open")
-    p.run(60)
-    assert safety(board)["relay_fault_count"] == 1
-    for expected in (2, 3):
-        board.actions.power_cycle()  # boot self-test fails on the stuck contact
-        p.run(300)
-        assert safety(board)["relay_fault_count"] == expected
-    s = safety(board)
-    assert s["state"] == "SAFETY_RELAY_FAULT" and s["relay_fault_latched"]
+    faults.relay("K1", "stuck_open")  # fault 1: the running board sees the mismatch
+    message = telemetry_state(board, "SAFETY_ESTOPPED")
+    assert "RELAY" in message.reason.upper(), message.reason
+    board.actions.power_cycle()  # fault 2: the boot self-test fails on the stuck contact
+    message = boot_state(board)
+    assert message.state.name == "SAFETY_ESTOPPED", "latched after 2 faults: " + \
+        f"{message.state.name} ({message.reason})"
+    assert "RELAY" in message.reason.upper(), message.reason
+    board.actions.power_cycle()  # fault 3: latched
+    message = boot_state(board)
+    assert message.state.name == "SAFETY_RELAY_FAULT", f"{message.state.name} ({message.reason})"
+    assert not driven(board)
     faults.clear("relay")  # the relay is repaired, but the latch stays until service
     board.actions.power_cycle()
-    p.run(300)
-    assert state(board) == "SAFETY_RELAY_FAULT"
+    message = boot_state(board)
+    assert message.state.name == "SAFETY_RELAY_FAULT", "the latch did not survive a power cycle"
     op = dtls(identity="op-alice")
     assert op.velocity(0.3).result != ResultCode.ACCEPTED
     assert op.confirm_recovery().result != ResultCode.ACCEPTED
@@ -105,15 +143,17 @@ def test_third_fault_latches_relay_fault_across_power_cycles_until_service(
     board.wait(100)
     board.actions.estop_release()
     board.wait(300)
-    assert state(board) == "SAFETY_RELAY_FAULT", "the button must not clear the latch"
-    assert board.actions.service_relay() == "accepted"
-    board.wait(20)
-    s = safety(board)
-    assert s["state"] == "SAFETY_ESTOPPED" and not s["relay_fault_latched"]
-    assert s["relay_fault_count"] == 0
-    board.actions.power_cycle()
-    p.run(300)
-    assert state(board) == "SAFETY_NORMAL"
+    assert reply_state(op) == "SAFETY_RELAY_FAULT", "the button must not clear the latch"
+    assert not driven(board)
+    # the service: NVS held 3 faults and the latch; cleared, the board boots and self-tests
+    serviced = relay_service.repair_and_service()
+    assert serviced["before"] == {"relay_faults": 3, "relay_latch": 1}, serviced
+    after = next_telemetry(board)  # the service's reset booted it: past its self-test
+    assert after.state.name == "SAFETY_NORMAL", (after.state.name, after.reason)
+    board.actions.power_cycle()  # count and latch are 0 in NVS: a normal boot, self-tested
+    message = boot_state(board)
+    assert message.state.name == "SAFETY_NORMAL", (message.state.name, message.reason)
+    assert "SELF-TEST PASSED" in message.reason.upper(), message.reason
 
 
 # -- SAFE-NFAULT -----------------------------------------------------------------------------
