@@ -130,3 +130,20 @@ def test_the_ledger_records_the_service_without_a_key(tmp_path: Path) -> None:
     for ident in creds["identities"]:
         assert ident["key"] not in text
     assert ledger.verify(path).ok
+
+
+@pytest.mark.parametrize("argv, says", [
+    ([], "give --port PORT or --target"),
+    (["--port", "socket://127.0.0.1:9", "--target", "board:uart=u,host=h,rom=r"], "once"),
+    (["--target", "board:uart=/dev/null,host=127.0.0.1"], "no ROM port"),
+    (["--port", "socket://127.0.0.1:9", "--nvs-keys", "a", "--hmac-key", "b"], "once"),
+])
+def test_the_command_line_refuses_bad_input_in_one_line(capsys: pytest.CaptureFixture[str],
+                                                        argv: list[str], says: str) -> None:
+    from provisioning.cli import main
+
+    with pytest.raises(SystemExit) as exc:
+        main(["service", "clear-relay-fault", *argv])
+    err = capsys.readouterr().err
+    assert exc.value.code != 0 and says in err, err
+    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
