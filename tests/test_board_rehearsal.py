@@ -53,14 +53,20 @@ def emulated_board(tmp_path: Path) -> Iterator[dict[str, Any]]:
 # one test of each board-mode suite and one that cannot run on a bench: what fits the test
 # command's budget on the real clock; the full run is `rig bench --target <board_target>
 # --credentials FILE` (docs/suites.md gives its figures' resolution)
+# a relay test ends with `provision-keys service clear-relay-fault` through the ROM port; the
+# unprovisioned-board test runs on fresh_board (NVS snapshotted, erased, written back)
 SUBSET = ("test_dtls_handshake_uses_aes_gcm or test_dtls_commands_stop_500_ms or "
           "(test_nfault_for_3_cycles_stops_the_motors and front) or test_stall_over_1000_ms or "
-          "test_the_targets_provisioned or test_watchdog_is_not_armed")
+          "test_the_targets_provisioned or test_watchdog_is_not_armed or "
+          "(test_relay_feedback_mismatch and stuck_open and K1) or "
+          "test_unprovisioned_board_serves_no_dtls")
 EXPECTED_PASS = {"test_dtls_handshake_uses_aes_gcm_and_carries_requests",
                  "test_dtls_commands_stop_500_ms_after_the_last_one",
                  "test_nfault_for_3_cycles_stops_the_motors[front]",
                  "test_stall_over_1000_ms_estops_at_1000_ms",
-                 "test_the_targets_provisioned_identities_are_what_the_board_enforces"}
+                 "test_the_targets_provisioned_identities_are_what_the_board_enforces",
+                 "test_relay_feedback_mismatch_stops_motors_as_one_fault[stuck_open-K1]",
+                 "test_unprovisioned_board_serves_no_dtls_at_all"}
 
 
 @pytest.mark.slow
@@ -98,7 +104,7 @@ def test_rig_bench_provisions_the_as_board_emulator_and_runs_board_mode_suites(
     for r in skipped:
         assert r["skip_reason"].startswith("Skipped: needs 'stepped_clock'"), r
         assert r["nodeid"] in out
-    # 1 of 6 skipped: more than 10%, said at the end, accepted only by --allow-skips
+    # 1 of 8 skipped: more than 10%, said at the end, accepted only by --allow-skips
     assert "more than 10%" in out and "--allow-skips" in out
     # the report's target section: board mode, the bench host's capabilities, its resources,
     # the real-clock wall time (no simulated board time) and each skip's missing capability
