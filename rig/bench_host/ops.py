@@ -29,7 +29,8 @@ REFUSED_OPS: dict[str, tuple[str, str]] = {
     "events": ("firmware_internals", "watch the board's telemetry and DTLS replies"),
     "counters": ("firmware_internals", "the board's telemetry carries its counters"),
     "dtls_sessions": ("firmware_internals", "telemetry carries the session count"),
-    "service_relay": ("firmware_internals", "the technician's service action on the board"),
+    "service_relay": ("firmware_internals", "the technician's service is `provision-keys "
+                      "service clear-relay-fault` through the board's ROM port"),
     "wifi_status": ("simulated_radio", "the board's telemetry carries its Wi-Fi state"),
     "wifi_aps": ("simulated_radio", "a real bench has real access points"),
     "wifi_ap_set": ("simulated_radio", "a real bench has real access points"),
