@@ -11,6 +11,7 @@ import pytest
 
 from firmware_ref.net.control_proto import ResultCode
 from rig.pytest_plugin import rom
+from rig.target import PROVISIONING
 from suites.board_timing import (
     board_now_us,
     next_telemetry,
@@ -58,8 +59,17 @@ class RelayService:
         return rom.service_relay(self.board)
 
 
+@pytest.fixture(scope="module")
+def _relay_history_serviced(rig_target: Any) -> None:
+    """Serviced once before this module's first relay test: a fault counted by an earlier
+    module (a starved host can see a relay mismatch too) must not be read as this test's."""
+    if PROVISIONING in rig_target.capabilities:
+        rom.service_relay(rig_target)
+
+
 @pytest.fixture
-def relay_service(board: Any, faults: Any) -> Iterator[RelayService]:
+def relay_service(_relay_history_serviced: None, board: Any, faults: Any
+                  ) -> Iterator[RelayService]:
     service = RelayService(board, faults)
     yield service
     if not service.done:  # the test stopped early: later tests still start at count 0
