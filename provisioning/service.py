@@ -106,7 +106,12 @@ def clear_relay_fault(
     identity = robot_identity(mac)
     rep.step(f"board MAC {mac}, identity {identity}")
     table, part, current = read_board_nvs(board, rep)
-    encrypted = keys_partition_of(table) is not None
+    blank = current == b"\xff" * len(current)
+    # the flash-encryption scheme shows in the table (nvs_keys); the HMAC scheme does not, so
+    # given key material that decrypts the store also means an encrypted board
+    encrypted = keys_partition_of(table) is not None or (
+        keys is not None and not blank and read_with_keys(current, [keys]) is not None
+    )
     current_plain: bytes | None = None
     existing: Layout | None
     if encrypted:
@@ -115,18 +120,32 @@ def clear_relay_fault(
                 "the board's NVS is encrypted (its table has an nvs_keys partition): give "
                 "--nvs-keys FILE or --hmac-key FILE, the key material provision-keys used"
             )
-        found = None if current == b"\xff" * len(current) else read_with_keys(current, [keys])
-        if found is None and current != b"\xff" * len(current):
+        found = None if blank else read_with_keys(current, [keys])
+        if found is None and not blank:
             raise ValidationError(
                 "the given keys decrypt none of the board's NVS entries (wrong keys file)"
             )
         existing = {} if found is None else found[0]
         current_plain = decrypt_partition(current, keys) if found is not None else current
     else:
+        try:
+            existing = _existing_layout(current, rep, rotate=True)
+        except BoardError:
+            existing = None
+        # HMAC-scheme ciphertext parses as a store with no verified entry (a bad CRC each)
+        readable = existing is not None and (blank or _verified_store(existing))
         if keys is not None:
-            raise ValidationError("the board's NVS is not encrypted: drop --nvs-keys/--hmac-key")
-        existing = _existing_layout(current, rep, rotate=True)
-        assert existing is not None  # rotate=True raises instead
+            raise ValidationError(
+                "the board's NVS is not encrypted: drop --nvs-keys/--hmac-key" if readable
+                else "the given keys decrypt none of the board's NVS entries (wrong key file)"
+            )
+        if not readable:
+            raise BoardError(
+                "cannot read a provisioned store in the board's NVS: if it was provisioned with "
+                "--encrypt --scheme hmac, give --hmac-key FILE (the board's eFuse HMAC key "
+                "file); otherwise the store is damaged: provision the board again"
+            )
+        assert existing is not None
     before = relay_record(existing)
     wifi = existing.get("wifi", {}).get("ssid")
     speed = existing.get(NS_SAFETY, {}).get("speed_lim")

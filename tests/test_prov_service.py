@@ -7,16 +7,18 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import pytest
 from test_prov_encrypted import EncBoard, enc_request
 from test_prov_flow import FakeBoard, Recorder, full_request
+from test_prov_hmac import HmacBoard, hmac_request
 
 from firmware_ref.nvs import Nvs
 from firmware_ref.nvs.settings_store import NvsSettingsStore
 from firmware_ref.partitions import DEFAULT_NVS_OFFSET, DEFAULT_NVS_SIZE, PartitionFlash
 from provisioning import ledger
-from provisioning.encryption import read_keys_file
+from provisioning.encryption import read_hmac_key_file, read_keys_file
 from provisioning.errors import BoardError, ValidationError
 from provisioning.flow import ProvisionRequest, provision_board
 from provisioning.image import NvsValue, read_layout
@@ -116,6 +118,32 @@ def test_encrypted_store_needs_its_keys_and_keeps_them(tmp_path: Path) -> None:
     booted = board.boot()
     assert not booted.relay_fault_latched and booted.relay_fault_count == 0
     assert booted.robot_psk is not None and not booted.provisioning_interrupted
+
+
+def test_an_hmac_board_needs_its_efuse_key_and_keeps_its_store(tmp_path: Path) -> None:
+    """The HMAC scheme leaves no nvs_keys partition in the table: the key material, not the
+    table, says the store is encrypted, and without it the service refuses untouched."""
+    board = HmacBoard()
+    provision_board(board, hmac_request(tmp_path), Recorder())
+    board.latch_relay_fault()
+    writes = board.writes
+    with pytest.raises(BoardError, match="--hmac-key"):
+        clear_relay_fault(board)
+    with pytest.raises(ValidationError, match="wrong key file"):
+        clear_relay_fault(board, read_keys_file_of_other_board(tmp_path))
+    assert board.writes == writes and board.boot().relay_fault_latched
+    result = clear_relay_fault(board, read_hmac_key_file(tmp_path / "robot-hmac-key.bin"))
+    assert result.written and result.encrypted
+    booted = board.boot()
+    assert not booted.relay_fault_latched and booted.relay_fault_count == 0
+    assert booted.robot_psk is not None and booted.wifi_password == "correct horse battery"
+
+
+def read_keys_file_of_other_board(tmp_path: Path) -> Any:
+    other = tmp_path / "other"
+    other.mkdir()
+    provision_board(HmacBoard(), hmac_request(other))
+    return read_hmac_key_file(other / "robot-hmac-key.bin")
 
 
 def test_the_ledger_records_the_service_without_a_key(tmp_path: Path) -> None:
