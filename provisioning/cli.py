@@ -20,7 +20,12 @@ import click
 
 from firmware_ref.partitions import DEFAULT_NVS_SIZE
 from provisioning import ledger as ledger_mod
-from provisioning.encryption import read_hmac_key_file, read_keys_file
+from provisioning.encryption import (
+    DEFAULT_SCHEME,
+    SCHEMES,
+    read_hmac_key_file,
+    read_keys_file,
+)
 from provisioning.errors import ProvisioningError, UsageError, UserError, ValidationError, run_cli
 from provisioning.flasher import AFTER_MODES, BEFORE_MODES, EsptoolBoard
 from provisioning.flow import (
@@ -158,7 +163,10 @@ def _summary(result: ProvisionResult, dry: bool) -> str:
             "credentials: not exported (no --credentials-out); read them back later with "
             "`provision-keys inspect PORT --show-secrets`"
         )
-    if result.encrypted and not dry and result.keys_path is not None:
+    if result.scheme == "hmac" and not dry and result.keys_path is not None:
+        lines.append(f"NVS encrypted (HMAC scheme, eFuse BLOCK_KEY{result.hmac_block}); its "
+                     f"HMAC key (for inspect, --rotate): {result.keys_path} (mode 0600)")
+    elif result.encrypted and not dry and result.keys_path is not None:
         lines.append(f"NVS encrypted; its keys (for inspect, --rotate): {result.keys_path} "
                      "(mode 0600)")
     return "\n".join(lines)
@@ -239,6 +247,16 @@ CONTEXT = {"help_option_names": ["-h", "--help"], "max_content_width": 100}
 @click.option("--nvs-keys", type=click.Path(dir_okay=False, path_type=Path),
               help="With --encrypt: the host copy of the board's NVS keys (default: "
                    "NAME-nvs-keys.bin beside the credentials file).")
+@click.option("--scheme", type=click.Choice(SCHEMES), default=DEFAULT_SCHEME, show_default=True,
+              help="With --encrypt: where the NVS keys come from at boot: flash-enc (an "
+                   "nvs_keys partition through flash encryption) or hmac (derived from an "
+                   "eFuse HMAC_UP key this run burns with espefuse).")
+@click.option("--hmac-key-file", type=click.Path(dir_okay=False, path_type=Path),
+              help="With --scheme hmac: the 32-byte HMAC key to burn (or the one the board "
+                   "holds); default: a fresh key, kept in NAME-hmac-key.bin (0600).")
+@click.option("--hmac-key-block", type=click.IntRange(0, 5), default=None, metavar="N",
+              help="With --scheme hmac: burn into eFuse BLOCK_KEYN (what the firmware's "
+                   "CONFIG_NVS_SEC_HMAC_EFUSE_KEY_ID names); default the first unused block.")
 @click.option("--ledger", type=click.Path(dir_okay=False, path_type=Path),
               help="Append this provisioning to the ledger FILE (JSON lines, hash-chained; key "
                    "fingerprints and the SSID, never a key or the password).")
@@ -326,10 +344,16 @@ def run_provision(**opts: Any) -> None:
         dtls_port=opts["dtls_port"],
         encrypt=bool(opts["encrypt"]),
         nvs_keys_file=opts["nvs_keys"],
+        scheme=str(opts["scheme"]),
+        hmac_key_file=opts["hmac_key_file"],
+        hmac_key_block=opts["hmac_key_block"],
         verify=str(opts["verify"]),
     )
     if opts["nvs_keys"] is not None and not opts["encrypt"]:
         raise UsageError("--nvs-keys belongs to --encrypt")
+    if dry and request.scheme == "hmac":
+        raise UsageError("--scheme hmac burns the board's eFuse key: it needs --port, not "
+                         "--dry-run")
     if dry:
         assert mac_text is not None and image_out is not None
         result = dry_run(request, MacAddress.parse(mac_text), image_out, opts["nvs_size"])
@@ -412,16 +436,20 @@ def _finish_interrupted(
 @click.option("--nvs-keys", type=click.Path(dir_okay=False, path_type=Path),
               help="Decrypt an encrypted NVS with this keys file (NAME-nvs-keys.bin, or the "
                    "generator's keys file).")
-@click.option("--hmac-key", type=click.Path(dir_okay=False, path_type=Path),
+@click.option("--hmac-key-file", "--hmac-key", "hmac_key",
+              type=click.Path(dir_okay=False, path_type=Path),
               help="Decrypt an encrypted NVS (HMAC scheme) with the 32-byte eFuse HMAC key in "
                    "this file.")
 @click.option("--baud", "-b", type=click.IntRange(9600, 5_000_000), default=None,
               help="Baud rate after connecting (a port only).")
 @click.option("--no-stub", is_flag=True, help="ROM loader only (a port only).")
 @click.option("--before", type=click.Choice(BEFORE_MODES), default="no-reset", show_default=True)
+@click.option("--after", type=click.Choice(AFTER_MODES), default="no-reset", show_default=True,
+              help="esptool reset when the read is done (hard-reset boots the firmware again).")
 def inspect_cmd(
     target: str | None, target_spec: str | None, as_json: bool, show_secrets: bool,
     nvs_keys: Path | None, hmac_key: Path | None, baud: int | None, no_stub: bool, before: str,
+    after: str,
 ) -> None:
     """Dump every namespace and key of an NVS image, a flash dump or a board.
 
@@ -443,15 +471,15 @@ def inspect_cmd(
     if path.is_file():
         source = load_file(path)
     elif looks_like_port(target):
-        click.echo(_reset_note(target, emulator, before), err=True)
-        source = _read_board(target, baud, not no_stub, before)
+        click.echo(_reset_note(target, emulator, before, after), err=True)
+        source = _read_board(target, baud, not no_stub, before, after)
     else:
         raise ProvisioningError(
             f"{target} is neither a file nor a port: give an NVS image, a flash dump or a "
             "serial port / socket:// URL"
         )
     if nvs_keys is not None and hmac_key is not None:
-        raise UsageError("give the key material once: --nvs-keys or --hmac-key")
+        raise UsageError("give the key material once: --nvs-keys or --hmac-key-file")
     keys = (read_keys_file(nvs_keys) if nvs_keys is not None
             else read_hmac_key_file(hmac_key) if hmac_key is not None else None)
     if keys is not None:
@@ -470,24 +498,110 @@ def inspect_cmd(
         click.echo(render_text(layout, source.description, show_secrets))
 
 
-def _reset_note(port: str, emulator: bool | None, before: str) -> str:
+def _reset_note(port: str, emulator: bool | None, before: str, after: str = "no-reset") -> str:
     """Said before touching the port: reading the ROM port stops the board's firmware."""
     if emulator:
         return (f"reading {port}: the emulated board is held in its ROM loader meanwhile "
                 "(firmware stopped, DTLS sessions lost) and boots again when this is done")
     how = "resets it into" if before != "no-reset" else "needs it in"
+    if after != "no-reset":
+        return (f"reading {port}: this {how} the board's ROM loader, so the firmware stops "
+                f"until the {after} when the read is done (a boot: the relay self-test runs)")
     return (f"reading {port}: this {how} the board's ROM loader, so the firmware stops; it "
             "stays there until reset (esptool --after hard-reset, or the EN button)")
 
 
-def _read_board(port: str, baud: int | None, stub: bool, before: str) -> Source:
+def _read_board(port: str, baud: int | None, stub: bool, before: str,
+                after: str = "no-reset") -> Source:
     from provisioning.encryption import keys_partition_of
     from provisioning.flow import SilentReporter, read_board_nvs
 
-    with EsptoolBoard(port, baud, stub=stub, before=before) as board:
+    with EsptoolBoard(port, baud, stub=stub, before=before, after=after) as board:
         table, part, data = read_board_nvs(board, SilentReporter())
     return Source(f"{port} (MAC {board.mac}, nvs at {part.offset:#x}, {part.size:#x} bytes)", data,
                   keys_partition_of(table) is not None)
+
+
+@cli.group("service", context_settings=CONTEXT)
+def service_group() -> None:
+    """A technician's service actions on a board, through its ROM port (the USB cable)."""
+
+
+@service_group.command("clear-relay-fault", context_settings=CONTEXT)
+@click.option("--port", "-p", metavar="PORT", help="Serial device or pyserial URL (socket://HOST:N).")
+@click.option("--target", "target_spec", metavar="emu-attach:FILE|board:...,rom=PORT",
+              help="The board as the rig commands name it (its ROM port), instead of --port.")
+@click.option("--nvs-keys", type=click.Path(dir_okay=False, path_type=Path),
+              help="Encrypted NVS: the keys file provision-keys --encrypt wrote.")
+@click.option("--hmac-key", type=click.Path(dir_okay=False, path_type=Path),
+              help="Encrypted NVS (HMAC scheme): the 32-byte eFuse HMAC key file.")
+@click.option("--ledger", type=click.Path(dir_okay=False, path_type=Path),
+              help="Append the service to this ledger FILE (key fingerprints only).")
+@click.option("--json", "as_json", is_flag=True,
+              help="One JSON object: {mac, identity, before: {relay_faults, relay_latch}, "
+                   "written, after: {relay_faults: 0, relay_latch: 0}}.")
+@click.option("--baud", "-b", type=click.IntRange(9600, 5_000_000), default=None,
+              help="Switch to this baud rate after connecting.")
+@click.option("--no-stub", is_flag=True, help="ROM loader only (no flasher stub).")
+@click.option("--before", type=click.Choice(BEFORE_MODES), default="no-reset", show_default=True,
+              help="esptool reset before connecting (default-reset for auto-reset boards).")
+@click.option("--after", type=click.Choice(AFTER_MODES), default="hard-reset", show_default=True,
+              help="esptool reset when done (hard-reset: the board boots and self-tests).")
+@click.option("--quiet", "-q", is_flag=True, help="Only the final summary and errors.")
+def service_clear_relay_fault(
+    port: str | None, target_spec: str | None, nvs_keys: Path | None, hmac_key: Path | None,
+    ledger: Path | None, as_json: bool, baud: int | None, no_stub: bool, before: str,
+    after: str, quiet: bool,
+) -> None:
+    """Clear the relay fault count and the SAFETY_RELAY_FAULT latch (SAFE-RELAY "Service").
+
+    Only after the relay is repaired: reads the board's NVS through its ROM loader, rewrites
+    safety/relay_faults and safety/relay_latch to 0 (every other key kept, in the same
+    power-cut-safe write order as provisioning), verifies it and resets the board, which
+    boots afresh: its relay self-test decides whether it reaches SAFETY_NORMAL.
+    """
+    from provisioning import service
+
+    if target_spec is not None:
+        if port is not None:
+            raise UsageError("give the board once: --port or --target")
+        chosen = parse_target(target_spec)
+        if chosen.rom is None:
+            raise UsageError(f"--target {target_spec}: it names no ROM port (add rom=PORT)")
+        port = chosen.rom
+    if port is None:
+        raise UsageError("give --port PORT or --target TARGET (the board's ROM port)")
+    if nvs_keys is not None and hmac_key is not None:
+        raise UsageError("give the key material once: --nvs-keys or --hmac-key")
+    keys = (read_keys_file(nvs_keys) if nvs_keys is not None
+            else read_hmac_key_file(hmac_key) if hmac_key is not None else None)
+    reporter = ConsoleReporter(quiet=quiet)
+    reporter.step(f"connecting to {port}")
+    with EsptoolBoard(port, baud, stub=not no_stub, before=before, after=after) as board:
+        result = service.clear_relay_fault(board, keys, reporter)
+    was = {"relay_faults": result.before.count, "relay_latch": int(result.before.latched)}
+    if as_json:
+        click.echo(json.dumps({"mac": str(result.mac), "identity": result.identity,
+                               "before": was, "written": result.written,
+                               "after": {"relay_faults": 0, "relay_latch": 0}}))
+    elif result.written:
+        click.echo(f"cleared the relay fault of {result.identity}: relay faults "
+                   f"{was['relay_faults']} -> 0, latch {was['relay_latch']} -> 0; nvs "
+                   f"{result.partition.offset:#x}+{result.partition.size:#x} written and "
+                   "verified, every other key kept")
+    else:
+        click.echo(f"{result.identity}: no relay fault recorded (count 0, no latch); nothing "
+                   "written")
+    if after != "no-reset" and not as_json:
+        click.echo("board reset: it boots afresh and runs its relay self-test")
+    if ledger is not None:
+        try:
+            doc = ledger_mod.append(ledger, service.ledger_entry(result))
+        except ledger_mod.LedgerError as exc:
+            raise ProvisioningError(f"{exc} (the relay fault is cleared; add its record by "
+                                    "hand)") from None
+        click.echo(f"ledger: record {doc['seq']} in {ledger} ({doc['action']})",
+                   err=as_json)
 
 
 class BatchLines:
@@ -573,6 +687,9 @@ class BatchLines:
 @click.option("--encrypt", is_flag=True,
               help="Encrypted NVS on every board (as provision-keys --encrypt); each board's "
                    "NVS keys go to IDENTITY-nvs-keys.bin in --credentials-dir.")
+@click.option("--scheme", type=click.Choice(SCHEMES), default=DEFAULT_SCHEME, show_default=True,
+              help="With --encrypt: flash-enc or hmac (each board gets its own eFuse HMAC "
+                   "key, kept in IDENTITY-hmac-key.bin in --credentials-dir).")
 @click.option("--key-bytes", type=int, default=DEFAULT_KEY_BYTES, show_default=True,
               help="PSK length in bytes (16..64).")
 @click.option("--baud", "-b", type=click.IntRange(9600, 5_000_000), default=None,
@@ -583,8 +700,8 @@ class BatchLines:
 @click.option("--quiet", "-q", is_flag=True, help="Only the final table and errors.")
 def batch_cmd(
     ports: tuple[str, ...], operators: tuple[str, ...], ledger_path: Path,
-    credentials_dir: Path, rotate: bool, reprovision: bool, encrypt: bool, key_bytes: int,
-    baud: int | None, no_stub: bool, before: str, after: str, quiet: bool,
+    credentials_dir: Path, rotate: bool, reprovision: bool, encrypt: bool, scheme: str,
+    key_bytes: int, baud: int | None, no_stub: bool, before: str, after: str, quiet: bool,
 ) -> None:
     """Provision several boards at once: a thread and an esptool connection per port.
 
@@ -601,7 +718,7 @@ def batch_cmd(
     request = BatchRequest(
         ports=tuple(expand_ports(lab_ports(ports))),
         template=ProvisionRequest(operator_names=operators, rotate=rotate, key_bytes=key_bytes,
-                                  encrypt=encrypt),
+                                  encrypt=encrypt, scheme=scheme),
         credentials_dir=credentials_dir,
         ledger=ledger_path,
         reprovision=reprovision,
