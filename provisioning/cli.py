@@ -529,7 +529,8 @@ def service_group() -> None:
 
 @service_group.command("clear-relay-fault", context_settings=CONTEXT)
 @click.option("--port", "-p", metavar="PORT", help="Serial device or pyserial URL (socket://HOST:N).")
-@click.option("--target", "target_spec", metavar="emu-attach:FILE|board:...,rom=PORT",
+@lab_options
+@click.option("--target", "target_spec", metavar="emu-attach:FILE|board:...,rom=PORT|labgrid:PLACE",
               help="The board as the rig commands name it (its ROM port), instead of --port.")
 @click.option("--nvs-keys", type=click.Path(dir_okay=False, path_type=Path),
               help="Encrypted NVS: the keys file provision-keys --encrypt wrote.")
