@@ -2,9 +2,10 @@
 
 A labgrid coordinator; per board an emulator posing as a board (``rig emulate --as-board``,
 its bench host inside), provisioned with provision-keys; one ``labgrid-exporter`` per board
-exporting the board's UART (a pty, served by the exporter's own ser2net as RFC 2217), its ROM
-loader and its network side; a place per board matching that exporter's group. Every
-process runs in its own process group, so stopping the lab leaves nothing behind.
+exporting the board's UART and its ROM loader (ptys, the loader's in front of its socket,
+both served by the exporter's own ser2net as RFC 2217) and its network side; a place per
+board matching that exporter's group. Every process runs in its own process group, so
+stopping the lab leaves nothing behind.
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ from typing import IO
 from rig.errors import UserError
 from rig.lab.client import LabClient, LabError, labgrid_tool
 from rig.lab.config import exporter_config
+from rig.lab.romline import RomLine
 from rig.target import ReadyInfo
 
 START_TIMEOUT_S = 90.0
@@ -129,6 +131,7 @@ class DemoLab:
     children: list[Child] = field(default_factory=list)
     coordinator: str = ""
     placed: list[Board] = field(default_factory=list)
+    rom_lines: list[RomLine] = field(default_factory=list)
 
     def start(self) -> DemoLab:
         if self.boards < 1:
@@ -201,8 +204,15 @@ class DemoLab:
                          info.telemetry_port, None, info.host, {**info.extra, "bench": bench})
         credentials = folder / "credentials.json"
         provision(info, credentials)
+        # the ROM loader socket as a serial device, which the exporter serves through ser2net
+        # as RFC 2217 like the UART (rig/lab/romline.py says what a pty cannot carry)
+        rom_host, _, rom_port = (info.rom or "").removeprefix("socket://").rpartition(":")
+        line = RomLine(rom_host, int(rom_port)).start()
+        self.rom_lines.append(line)
+        exported = ReadyInfo(info.mac, info.uart, line.path, info.dtls_port, info.command_port,
+                             info.telemetry_port, None, info.host, info.extra)
         config = folder / "exporter.yaml"
-        config.write_text(exporter_config({place: info}))
+        config.write_text(exporter_config({place: exported}))
         os.chmod(config, 0o600)
         env_child = spawn(f"labgrid-exporter {place}",
                           [labgrid_tool("labgrid-exporter"), "-c", self.coordinator,
@@ -224,6 +234,9 @@ class DemoLab:
         for child in reversed(self.children):
             child.stop()
         self.children.clear()
+        for line in self.rom_lines:
+            line.stop()
+        self.rom_lines.clear()
 
 
 def read_ready_line(child: Child, timeout_s: float) -> str:
