@@ -38,6 +38,8 @@ class Scheduler:
         self.clock = clock
         self._heap: list[tuple[int, int, int, Timer]] = []
         self._seq = itertools.count()
+        # real-clock runs only: periods a lagging periodic timer skipped (run_due max_lag_us)
+        self.skipped_periods = 0
 
     def _push(self, timer: Timer) -> None:
         timer._generation += 1
@@ -85,8 +87,14 @@ class Scheduler:
         self._prune()
         return self._heap[0][0] if self._heap else None
 
-    def run_due(self) -> int:
-        """Run every event whose deadline has passed on the clock; returns how many ran."""
+    def run_due(self, max_lag_us: int | None = None) -> int:
+        """Run every event whose deadline has passed on the clock; returns how many ran.
+
+        ``max_lag_us`` (a real-clock runner's choice): a periodic timer that has fallen
+        further behind than this skips the periods it missed, counted in
+        :attr:`skipped_periods`, instead of running them all back to back. A host starved for a
+        second would otherwise replay a second of 1 ms ticks while holding the board, fall
+        further behind doing it, and never serve anything else."""
         ran = 0
         now = self.clock.now_us()
         while True:
@@ -96,6 +104,11 @@ class Scheduler:
             _, _, _, timer = heapq.heappop(self._heap)
             if timer.period_us is not None:
                 timer.deadline_us += timer.period_us
+                lag = now - timer.deadline_us
+                if max_lag_us is not None and lag > max_lag_us:
+                    missed = lag // timer.period_us
+                    timer.deadline_us += missed * timer.period_us
+                    self.skipped_periods += missed
                 self._push(timer)
             else:
                 timer.cancelled = True

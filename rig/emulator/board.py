@@ -37,6 +37,7 @@ from firmware_ref.settings import MemorySettingsStore, PersistedSettings, Settin
 from rig.emulator.bench_api import BenchApiServer, Dispatcher
 from rig.emulator.clocks import MonotonicClock
 from rig.emulator.executor import BoardExecutor, ExecutorStopped
+from rig.emulator.fair_lock import FairRLock
 from rig.emulator.net_host import NetHost, NetHostError
 from rig.emulator.state_dir import StateDir
 from rig.emulator.uart import PtyUart
@@ -298,7 +299,7 @@ class EmulatedBoard:
             raise
         self.clock: Clock = SteppedClock() if options.clock == "stepped" else MonotonicClock()
         self.scheduler = Scheduler(self.clock)
-        self.lock = threading.RLock()
+        self.lock = FairRLock()  # first come, first served: see rig/emulator/fair_lock.py
         self.executor = BoardExecutor(self.clock, self.scheduler, self.lock)
         self.sim = SimBoard(self.clock, self.scheduler, flash=self.flash, seed=options.seed)
         self.firmware: Firmware | None = None

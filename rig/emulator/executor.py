@@ -28,6 +28,11 @@ _MAX_IDLE_WAIT_S = 0.05
 ADVANCE_CHUNK_US = 100_000
 
 
+# On the real clock a periodic timer more than this far behind skips its missed periods (a
+# starved host must not replay them back to back while the bench waits for the board).
+REAL_CLOCK_MAX_LAG_US = 100_000
+
+
 class ExecutorStopped(RuntimeError):
     """The board thread is not running (the emulator is shutting down)."""
 
@@ -144,7 +149,7 @@ class BoardExecutor:
                         job = None
                 if not self.stepped:
                     with self._lock:
-                        self.scheduler.run_due()
+                        self.scheduler.run_due(max_lag_us=REAL_CLOCK_MAX_LAG_US)
         except BaseException as exc:
             self.error = exc
             self._running.clear()

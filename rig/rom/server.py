@@ -24,9 +24,10 @@ import threading
 import time
 import tty
 from collections.abc import Callable
+from contextlib import AbstractContextManager
 from pathlib import Path
 from types import TracebackType
-from typing import Literal
+from typing import Any, Literal
 
 from rig.accept import GuardedListener
 from rig.rom.protocol import Event, Reset, RomLoader, RunUserCode
@@ -92,7 +93,7 @@ class RomServer:
         on_reset: EventCallback | None = None,
         on_event: EventCallback | None = None,
         on_disconnect: Callable[[], None] | None = None,
-        lock: threading.Lock | threading.RLock | None = None,
+        lock: AbstractContextManager[Any] | None = None,
         idle_timeout_s: float | None = IDLE_TIMEOUT_S,
         clock: Callable[[], float] = time.monotonic,
     ) -> None:
