@@ -32,6 +32,7 @@ COMMANDS: dict[str, str] = {
     "console": "rig.commands.console:console",
     "lab": "rig.commands.lab:lab",
     "scenarios": "rig.commands.scenarios:scenarios",
+    "image": "rig.commands.image:image",
 }
 
 

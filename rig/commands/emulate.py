@@ -50,6 +50,10 @@ PORT = click.IntRange(0, 65535)
                    "board, as on a chip). Needed by provision-keys --encrypt.")
 @click.option("--sdkconfig", type=click.Path(dir_okay=False, path_type=Path),
               help="Firmware options (CONFIG_ROBOT_*=...), checked against firmware_ref/Kconfig.")
+@click.option("--app-image", type=click.Path(dir_okay=False, path_type=Path),
+              help="Flash this app image (rig image build) at start instead of the one built "
+                   "from --sdkconfig; the board runs its options (ports stay the command "
+                   "line's).")
 @click.option("--baud", type=click.IntRange(1200, 10_000_000),
               help="micro-ROS UART baud rate for pacing (default: CONFIG_ROBOT_UART_BAUD).")
 @click.option("--no-pace", is_flag=True, help="Do not pace the UART at the baud rate.")
@@ -83,6 +87,7 @@ def emulate(
     rom_idle_timeout: float,
     flash_encryption: bool,
     sdkconfig: Path | None,
+    app_image: Path | None,
     baud: int | None,
     no_pace: bool,
     seed: int,
@@ -116,7 +121,8 @@ def emulate(
         sdkconfig, baud, not no_pace, seed, host,
     )
     options = dataclasses.replace(
-        options, rom_idle_timeout_s=rom_idle_timeout, flash_encryption=flash_encryption
+        options, rom_idle_timeout_s=rom_idle_timeout, flash_encryption=flash_encryption,
+        app_image=None if app_image is None else checked_app_image(app_image),
     )
     try:
         from rig.emulator.process import run_emulator
@@ -139,6 +145,17 @@ def emulate(
         print("interrupted before the emulated board was up; stopped", file=sys.stderr)
         status = 0
     sys.exit(status)
+
+
+def checked_app_image(path: Path) -> bytes:
+    """The image file's bytes, refused with a one-line error if the ROM bootloader would not
+    boot it."""
+    from rig.commands.image import read_image_file
+    from rig.firmware_image import parse_app_image
+
+    data = read_image_file(path)
+    parse_app_image(data)
+    return data
 
 
 def companion_service(

@@ -41,6 +41,13 @@ from rig.emulator.net_host import NetHost, NetHostError
 from rig.emulator.state_dir import StateDir
 from rig.emulator.uart import PtyUart
 from rig.errors import UserError
+from rig.firmware_image import (
+    AppImage,
+    ImageError,
+    build_app_image,
+    read_app_image,
+    write_app_image,
+)
 from rig.rom.chip import EfuseBlock
 from rig.rom.flashfile import open_flash_file
 from rig.rom.protocol import Event, FlashErased, FlashWritten, RomLoader
@@ -101,6 +108,9 @@ class EmulatorOptions:
     # the bootloader enables flash encryption (development mode) at the first boot: an XTS
     # key burned read-protected in eFuse, partitions flagged encrypted read through it
     flash_encryption: bool = False
+    # the app image written to the app partition at start (rig.firmware_image); None: the
+    # production image built from ``config``. Every boot runs what the partition holds then.
+    app_image: bytes | None = None
 
 
 class BoardService(Protocol):
@@ -290,6 +300,14 @@ class EmulatedBoard:
             self.efuses = Efuses(self.state.path / EFUSE_FILE)
             if options.flash_encryption:
                 self.efuses.ensure_flash_encryption()
+            # as `idf.py flash` before a run: the command line's build goes to the app
+            # partition; later boots run whatever was flashed since (esptool write-flash)
+            image = options.app_image or build_app_image(options.config)
+            write_app_image(self.flash, image)
+            self.flash.flush()
+        except ImageError as exc:
+            self.state.unlock()
+            raise EmulatorError(str(exc)) from None
         except EfuseError as exc:
             self.state.unlock()
             raise EmulatorError(str(exc)) from None
@@ -305,6 +323,8 @@ class EmulatedBoard:
         self.settings: PersistedSettings = PersistedSettings()
         self.store: SettingsStore = MemorySettingsStore()
         self.boots = 0
+        self.app: AppImage | None = None  # the image the last boot ran (None: refused)
+        self.boot_refusals: list[str] = []
         self.download_mode = False
         self.rom_sessions = 0
         self.rom_flash_writes = 0
@@ -334,7 +354,9 @@ class EmulatedBoard:
         self._started = True
         opts = self.options
         try:
-            self._boot_locked()  # first boot before any port opens: the ready line is final
+            # first boot before any port opens: the ready line is final
+            if self._boot_locked() is None:
+                raise EmulatorError(f"the app image does not boot: {self.boot_refusals[-1]}")
             assert self.firmware is not None and self._stack is not None
             self.telemetry_port = opts.ports.telemetry or free_udp_port(opts.host)
             self.net = NetHost(
@@ -443,6 +465,7 @@ class EmulatedBoard:
             "identity": None if psk is None else psk.identity,
             "firmware_version": FIRMWARE_VERSION,
             "plaintext_ctrl": self.config.allow_plaintext_ctrl,
+            "app_sha256": None if self.app is None else self.app.sha256.hex(),
             "uart_baud": self.uart.baud,
             "state_dir": str(self.state.path),
         }
@@ -471,8 +494,26 @@ class EmulatedBoard:
             return MemorySettingsStore()
         return NvsSettingsStore(nvs, relay_fault_limit=self.config.relay_fault_limit)
 
-    def _boot_locked(self) -> Firmware:
+    def _load_app_locked(self) -> bool:
+        """The ROM bootloader's check of the app partition; a bad image is refused (a log
+        line, as a real one prints on its console) and the board stays without an app."""
+        try:
+            self.app = read_app_image(self.flash)
+        except ImageError as exc:
+            self.app = None
+            self.boot_refusals.append(str(exc))
+            log.error("boot refused by the ROM bootloader: %s; no app runs (flash a valid "
+                      "image through the ROM port)", exc)
+            return False
+        self.config = self.app.config
+        return True
+
+    def _boot_locked(self) -> Firmware | None:
         with self.lock:
+            if not self._load_app_locked():
+                if self._stack is not None:
+                    self._power_off_locked()
+                return None
             self.store = self._mount_settings()
             self.settings = self.store.load()
             firmware = Firmware(self.sim.io, self.scheduler, self.store, self.config)
@@ -556,12 +597,12 @@ class EmulatedBoard:
             self._power_off_locked()
             self.flash.flush()
 
-    def power_on(self) -> Firmware:
+    def power_on(self) -> Firmware | None:
         """Supply back: boot from flash, as after a power cycle."""
         with self.lock:
             return self._boot_locked()
 
-    def power_cycle(self) -> Firmware:
+    def power_cycle(self) -> Firmware | None:
         """Cut power and boot again from the flash (NVS is read afresh; injected physical
         faults such as a welded relay survive, as on the bench)."""
         with self.lock:
