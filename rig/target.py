@@ -50,6 +50,9 @@ PROVISIONING = "provisioning"  # a ROM loader port for esptool / provision-keys
 UROS = "uros"  # the micro-ROS UART
 DTLS = "dtls"  # the board's DTLS control channel
 TELEMETRY = "telemetry"  # the board's UDP telemetry
+# the bench holds a CONFIG_ROBOT_ALLOW_PLAINTEXT_CTRL=y build and the production build
+# (app images, rig image build) and a ROM port to flash them through
+PLAINTEXT_IMAGE = "image:plaintext"
 EMULATOR_FAULT_KINDS = frozenset({"relay", "nfault", "current", "brownout", "stall", "i2c_nack",
                                   "obstacle", "uart", "jam"})
 
@@ -158,7 +161,7 @@ class Target:
         resources = {"uart": self.info.uart, "rom": self.info.rom, "host": self.info.host,
                      "dtls_port": self.info.dtls_port, "telemetry_port": self.info.telemetry_port,
                      "control": self.info.control}
-        for key in ("bench", "faults"):
+        for key in ("bench", "faults", "plain_image", "prod_image"):
             if key in self.info.extra:
                 resources[key] = self.info.extra[key]
         return {"kind": self.kind, "board_mode": not self.is_emulator,
@@ -348,9 +351,12 @@ BOARD_KEYS = {
     "faults": "a fault and instrument board on this machine's I2C bus, i2c-N",
     "mac": "the board's eFuse MAC",
     "hooks": "1: the firmware was built with CONFIG_ROBOT_TEST_HOOKS=y",
+    "plain_image": "app image built with CONFIG_ROBOT_ALLOW_PLAINTEXT_CTRL=y (a file here)",
+    "prod_image": "the production app image flashed back after the plaintext tests",
 }
 BOARD_KEY_ORDER = ("uart", "rom", "host", "dtls_port", "command_port", "telemetry_port", "bench",
-                   "faults", "mac", "hooks")
+                   "faults", "mac", "hooks", "plain_image", "prod_image")
+IMAGE_KEYS = {"plaintext": "plain_image", "production": "prod_image"}  # rig-bench.toml [images]
 
 
 def parse_board_spec(spec: str) -> ReadyInfo:
@@ -377,7 +383,8 @@ def parse_board_spec(spec: str) -> ReadyInfo:
             raise TargetError(f"board target bench={bench!r} is not HOST:PORT")
     if fields.get("hooks", "0") not in ("0", "1"):
         raise TargetError(f"board target hooks={fields['hooks']!r}: give 0 or 1")
-    extra: dict[str, Any] = {k: fields[k] for k in ("faults", "bench") if k in fields}
+    extra: dict[str, Any] = {k: fields[k] for k in ("faults", "bench", *IMAGE_KEYS.values())
+                             if k in fields}
     if fields.get("hooks") == "1":
         extra["hooks"] = True
     try:
@@ -806,7 +813,18 @@ class BoardTarget(Target):
         caps |= set(self._bench_hello().get("capabilities", ()))
         if self.info.extra.get("hooks"):
             caps.add(TEST_HOOKS)
+        if self.images is not None:
+            caps.add(PLAINTEXT_IMAGE)
         return frozenset(caps)
+
+    @property
+    def images(self) -> tuple[Path, Path] | None:
+        """(the plaintext build, the production build) when the bench holds both and the
+        board has a ROM port to flash them through; else None."""
+        plain, prod = (self.info.extra.get(k) for k in ("plain_image", "prod_image"))
+        if not (plain and prod and self.info.rom):
+            return None
+        return Path(str(plain)), Path(str(prod))
 
     @property
     def fault_kinds(self) -> frozenset[str]:
@@ -943,7 +961,12 @@ def board_spec_from_file(path: Path) -> str:
     bench = data.get("bench", {})
     if not isinstance(bench, dict):
         raise TargetError(f"bench file {path}: [bench] must be a table")
-    fields: dict[str, object] = {}
+    images = data.get("images", {})
+    if not isinstance(images, dict) or set(images) - set(IMAGE_KEYS):
+        raise TargetError(f"bench file {path}: [images] takes {' and '.join(IMAGE_KEYS)} "
+                          "(app image files, relative to the bench file)")
+    fields: dict[str, object] = {
+        IMAGE_KEYS[k]: str(path.parent / str(v)) for k, v in images.items()}
     for key, value in [*board.items(), *bench.items()]:
         if key not in BOARD_KEYS:
             raise TargetError(f"bench file {path}: unknown key {key!r}; known: "

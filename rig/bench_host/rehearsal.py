@@ -4,13 +4,16 @@ An emulated board whose full bench API is switched off; in its place a bench hos
 the ops a real one has, driven through the same :class:`~rig.faultboard.FaultBoard` code,
 whose I2C goes through :class:`~rig.sim.smbus_transport.SimSMBus` (on the board thread) to the
 simulated fault and instrument board wired to the emulated board's signals. The ready line
-drops ``control`` (no emulator bench API) and adds ``bench_host`` and ``board_target``.
+drops ``control`` (no emulator bench API) and adds ``bench_host`` and ``board_target``, which
+names the two firmware images the rehearsal's bench holds (``robot.bin``, ``robot-plain.bin``
+in the state directory).
 """
 
 from __future__ import annotations
 
 import json
 import logging
+import os
 import queue
 import signal
 import sys
@@ -20,7 +23,9 @@ from typing import IO, Any
 
 from rig.bench_host.ops import BenchHostOps
 from rig.emulator.board import BoardService, EmulatedBoard, EmulatorError, EmulatorOptions
+from rig.emulator.state_dir import FILE_MODE
 from rig.faultboard import FaultBoard
+from rig.firmware_image import build_app_image, parse_app_image
 from rig.sim.bench_board import SimBenchBoard
 from rig.target import format_board_spec
 
@@ -39,11 +44,32 @@ class BoardRehearsal:
             raise EmulatorError("--as-board runs on the wall clock, as a real bench does; "
                                 "drop --clock stepped")
         self.board = EmulatedBoard(options, services=services)
+        self.images = self._write_images()
         self.bench = SimBenchBoard(self.board.sim, on_supply=self._supply_switched)
         self.faultboard: FaultBoard | None = None
         self._supply_events: queue.Queue[bool | None] = queue.Queue()
         self._supply_thread = threading.Thread(target=self._supply_worker,
                                                name="bench-supply", daemon=True)
+
+    def _write_images(self) -> dict[str, str]:
+        """The bench's two firmware builds, as files in the state directory: the production
+        image the board was flashed with, and the same options with plaintext control on
+        (the board_target names them, so the plaintext tests can flash one and restore)."""
+        board = self.board
+        production = board.options.app_image or build_app_image(board.options.config)
+        plain = build_app_image(parse_app_image(production).config.replace(
+            allow_plaintext_ctrl=True))
+        paths: dict[str, str] = {}
+        for key, name, data in (("plain_image", "robot-plain.bin", plain),
+                                ("prod_image", "robot.bin", production)):
+            path = board.state.path / name
+            tmp = path.with_name(f".{name}.tmp")
+            fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, FILE_MODE)
+            with os.fdopen(fd, "wb") as f:
+                f.write(data)
+            os.replace(tmp, path)
+            paths[key] = str(path)
+        return paths
 
     def _supply_switched(self, on: bool) -> None:
         # runs on the board thread, inside the fault board's I2C write: the relay switches
@@ -95,6 +121,7 @@ class BoardRehearsal:
             "dtls_port": body["dtls_port"], "command_port": body["command_port"],
             "telemetry_port": body["telemetry_port"], "bench": bench, "mac": body["mac"],
             "hooks": board.config.test_hooks,
+            **self.images,
         })
         return body
 
