@@ -335,29 +335,60 @@ def board_time_when(target: Any, done: Any, since_us: int, until_ms: float,
         target.wait(min(step_ms, until_ms - elapsed))
 
 
-@pytest.fixture(scope="module")
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """The plaintext-build tests run last and together: on a board the build is flashed once
+    before the first of them and the production build restored once after the last."""
+    items.sort(key=lambda item: "plain" in getattr(item, "fixturenames", ()))
+
+
+@pytest.fixture(scope="session")
 def plain_emulator(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory
                    ) -> Iterator[Any]:
-    """An emulator built with CONFIG_ROBOT_ALLOW_PLAINTEXT_CTRL=y and no allow-list (with one,
-    plaintext peers can never claim authority)."""
-    if str(request.config.getoption("rig_target")) != "emu":
-        pytest.skip("needs an emulator the plugin starts (--rig-target emu): the plaintext "
-                    "build is a second firmware image, not this target")
-    folder = tmp_path_factory.mktemp("plain")
-    emu = spawn_emulator(request.config, folder, ["CONFIG_ROBOT_ALLOW_PLAINTEXT_CTRL=y"],
-                         operators=())
+    """A target running the CONFIG_ROBOT_ALLOW_PLAINTEXT_CTRL=y build with no allow-list (with
+    one, plaintext peers can never claim authority). The emulator: a second emulator of that
+    build. A board: the bench's plaintext image flashed through its ROM port (NVS saved and
+    erased), and the production image and NVS flashed back at the end, pass or fail."""
+    if str(request.config.getoption("rig_target")) == "emu":
+        folder = tmp_path_factory.mktemp("plain")
+        emu = spawn_emulator(request.config, folder, ["CONFIG_ROBOT_ALLOW_PLAINTEXT_CTRL=y"],
+                             operators=())
+        try:
+            yield emu
+        finally:
+            emu.close()
+            emu.log_file.close()
+        return
+    from rig.bench_images import PlaintextBuild
+    from rig.target import PLAINTEXT_IMAGE
+
+    target = request.getfixturevalue("rig_target")
+    images = getattr(target, "images", None)
+    if PLAINTEXT_IMAGE not in target.capabilities or images is None:
+        pytest.skip(f"needs {PLAINTEXT_IMAGE!r}: the {target.kind} target lacks it (give the "
+                    "bench's plain_image and prod_image, and a rom port)")
+    build = PlaintextBuild(str(target.info.rom), *images)
     try:
-        yield emu
+        build.flash()
+        _booted_normal(target)
+        yield target
     finally:
-        emu.close()
-        emu.log_file.close()
+        build.restore()
+        _booted_normal(target)
+
+
+def _booted_normal(target: Any) -> None:
+    """After a reset through the ROM port: the board's telemetry says NORMAL again."""
+    reached = target.wait_telemetry_state("SAFETY_NORMAL", BOOT_WITHIN_S)
+    assert reached is not None, f"the board did not report SAFETY_NORMAL {BOOT_WITHIN_S:g} s " \
+                                "after it was flashed"
 
 
 @pytest.fixture
 def plain(plain_emulator: Any) -> Iterator[tuple[Any, PlaintextControl]]:
-    """(the plaintext-build emulator reset to NORMAL, a plaintext control socket to it)."""
+    """(the plaintext-build target brought to NORMAL, a plaintext control socket to it on its
+    command port)."""
     plain_emulator.strategy().to_normal(None)
-    sock = PlaintextControl("127.0.0.1", plain_emulator.info.command_port)
+    sock = PlaintextControl(plain_emulator.info.host, plain_emulator.info.command_port)
     try:
         yield plain_emulator, sock
     finally:

@@ -117,8 +117,7 @@ def test_while_pressed_no_channel_reenables_motors(board: Any, operator: Any,
 @pytest.mark.req("SAFE-ESTOP")
 def test_while_pressed_plaintext_velocity_is_estopped(plain: Any) -> None:
     emu, sock = plain
-    emu.actions.estop_press()
-    emu.wait(80)
+    _press(emu, None)  # until the board's telemetry says SAFETY_ESTOPPED
     reply = sock.velocity(0.5)
     assert reply is not None and reply.result == ResultCode.ESTOPPED
     emu.wait(20)

@@ -23,8 +23,11 @@ from suites.board_timing import (
 from suites.conftest import (
     CONTROL_PERIOD_MS,
     UART_DEADLINE_S,
+    board_state,
     drive,
     driven,
+    timing_slack_ms,
+    wait_until,
 )
 
 AUTHORITY_IDLE_MS = 30_000.0
@@ -325,7 +328,10 @@ def test_plaintext_commands_are_still_safety_limited(plain: tuple[Any, Any]) -> 
     reply = sock.velocity(3.0)
     assert reply is not None and reply.result == ResultCode.CLAMPED
     emu.actions.estop_press()
-    emu.wait(80)
+    # the board's telemetry, not a wait: a busy real-clock host may read it late
+    pressed = wait_until(emu, lambda: board_state(emu) == "SAFETY_ESTOPPED",
+                         200 + timing_slack_ms(emu), step_ms=5.0)
+    assert pressed is not None, "the board never reported SAFETY_ESTOPPED after the press"
     reply = sock.velocity(0.3)
     assert reply is not None and reply.result == ResultCode.ESTOPPED
     emu.wait(20)

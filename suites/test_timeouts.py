@@ -23,12 +23,9 @@ from suites.board_timing import (
 from suites.conftest import (
     CONTROL_PERIOD_MS,
     UART_DEADLINE_S,
-    board_time_when,
-    drive,
     driven,
     first_transition,
     last_seq,
-    now_us,
 )
 
 CMD_VEL_TIMEOUT_MS = 500.0
@@ -101,13 +98,14 @@ def test_plaintext_commands_time_out_too(plain: tuple[Any, Any], measure: Any) -
     emu, sock = plain
     reply = sock.velocity(0.4)
     assert reply is not None and reply.result == ResultCode.ACCEPTED
-    # board time stands still between the reply and this read (stepped clock)
-    t_cmd = now_us(emu)
-    waited = board_time_when(emu, lambda: drive(emu) == 0, t_cmd, 2 * CMD_VEL_TIMEOUT_MS)
-    assert waited is not None, "plaintext command never timed out"
-    measure("last plaintext command -> motors stopped", waited, CMD_VEL_TIMEOUT_MS, "ms",
-            CONTROL_PERIOD_MS)
-    assert CMD_VEL_TIMEOUT_MS <= waited <= CMD_VEL_TIMEOUT_MS + CONTROL_PERIOD_MS
+    # as the DTLS test: stepped, board time stands still between the reply and this read;
+    # board, the telemetry around the stop carries the board's own age of the command
+    t_cmd = board_now_us(emu) if stepped(emu) else None
+    stop = stop_after_command(emu, CMD_VEL_TIMEOUT_MS, t_cmd)
+    tol = CONTROL_PERIOD_MS + (0.0 if stepped(emu) else stop.resolution_ms)
+    measure("last plaintext command -> motors stopped", stop.at_ms, CMD_VEL_TIMEOUT_MS, "ms",
+            tol)
+    assert CMD_VEL_TIMEOUT_MS <= stop.at_ms <= CMD_VEL_TIMEOUT_MS + tol
 
 
 @pytest.mark.req("SAFE-WATCHDOG")
