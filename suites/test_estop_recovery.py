@@ -123,6 +123,7 @@ def test_while_pressed_plaintext_velocity_is_estopped(plain: Any) -> None:
     emu.wait(20)
     assert drive(emu) == 0
     emu.actions.estop_release()
+    emu.wait(100)  # past the debounce: the next test's power cycle boots with the button up
 
 
 def _estop_and_release(board: Any, client: Any | None) -> Stopwatch:

@@ -337,3 +337,4 @@ def test_plaintext_commands_are_still_safety_limited(plain: tuple[Any, Any]) -> 
     emu.wait(20)
     assert drive(emu) == 0
     emu.actions.estop_release()
+    emu.wait(100)  # past the debounce: the next test's power cycle boots with the button up
