@@ -123,6 +123,8 @@ def test_esptool_write_flash_of_an_image_is_what_the_next_boot_runs(
         assert board.config.allow_plaintext_ctrl and board.app is not None
         assert board.app.sha256 != production.sha256
         assert board.ready()["plaintext_ctrl"] is True
+    assert any("new app image" in r.getMessage() and "plaintext control ON" in r.getMessage()
+               for r in caplog.records)
     # a corrupt image: the ROM bootloader refuses it, says so, and no app runs
     bad = bytearray(build_app_image(DEFAULT_CONFIG))
     bad[0x40] ^= 0xFF

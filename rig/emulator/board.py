@@ -325,6 +325,7 @@ class EmulatedBoard:
         self.boots = 0
         self.app: AppImage | None = None  # the image the last boot ran (None: refused)
         self.boot_refusals: list[str] = []
+        self._last_app: bytes | None = None
         self.download_mode = False
         self.rom_sessions = 0
         self.rom_flash_writes = 0
@@ -505,6 +506,10 @@ class EmulatedBoard:
             log.error("boot refused by the ROM bootloader: %s; no app runs (flash a valid "
                       "image through the ROM port)", exc)
             return False
+        if self.boots and (self._last_app is None or self._last_app != self.app.sha256):
+            # a different build than the last boot ran: say which, as the bootloader's log does
+            log.warning("boot %d: new app image: %s", self.boots + 1, self.app.describe())
+        self._last_app = self.app.sha256
         self.config = self.app.config
         return True
 
