@@ -152,3 +152,25 @@ def test_an_invalid_start_image_is_a_clear_error(tmp_path: Path) -> None:
                                           ports=PortPlan.from_base(0), pace=False))
     with pytest.raises(EmulatorError, match="SHA-256"):
         board.start(make_handlers(board))
+
+
+def test_rig_image_build_info_and_emulate_refusal(tmp_path: Path) -> None:
+    from click.testing import CliRunner
+
+    from rig.cli import cli
+
+    sdk = tmp_path / "plain.cfg"
+    sdk.write_text("CONFIG_ROBOT_ALLOW_PLAINTEXT_CTRL=y\n")
+    out = tmp_path / "robot-plain.bin"
+    built = CliRunner().invoke(cli, ["image", "build", "--sdkconfig", str(sdk), "-o", str(out)])
+    assert built.exit_code == 0, built.output
+    assert parse_app_image(out.read_bytes()).config == PLAIN
+    info = CliRunner().invoke(cli, ["image", "info", str(out)])
+    assert info.exit_code == 0 and "CONFIG_ROBOT_ALLOW_PLAINTEXT_CTRL=y" in info.output
+    out.write_bytes(out.read_bytes()[:100])
+    for args in (["image", "info", str(out)],
+                 ["emulate", "--state-dir", str(tmp_path / "s"), "--app-image", str(out)]):
+        refused = CliRunner().invoke(cli, args)
+        assert refused.exit_code != 0
+        assert f"{out}: cannot read the app image" in str(refused.exception)
+    assert not (tmp_path / "s" / "flash.bin").exists()  # refused before the board existed

@@ -150,12 +150,10 @@ def emulate(
 def checked_app_image(path: Path) -> bytes:
     """The image file's bytes, refused with a one-line error if the ROM bootloader would not
     boot it."""
-    from rig.commands.image import read_image_file
-    from rig.firmware_image import parse_app_image
+    from rig.commands.image import checked, read_image_file
 
-    data = read_image_file(path)
-    parse_app_image(data)
-    return data
+    checked(path)
+    return read_image_file(path)
 
 
 def companion_service(

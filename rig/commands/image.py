@@ -8,10 +8,14 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import click
 
 from rig.errors import UserError
+
+if TYPE_CHECKING:
+    from rig.firmware_image import AppImage
 
 
 @click.group("image")
@@ -39,11 +43,19 @@ def build(sdkconfig: Path | None, output: Path) -> None:
 @click.argument("path", type=click.Path(dir_okay=False, path_type=Path))
 def info(path: Path) -> None:
     """Check an app image (header, checksum, SHA-256, app descriptor) and print its options."""
-    from rig.firmware_image import parse_app_image
-
-    app = parse_app_image(read_image_file(path))
+    app = checked(path)
     click.echo(app.describe())
     click.echo(app.sdkconfig, nl=False)
+
+
+def checked(path: Path) -> AppImage:
+    """The image file parsed; a bad one is a one-line error naming the file."""
+    from rig.firmware_image import ImageError, parse_app_image
+
+    try:
+        return parse_app_image(read_image_file(path))
+    except ImageError as exc:
+        raise ImageError(f"{path}: {exc}") from None
 
 
 def read_image_file(path: Path) -> bytes:
