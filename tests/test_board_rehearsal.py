@@ -55,12 +55,15 @@ def emulated_board(tmp_path: Path) -> Iterator[dict[str, Any]]:
 # --credentials FILE` (docs/suites.md gives its figures' resolution)
 SUBSET = ("test_dtls_handshake_uses_aes_gcm or test_dtls_commands_stop_500_ms or "
           "(test_nfault_for_3_cycles_stops_the_motors and front) or test_stall_over_1000_ms or "
-          "test_the_targets_provisioned or test_watchdog_is_not_armed")
+          "test_the_targets_provisioned or test_watchdog_is_not_armed or "
+          "test_plaintext_udp_with_the_option_on")
 EXPECTED_PASS = {"test_dtls_handshake_uses_aes_gcm_and_carries_requests",
                  "test_dtls_commands_stop_500_ms_after_the_last_one",
                  "test_nfault_for_3_cycles_stops_the_motors[front]",
                  "test_stall_over_1000_ms_estops_at_1000_ms",
-                 "test_the_targets_provisioned_identities_are_what_the_board_enforces"}
+                 "test_the_targets_provisioned_identities_are_what_the_board_enforces",
+                 # the bench's plaintext image flashed through the ROM port, and restored
+                 "test_plaintext_udp_with_the_option_on_moves_the_motors"}
 
 
 @pytest.mark.slow
@@ -98,14 +101,14 @@ def test_rig_bench_provisions_the_as_board_emulator_and_runs_board_mode_suites(
     for r in skipped:
         assert r["skip_reason"].startswith("Skipped: needs 'stepped_clock'"), r
         assert r["nodeid"] in out
-    # 1 of 6 skipped: more than 10%, said at the end, accepted only by --allow-skips
+    # 1 of 7 skipped: more than 10%, said at the end, accepted only by --allow-skips
     assert "more than 10%" in out and "--allow-skips" in out
     # the report's target section: board mode, the bench host's capabilities, its resources,
     # the real-clock wall time (no simulated board time) and each skip's missing capability
     target = summary["target"]
     assert target["kind"] == "board" and target["board_mode"] is True
-    assert {"instruments", "power_control", "estop_actuator", "faults", "test_hooks"} <= set(
-        target["capabilities"])
+    assert {"instruments", "power_control", "estop_actuator", "faults", "test_hooks",
+            "image:plaintext"} <= set(target["capabilities"])
     assert "ground_truth" not in target["capabilities"]
     assert target["resources"]["bench"] == info["bench_host"]
     assert target["wall_time_s"] > 0 and "board_time_s" not in target
