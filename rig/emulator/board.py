@@ -324,7 +324,7 @@ class EmulatedBoard:
         self.store: SettingsStore = MemorySettingsStore()
         self.boots = 0
         self.app: AppImage | None = None  # the image the last boot ran (None: refused)
-        self.boot_refusals: list[str] = []
+        self.boot_refusals: deque[str] = deque(maxlen=16)  # the newest refusals' reasons
         self._last_app: bytes | None = None
         self.download_mode = False
         self.rom_sessions = 0
