@@ -117,13 +117,13 @@ def test_while_pressed_no_channel_reenables_motors(board: Any, operator: Any,
 @pytest.mark.req("SAFE-ESTOP")
 def test_while_pressed_plaintext_velocity_is_estopped(plain: Any) -> None:
     emu, sock = plain
-    emu.actions.estop_press()
-    emu.wait(80)
+    _press(emu, None)  # until the board's telemetry says SAFETY_ESTOPPED
     reply = sock.velocity(0.5)
     assert reply is not None and reply.result == ResultCode.ESTOPPED
     emu.wait(20)
     assert drive(emu) == 0
     emu.actions.estop_release()
+    emu.wait(100)  # past the debounce: the next test's power cycle boots with the button up
 
 
 def _estop_and_release(board: Any, client: Any | None) -> Stopwatch:
