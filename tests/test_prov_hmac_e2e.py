@@ -9,6 +9,7 @@ and a board whose eFuse key this host lost is refused, untouched."""
 from __future__ import annotations
 
 import json
+import stat
 import struct
 import subprocess
 import sys
@@ -18,10 +19,12 @@ from pathlib import Path
 
 import pytest
 
+from firmware_ref.nvs.sec_provider import keys_from_hmac
 from provisioning.credentials import load_credentials
 from provisioning.encryption import hmac_nvs_keys, read_hmac_key
 from rig.links.dtls_client import Credential
 from rig.net_bench import OPENSSL_CIPHERS, NetBenchError, openssl_session
+from rig.sim.efuse import Efuses
 from rig.target import SpawnedEmulator
 
 pytestmark = [pytest.mark.slow, pytest.mark.req("PROV-PSK")]
@@ -108,6 +111,11 @@ def test_hmac_scheme_end_to_end(tmp_path: Path, board: SpawnedEmulator) -> None:
         assert secret.hex() not in shown
         # nor as the little-endian register words espefuse writes
         assert not any(f"{w:08x}" in shown for (w,) in struct.iter_unpack("<I", secret))
+
+    # the burned bits persist in the emulator's state directory (0600), as the chip's do
+    fuses = board.state_dir / "efuse.json"
+    assert stat.S_IMODE(fuses.stat().st_mode) == 0o600
+    assert keys_from_hmac(Efuses(fuses), 0) == derived
 
     # inspect: nothing without the key, everything (redacted) with it
     blind = run(*PROVISION, "inspect", rom, "--json")
