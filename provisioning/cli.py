@@ -530,7 +530,8 @@ def service_group() -> None:
               help="The board as the rig commands name it (its ROM port), instead of --port.")
 @click.option("--nvs-keys", type=click.Path(dir_okay=False, path_type=Path),
               help="Encrypted NVS: the keys file provision-keys --encrypt wrote.")
-@click.option("--hmac-key", type=click.Path(dir_okay=False, path_type=Path),
+@click.option("--hmac-key-file", "--hmac-key", "hmac_key",
+              type=click.Path(dir_okay=False, path_type=Path),
               help="Encrypted NVS (HMAC scheme): the 32-byte eFuse HMAC key file.")
 @click.option("--ledger", type=click.Path(dir_okay=False, path_type=Path),
               help="Append the service to this ledger FILE (key fingerprints only).")

@@ -22,7 +22,12 @@ from dataclasses import dataclass, field, replace
 from firmware_ref.nvs.encrypted import NvsSecurityKeys, decrypt_partition
 from firmware_ref.partitions import Partition
 from provisioning.credentials import CredentialEntry
-from provisioning.encryption import keys_partition_of, read_with_keys
+from provisioning.encryption import (
+    count_written_entries,
+    keys_partition_of,
+    plain_layout,
+    read_with_keys,
+)
 from provisioning.errors import BoardError, ImageBuildError, ValidationError
 from provisioning.flasher import Board
 from provisioning.flow import (
@@ -106,14 +111,19 @@ def clear_relay_fault(
     identity = robot_identity(mac)
     rep.step(f"board MAC {mac}, identity {identity}")
     table, part, current = read_board_nvs(board, rep)
-    encrypted = keys_partition_of(table) is not None
+    # the HMAC scheme has no nvs_keys partition: its store is written entries that read as
+    # nothing in the clear
+    encrypted = keys_partition_of(table) is not None or (
+        count_written_entries(current) > 0 and plain_layout(current) is None
+    )
     current_plain: bytes | None = None
     existing: Layout | None
     if encrypted:
         if keys is None:
             raise ValidationError(
-                "the board's NVS is encrypted (its table has an nvs_keys partition): give "
-                "--nvs-keys FILE or --hmac-key FILE, the key material provision-keys used"
+                "the board's NVS is encrypted: give --nvs-keys FILE (its table has an "
+                "nvs_keys partition) or --hmac-key-file FILE (the HMAC scheme), the key "
+                "material provision-keys used"
             )
         found = None if current == b"\xff" * len(current) else read_with_keys(current, [keys])
         if found is None and current != b"\xff" * len(current):

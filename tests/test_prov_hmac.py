@@ -256,3 +256,20 @@ def test_hmac_key_block_burns_that_block_and_refuses_a_used_one(tmp_path: Path) 
     assert board.burns == [4] and board.boot().provisioned
     with pytest.raises(ValidationError, match=r"is 0\.\.5"):
         ProvisionRequest(encrypt=True, scheme="hmac", hmac_key_block=6).check()
+
+
+def test_the_relay_service_clears_a_latch_on_an_hmac_board_only_with_its_key(
+    tmp_path: Path,
+) -> None:
+    from provisioning.service import clear_relay_fault
+
+    board = HmacBoard()
+    provision_board(board, hmac_request(tmp_path))
+    board.latch_relay_fault()
+    assert board.boot().relay_fault_latched
+    with pytest.raises(ValidationError, match="--hmac-key-file"):
+        clear_relay_fault(board)  # no nvs_keys partition, but the store is encrypted
+    done = clear_relay_fault(board, hmac_nvs_keys(read_hmac_key(tmp_path / "robot-hmac-key.bin")))
+    assert done.written and done.encrypted
+    after = board.boot()
+    assert after.provisioned and not after.relay_fault_latched
