@@ -267,7 +267,7 @@ def test_the_relay_service_clears_a_latch_on_an_hmac_board_only_with_its_key(
     provision_board(board, hmac_request(tmp_path))
     board.latch_relay_fault()
     assert board.boot().relay_fault_latched
-    with pytest.raises(ValidationError, match="--hmac-key-file"):
+    with pytest.raises(BoardError, match="--hmac-key"):
         clear_relay_fault(board)  # no nvs_keys partition, but the store is encrypted
     done = clear_relay_fault(board, hmac_nvs_keys(read_hmac_key(tmp_path / "robot-hmac-key.bin")))
     assert done.written and done.encrypted
