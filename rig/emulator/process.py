@@ -12,13 +12,16 @@ import signal
 import sys
 import threading
 from types import FrameType
-from typing import IO, Any
+from typing import IO, TYPE_CHECKING, Any
 
 from rig.emulator.api_ops import make_handlers
 from rig.emulator.board import BoardService, EmulatedBoard, EmulatorError, EmulatorOptions
 from rig.emulator.uros_service import default_services
 from rig.emulator.wifi_service import WifiService
-from rig.target import AttachedEmulator, ReadyInfo
+
+if TYPE_CHECKING:
+    # the client side (links, DTLS client) is not loaded by `rig emulate` itself
+    from rig.target import AttachedEmulator
 
 log = logging.getLogger("rig.emulator")
 
@@ -97,4 +100,6 @@ class InProcessEmulator:
 
     def target(self) -> AttachedEmulator:
         """The same Target API suites use for a spawned emulator (close it before exiting)."""
+        from rig.target import AttachedEmulator, ReadyInfo
+
         return AttachedEmulator(ReadyInfo.parse(json.dumps(self.ready)))
