@@ -380,6 +380,10 @@ class EmulatedBoard:
                     f"cannot listen for the bench API on {opts.host}:{opts.ports.control}: "
                     f"{exc.strerror or exc}; pick another --control-port or 0"
                 ) from None
+            if isinstance(self.clock, SteppedClock):
+                # telemetry and the stack's timers at their exact board time, not whenever
+                # the network thread next wakes during an advance
+                self.executor.stop_at(self.net.next_deadline_us, self.net.poll_now)
             self.executor.start()
             self.net.start()
             self.uart.start()

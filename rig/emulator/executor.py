@@ -49,6 +49,11 @@ class BoardExecutor:
         self._thread: threading.Thread | None = None
         self._running = threading.Event()
         self.error: BaseException | None = None
+        # Deadlines outside the scheduler that a stepped advance also stops at (the network
+        # stack's telemetry, DTLS retransmission and authority timers): without them those
+        # ran only when the network thread next woke, at whatever board time the advance
+        # had reached by then (a 100 ms chunk: one telemetry datagram instead of two).
+        self._timed: tuple[Callable[[], int | None], Callable[[], None]] | None = None
 
     # -- lifecycle ---------------------------------------------------------------------------
     def start(self) -> None:
@@ -67,6 +72,12 @@ class BoardExecutor:
     @property
     def running(self) -> bool:
         return self._running.is_set()
+
+    def stop_at(self, next_deadline_us: Callable[[], int | None],
+                on_deadline: Callable[[], None]) -> None:
+        """Make stepped advances stop at ``next_deadline_us()`` too and run ``on_deadline``
+        there, on this thread under the board lock, as if a timer had fired."""
+        self._timed = (next_deadline_us, on_deadline)
 
     # -- posting work ------------------------------------------------------------------------
     def submit(self, fn: Callable[[], T]) -> Future[T]:
@@ -105,7 +116,7 @@ class BoardExecutor:
         clock = self.clock
 
         def step(us: int) -> int:
-            advance_to(clock, self.scheduler, clock.now_us() + us)
+            self._advance_to(clock, clock.now_us() + us)
             return clock.now_us()
 
         if threading.current_thread() is self._thread:
@@ -118,6 +129,23 @@ class BoardExecutor:
             left -= us
             if left <= 0:
                 return now
+
+    def _advance_to(self, clock: SteppedClock, t_us: int) -> None:
+        timed = self._timed
+        if timed is None:
+            advance_to(clock, self.scheduler, t_us)
+            return
+        next_deadline_us, on_deadline = timed
+        while True:
+            deadline = next_deadline_us()
+            if deadline is None or deadline > t_us:
+                break
+            advance_to(clock, self.scheduler, max(deadline, clock.now_us()))
+            on_deadline()
+            after = next_deadline_us()
+            if after is not None and after <= clock.now_us():
+                break  # still due at this instant: the network thread takes it from here
+        advance_to(clock, self.scheduler, t_us)
 
     # -- the thread --------------------------------------------------------------------------
     def _wait_s(self) -> float | None:

@@ -154,6 +154,21 @@ class NetHost:
         if polled.telemetry is not None and self.telemetry_dest is not None:
             self._send(self._telemetry, [(self.telemetry_dest, polled.telemetry)])
 
+    def next_deadline_us(self) -> int:
+        """Board time at which the stack next has something to send (telemetry, a DTLS
+        retransmission) or a timer of its own (authority idle timeout)."""
+        with self._lock:
+            return self.stack.next_deadline_us()
+
+    def poll_now(self) -> None:
+        """Run the stack's timers due now and send what they produce, from the caller's
+        thread (a stepped advance stopping at :meth:`next_deadline_us`)."""
+        with self._lock:
+            polled = self.stack.poll()
+        self._send(self._dtls, polled.dtls)
+        if polled.telemetry is not None and self.telemetry_dest is not None:
+            self._send(self._telemetry, [(self.telemetry_dest, polled.telemetry)])
+
     def _wait_s(self) -> float:
         remaining_us = self.stack.next_deadline_us() - self.stack.clock.now_us()
         return max(0.0, min(MAX_WAIT_S, remaining_us / US_PER_S))
