@@ -4,6 +4,7 @@ the network thread's wall-clock polling does meanwhile."""
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -39,5 +40,5 @@ def test_one_long_advance_sends_every_telemetry_period(emulator: InProcessEmulat
     finally:
         listener.close()
     assert len(stamps) == 20, stamps
-    gaps = {b - a for a, b in zip(stamps, stamps[1:], strict=False)}
+    gaps = {b - a for a, b in itertools.pairwise(stamps)}
     assert gaps == {PERIOD_US}, sorted(gaps)
