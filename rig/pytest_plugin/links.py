@@ -34,6 +34,7 @@ class UrosLink:
         self.target = target
         self.agent = agent
         self.latest: dict[str, dict[str, Any]] = {}
+        self._sessions_seen = -1  # the agent's login count when the graph was last complete
 
     @classmethod
     def open(cls, target: Target) -> UrosLink:
@@ -76,6 +77,10 @@ class UrosLink:
         with self._time_moving():
             if not self.agent.run_until(ready, timeout_s):
                 raise UrosError(f"the micro-ROS node did not show its graph within {timeout_s} s")
+        self._sessions_seen = self.agent.stats.sessions
+
+    def _replier(self, service: str) -> bool:
+        return any(entry.name == service for entry in self.agent.services())
 
     def call(
         self, service: str, request: Mapping[str, Any] | None = None, timeout_s: float = 3.0
@@ -87,9 +92,14 @@ class UrosLink:
             # While nobody pumped the agent (a long probe on a stepped board) the node may
             # have given the silent agent up and logged in again: what it sent meanwhile is
             # read first, and a re-creation of its entities (the repliers' READ_DATA comes
-            # last) is waited out before the request goes.
+            # last) is waited out before the request goes. With no new login and the replier
+            # there, nothing is waited for: on a real clock a wait would spend the time the
+            # call is about (the graph may never look settled while the node's reliable
+            # samples are in flight, and the wait then lasts its whole 10 s).
             self.agent.pump(0)
-            self.agent.wait_for_graph(timeout_s=10.0)
+            if self.agent.stats.sessions != self._sessions_seen or not self._replier(service):
+                self.agent.wait_for_graph(timeout_s=10.0)
+                self._sessions_seen = self.agent.stats.sessions
             return self.agent.call(service, request or {}, timeout_s=timeout_s)
 
         return self._run(exchange)
