@@ -201,6 +201,17 @@ def print_summary(run: BenchRun, console: Console) -> None:
         console.print(f"skipped ({len(skips)}):", markup=False)
         for nodeid, reason in skips:
             console.print(f"  {nodeid}: {reason}", markup=False, soft_wrap=True)
+    from rig.report.shadow import load_shadow
+
+    shadow = load_shadow(run.run_dir)
+    if shadow.ran:  # --shadow
+        colour = "red" if shadow.diverged else "green"
+        console.print(f"[{colour}]{shadow.line()}[/]")
+        for r in shadow.diverged:
+            d = r["divergence"]
+            console.print(f"  {r['nodeid']}: {d['kind']} at {d['t_us'] / 1000:.1f} ms "
+                          f"({', '.join(d['requirements'])}): {d['summary']}", markup=False,
+                          soft_wrap=True)
     console.print(f"report: {run.run_dir / 'report.html'}")
 
 
@@ -245,6 +256,9 @@ def skip_share(run: BenchRun) -> float:
 @click.option("--allow-skips", is_flag=True,
               help=f"Pass even when more than {MAX_SKIP_SHARE:.0%} of the tests skipped.")
 @click.option("--quiet", is_flag=True, help="No per-test progress, only the summary.")
+@click.option("--shadow", is_flag=True,
+              help="Replay each test's inputs on the reference firmware at the same board "
+              "times and report where the target diverged (docs/oracle.md).")
 @click.option("--provision", is_flag=True,
               help="First provision the board target through its ROM port with provision-keys "
               "(new keys; --operator names), then run the suites with the credentials it wrote.")
@@ -257,7 +271,7 @@ def skip_share(run: BenchRun) -> float:
 def bench(targets: tuple[str, ...], credentials: tuple[Path, ...], coordinator: str | None,
           lg_env: str | None, place_wait: float, skip_busy: bool, clock: str, workers: int,
           reports_dir: Path | None, keyword: str | None, allow_skips: bool,
-          quiet: bool, provision: bool, operators: tuple[str, ...],
+          quiet: bool, shadow: bool, provision: bool, operators: tuple[str, ...],
           credentials_out: Path | None) -> None:
     """Run every HIL suite, write reports/<run-id>/ (HTML, JUnit XML, JSON) and print the
     verdict per requirement and every skip with its reason; exits non-zero if any requirement
@@ -265,6 +279,8 @@ def bench(targets: tuple[str, ...], credentials: tuple[Path, ...], coordinator: 
     console = Console()
     reports = reports_dir or project_root() / "reports"
     extra: tuple[str, ...] = ("-k", keyword) if keyword else ()
+    if shadow:
+        extra += ("--rig-shadow",)
     targets = targets or ("auto",)
     if (operators or credentials_out) and not provision:
         raise UserError("--operator and --credentials-out go with --provision")

@@ -242,3 +242,56 @@ def compare(shadow: Observation, target: Observation, steps: list[Step],
     t_us, _, kind, reqs, summary = min(found, key=lambda f: (f[0], f[1]))
     return Divergence(kind, t_us, reqs, summary, _window(shadow, steps, t_us),
                       _window(target, steps, t_us))
+
+
+# -- shadow runs of the suites (rig.oracle.recording): motors are sampled, not followed --------
+def _compare_samples(shadow: Observation, samples: list[tuple[int, tuple[float, ...]]],
+                     steps: list[Step], config: FirmwareConfig, duty_tolerance: float
+                     ) -> tuple[int, list[str], str] | None:
+    """Each motor reading the target's instruments took against the shadow's drive at that
+    board time, one control period either side (a change may fall on either side of a tick)."""
+    tol = config.control_period_us
+    for t, seen in samples:
+        # the drive the shadow had at any moment within one period of the sample
+        options = [_duty_at(shadow, t), _duty_at(shadow, t - tol),
+                   *(d for tt, d in shadow.motors if t - tol < tt <= t + tol)]
+        if any(all(abs(x - y) <= duty_tolerance for x, y in zip(o, seen, strict=False))
+               for o in options):
+            continue
+        a = options[0]
+        stopped_a, stopped_b = not any(a), not any(seen)
+        near = [r for tt, _, _, r in shadow.transitions if abs(tt - t) <= 2 * tol]
+        if stopped_a != stopped_b and not near and _last_cmd_us(shadow, steps, t) is not None:
+            reqs = ["SAFE-CMDVEL-TIMEOUT"]
+        elif stopped_a != stopped_b:
+            reason = near[0] if near else _last_reason(shadow, t) or ""
+            reqs = list(REASON_REQUIREMENTS.get(reason, ())) or ["SAFE-ESTOP"]
+        else:
+            reqs = ["SAFE-CLAMP", "SAFE-THERMAL"]
+        fmt = " ".join
+        return (t, reqs, f"motor duties at {t / 1000:.1f} ms: shadow "
+                         f"{fmt(f'{d:+.3f}' for d in a)}, target's instruments "
+                         f"{fmt(f'{d:+.3f}' for d in seen)} (tolerance {duty_tolerance:g})")
+    return None
+
+
+def compare_shadow(shadow: Observation, target: Observation, steps: list[Step],
+                   config: FirmwareConfig, samples: list[tuple[int, tuple[float, ...]]],
+                   duty_tolerance: float = DUTY_TOLERANCE) -> Divergence | None:
+    """:func:`compare` for a suite's test: transitions and replies as there, the motors as
+    the instruments' samples (``samples``: board time, duties) against the shadow's drive."""
+    found: list[tuple[int, int, str, list[str], str]] = []
+    for order, (kind, hit) in enumerate((
+            ("transition", _compare_transitions(shadow, target, config)),
+            ("reply", _compare_replies(shadow, target)),
+            ("motors", _compare_samples(shadow, samples, steps, config, duty_tolerance)))):
+        if hit is not None:
+            found.append((hit[0], order, kind, hit[1], hit[2]))
+    if not found:
+        return None
+    t_us, _, kind, reqs, summary = min(found, key=lambda f: (f[0], f[1]))
+    shown = Observation(transitions=target.transitions, replies=target.replies,
+                        step_times=target.step_times, end_us=target.end_us,
+                        motors=[(t, (d[0], d[1], d[2], d[3])) for t, d in samples if len(d) == 4])
+    return Divergence(kind, t_us, reqs, summary, _window(shadow, steps, t_us),
+                      _window(shown, steps, t_us))

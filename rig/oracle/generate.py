@@ -4,7 +4,8 @@ shadow, a diverging one is shrunk to a minimal sequence and written out as a pla
 The draws aim at the edges of the rules (docs/oracle.md): velocities at and around the speed
 limit and the hard cap (and non-finite ones), waits just under, at and over the 500 ms command
 timeout, the 1000 ms watchdog, the 50 ms debounce and the 10 s recovery window, button bounces,
-faults at every point of a recovery, power cycles in any state, authority moving between two
+faults at every point of a recovery, power cycles in any state, stalls of the control loop
+around the watchdog right after a boot or while driving, authority moving between two
 operators.
 """
 
@@ -41,6 +42,10 @@ ODD_SPEEDS = (math.inf, -math.inf, math.nan)
 EDGE_LIMITS = (0.0, 0.1, 0.5, 0.999, 1.0, 1.001, 1.19, 1.2, 1.2001, 1.21, 2.0, -0.1)
 EDGE_CURRENTS = (0.0, 1.0, 2.0, 2.6, 2.7, 2.9, 3.0, 3.2, 3.4, 3.6, 4.0, 4.9, 5.0, 5.1, 8.0)
 STALLS_MS = (100.0, 500.0, 799.0, 801.0, 999.0, 1001.0, 1499.0, 1501.0, 3000.0)
+# waits after an E-stop release: the recovery window starts when the release is debounced
+# (50 ms later), so its edges (9 s, 10 s, 15 s mutations and the spec) are offset by that
+RECOVERY_WAITS_MS = (10.0, 100.0, 8999.0, 9001.0, 9049.0, 9051.0, 9100.0, 9500.0, 9999.0,
+                     10001.0, 10049.0, 10051.0, 10100.0, 14999.0, 15049.0, 15051.0)
 
 who = st.sampled_from(OPERATORS)
 wait_ms = st.one_of(st.sampled_from(EDGE_WAITS_MS),
@@ -96,7 +101,7 @@ recovery = st.builds(
         _one("wait", ms=20.0),
         [{"op": "cmd", "who": w, "vx": 0.5, "vy": 0.0, "wz": 0.0}, {"op": "wait", "ms": 20.0}],
     ]),
-    who, st.sampled_from((10.0, 100.0, 8999.0, 9001.0, 9999.0, 10001.0, 14999.0, 15001.0)),
+    who, st.sampled_from(RECOVERY_WAITS_MS),
     st.one_of(st.just([]), single), st.sampled_from((0.0, 10.0, 100.0, 1000.0)))
 # relay faults until the latch, with power cycles between them
 relay_latch = st.builds(
@@ -132,6 +137,26 @@ handover = st.builds(
     st.sampled_from((100.0, 19999.0, 20001.0, 29999.0, 30001.0)),
     st.booleans())
 
+# a stalled control loop and the watchdog: a stall (which takes no board time of its own)
+# followed by a wait past it, while driving or not, right after a boot (before the first
+# control cycle has fed the watchdog) or on a running board
+stall_watchdog = st.builds(
+    lambda boot, drive, stall, after: _flatten([
+        _one("power_cycle") if boot else [],
+        [{"op": "cmd", "who": "A", "vx": 0.5, "vy": 0.0, "wz": 0.0}] if drive else [],
+        _one("stall", ms=stall), _one("wait", ms=stall + after),
+    ]),
+    st.booleans(), st.booleans(),
+    st.sampled_from((500.0, 799.0, 801.0, 999.0, 1001.0, 1499.0, 1501.0, 2000.0)),
+    st.sampled_from((1.0, 20.0, 100.0, 600.0)))
+# an E-stop released, then nothing (or a reset) until past the recovery window
+recovery_wait = st.builds(
+    lambda w, after, reset: _flatten([
+        _one("press"), _one("wait", ms=60.0), _one("release"), _one("wait", ms=after),
+        _one("reset", who=w) if reset else [], _one("confirm", who=w), _one("wait", ms=20.0),
+    ]),
+    who, st.sampled_from(RECOVERY_WAITS_MS), st.booleans())
+
 # board time one scenario may wait in all (ms): enough for a thermal heat-up or an authority
 # idle release, short enough that hundreds of scenarios run in minutes
 SCENARIO_BUDGET_MS = 32_000.0
@@ -153,7 +178,7 @@ def _within_budget(steps: list[Step]) -> list[Step]:
 
 
 scenario_parts = st.one_of(single, single, single, burst, bounce, recovery, relay_latch,
-                           thermal, handover)
+                           thermal, handover, stall_watchdog, recovery_wait)
 # Most scenarios start where the suites do, on a booted board in SAFETY_NORMAL (the relay
 # self-test takes 100 ms); some start at power-on, where a command meets SELF_TEST and a stall
 # meets a watchdog not yet fed.

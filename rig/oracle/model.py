@@ -29,17 +29,12 @@ from firmware_ref.net.dispatch import ControlDispatcher, ReplayWindow
 from firmware_ref.net.firmware_adapter import FirmwareControlTarget
 from firmware_ref.net.stack import NetConfig
 from firmware_ref.safety.state import Transition
+from rig.oracle.steps import MAX_WAIT_MS, OPERATORS, REQUEST_OPS, Step
 from rig.sim.relay import RelayFailure
 from rig.sim.runner import SimRunner
 
-Step = dict[str, Any]
-
-# the operators a scenario hands authority between (PSK identities on the wire)
-OPERATORS = ("A", "B")
-# steps that send a control request and so get a reply
-REQUEST_OPS = frozenset({"cmd", "limit", "reset", "confirm", "soft_stop", "release_auth"})
-# the longest single wait a step may ask for (a scenario stays bounded in board time)
-MAX_WAIT_MS = 60_000.0
+__all__ = ["MAX_WAIT_MS", "OPERATORS", "REQUEST_OPS", "Observation", "ReferenceBoard", "Step",
+           "StepError", "load_config", "run_reference"]
 
 
 class StepError(ValueError):
@@ -165,7 +160,14 @@ class ReferenceBoard:
         seq = self._seq
         match op:
             case "wait":
-                self.runner.run_for_us(ms(_num(step, "ms", 0.0, MAX_WAIT_MS)))
+                # in control periods, sampling the motors after each: a stalled control loop
+                # runs no tick hook, and the relay still cuts the drive meanwhile
+                left = ms(_num(step, "ms", 0.0, MAX_WAIT_MS))
+                while left > 0:
+                    chunk = min(left, self.config.control_period_us)
+                    self.runner.run_for_us(chunk)
+                    left -= chunk
+                    self._sample_motors()
             case "cmd":
                 self._request(index, _who(step), cp.Velocity(
                     seq, _num(step, "vx", -10.0, 10.0), _num(step, "vy", -10.0, 10.0),

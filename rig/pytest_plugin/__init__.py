@@ -56,6 +56,9 @@ def pytest_addoption(parser: pytest.Parser) -> None:
                     "the built-in one) added to the known ids (repeatable)")
     group.addoption("--require-all", dest="rig_require_all", action="store_true", default=False,
                     help="a requirement no test ran (NOT RUN) fails the report's verdict")
+    group.addoption("--rig-shadow", dest="rig_shadow", action="store_true", default=False,
+                    help="shadow run: replay each test's inputs on the reference firmware and "
+                    "report where the target diverged from it (docs/oracle.md)")
     parser.addini("rig_requirements", type="paths", default=[],
                   help="requirement catalogue files added to the built-in one")
 
@@ -191,6 +194,7 @@ def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
         record = item.stash.get(RECORD_KEY, None)
         if record is not None and record.nodeid not in seen:
             part.records.append(record)
+    finish_shadow(session.config, Path(folder))
     part.write(Path(folder) / "parts")
     if part.worker == "main":  # the controller (or a plain run) renders; workers only record
         from rig.report import render_run
@@ -396,6 +400,57 @@ def _rig_needs(request: pytest.FixtureRequest) -> None:
                     f"lacks {'it' if len(missing) == 1 else 'them'}")
 
 
+# -- shadow runs (rig bench --shadow, docs/oracle.md) -------------------------------------------
+SHADOW_KEY = pytest.StashKey[Any]()
+SHADOW_RESULTS_KEY = pytest.StashKey[list[dict[str, Any]]]()
+# fixtures whose inputs reach the target around the recorder: a test using one is not shadowed
+SHADOW_BLIND_FIXTURES = {
+    "uros": "micro-ROS commands over the UART are not fed to the shadow",
+    "bridge": "rosbridge commands are not fed to the shadow",
+    "plain": "plaintext UDP commands are not fed to the shadow",
+    "fresh_emulator": "an unprovisioned emulator of the test's own",
+}
+
+
+def shadow_worker(config: pytest.Config) -> Any:
+    """This process's shadow (one reference worker for the session, started on first use)."""
+    worker = config.stash.get(SHADOW_KEY, None)
+    if worker is None:
+        from rig.oracle.recording import ShadowWorker
+
+        worker = config.stash[SHADOW_KEY] = ShadowWorker()
+    return worker
+
+
+def finish_shadow(config: pytest.Config, folder: Path | None) -> list[dict[str, Any]]:
+    """Collect the shadow's answers; written to ``folder/shadow/<worker>.json``."""
+    worker = config.stash.get(SHADOW_KEY, None)
+    if worker is None:
+        return []
+    results: list[dict[str, Any]] = worker.close()
+    config.stash[SHADOW_RESULTS_KEY] = results
+    del config.stash[SHADOW_KEY]
+    if folder is not None:
+        (folder / "shadow").mkdir(parents=True, exist_ok=True)
+        name = config.stash[PART_KEY].worker
+        (folder / "shadow" / f"{name}.json").write_text(json.dumps(results, indent=1))
+    return results
+
+
+def pytest_terminal_summary(terminalreporter: Any, config: pytest.Config) -> None:
+    if not config.getoption("rig_shadow", False):
+        return
+    results = config.stash.get(SHADOW_RESULTS_KEY, None)
+    if results is None:
+        results = finish_shadow(config, None)
+    diverged = [r for r in results if r.get("divergence")]
+    terminalreporter.write_line(
+        f"shadow: {len(diverged)} of {len(results)} tests diverged from the reference, "
+        f"{sum(1 for r in results if r.get('not_shadowed'))} not shadowed")
+    for r in diverged:
+        terminalreporter.write_line(f"{r['nodeid']}\n{r['divergence']['side_by_side']}")
+
+
 # DTLS clients of the running test: drained while board time passes, since the robot keeps
 # sending telemetry (20 Hz) and a socket nobody reads overflows and then drops the next reply.
 _LIVE_CLIENTS: list[Any] = []
@@ -418,10 +473,12 @@ def drain_clients() -> None:
 
 
 @pytest.fixture
-def board(rig_target: Any, credentials: Any, monkeypatch: pytest.MonkeyPatch) -> Any:
+def board(rig_target: Any, credentials: Any, monkeypatch: pytest.MonkeyPatch,
+          request: pytest.FixtureRequest) -> Iterator[Any]:
     """The target (named ``board``, not ``target``: pytest-embedded owns that fixture),
     brought to a known state by its strategy before the test (fresh boot, no faults); its
-    ``wait(ms)`` keeps the test's DTLS clients drained."""
+    ``wait(ms)`` keeps the test's DTLS clients drained. With ``--rig-shadow`` the test's
+    inputs and outputs are recorded for the shadow (rig.oracle.recording)."""
     rig_target.strategy().to_normal(credentials)
     plain_wait = type(rig_target).wait
 
@@ -435,7 +492,19 @@ def board(rig_target: Any, credentials: Any, monkeypatch: pytest.MonkeyPatch) ->
                 drain_clients()
 
     monkeypatch.setattr(rig_target, "wait", wait)
-    return rig_target
+    if not request.config.getoption("rig_shadow", False):
+        yield rig_target
+        return
+    from rig.oracle.recording import ShadowRecorder
+
+    recorder = ShadowRecorder(rig_target, request.node.nodeid)
+    blind = sorted(set(request.fixturenames) & set(SHADOW_BLIND_FIXTURES))
+    if blind:
+        recorder.mark(SHADOW_BLIND_FIXTURES[blind[0]])
+    else:
+        recorder.start(monkeypatch.setattr)
+    yield rig_target
+    shadow_worker(request.config).submit(recorder.finish())
 
 
 @pytest.fixture

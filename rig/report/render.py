@@ -20,6 +20,7 @@ from typing import Any
 import jinja2
 
 from rig.pytest_plugin.requirements import BUILT_IN, Catalogue, Requirement
+from rig.report.shadow import ShadowSummary, load_shadow
 
 VERDICT_ORDER = {"FAIL": 0, "PARTIAL": 1, "PASS": 2, "SKIPPED": 3, "NOT RUN": 4}
 
@@ -273,7 +274,7 @@ def channel_table(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return rows
 
 
-def render_html(summary: RunSummary) -> str:
+def render_html(summary: RunSummary, shadow: ShadowSummary | None = None) -> str:
     env = jinja2.Environment(
         loader=jinja2.FunctionLoader(_template), autoescape=True,
         undefined=jinja2.StrictUndefined,
@@ -293,6 +294,7 @@ def render_html(summary: RunSummary) -> str:
         channels=channel_table(summary.records),
         plots_of={p["nodeid"]: [q for q in plots if q["nodeid"] == p["nodeid"]] for p in plots},
         generated=datetime.now(UTC).strftime("%Y-%m-%d %H:%M:%S UTC"),
+        shadow=shadow or ShadowSummary(),
     )
 
 
@@ -325,8 +327,12 @@ def _template(name: str) -> str:
 def render_run(run_dir: Path) -> RunSummary:
     """Write summary.json and report.html into ``run_dir`` from its parts."""
     summary = build_summary(run_dir)
-    (run_dir / "summary.json").write_text(json.dumps(summary.to_json(), indent=2))
-    (run_dir / "report.html").write_text(render_html(summary))
+    shadow = load_shadow(run_dir)
+    doc = summary.to_json()
+    if shadow.ran:
+        doc["shadow"] = shadow.to_json()
+    (run_dir / "summary.json").write_text(json.dumps(doc, indent=2))
+    (run_dir / "report.html").write_text(render_html(summary, shadow))
     return summary
 
 
