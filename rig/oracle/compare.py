@@ -11,6 +11,7 @@ tolerance (m/s); motor duties by the same figure (the drive duty is linear in wh
 from __future__ import annotations
 
 import difflib
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -156,7 +157,8 @@ def _compare_transitions(shadow: Observation, target: Observation,
         a = shadow.transitions[i] if i < len(shadow.transitions) else None
         b = target.transitions[i] if i < len(target.transitions) else None
         reqs: list[str] = []
-        for side in (a, b):
+        # the target's reason first: what it did unasked names the rule it broke
+        for side in (b, a):
             if side is not None:
                 reqs += [r for r in REASON_REQUIREMENTS.get(side[3], ()) if r not in reqs]
         if a is None or b is None:
@@ -245,7 +247,7 @@ def compare(shadow: Observation, target: Observation, steps: list[Step],
 
 
 # -- shadow runs of the suites (rig.oracle.recording): motors are sampled, not followed --------
-def _compare_samples(shadow: Observation, samples: list[tuple[int, tuple[float, ...]]],
+def _compare_samples(shadow: Observation, samples: Sequence[tuple[int, tuple[float, ...]]],
                      steps: list[Step], config: FirmwareConfig, duty_tolerance: float
                      ) -> tuple[int, list[str], str] | None:
     """Each motor reading the target's instruments took against the shadow's drive at that
@@ -276,7 +278,7 @@ def _compare_samples(shadow: Observation, samples: list[tuple[int, tuple[float, 
 
 
 def compare_shadow(shadow: Observation, target: Observation, steps: list[Step],
-                   config: FirmwareConfig, samples: list[tuple[int, tuple[float, ...]]],
+                   config: FirmwareConfig, samples: Sequence[tuple[int, tuple[float, ...]]],
                    duty_tolerance: float = DUTY_TOLERANCE) -> Divergence | None:
     """:func:`compare` for a suite's test: transitions and replies as there, the motors as
     the instruments' samples (``samples``: board time, duties) against the shadow's drive."""
