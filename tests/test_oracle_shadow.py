@@ -150,3 +150,65 @@ def test_bench_shadow_no_divergence_on_a_healthy_emulator_one_on_a_mutant(
     assert divergence["kind"] == "transition"
     assert "Shadow run: divergences from the reference firmware" in html
     assert "ESTOPPED (E-stop button pressed)" in html and "SAFE-ESTOP" in html
+
+
+@pytest.fixture(scope="module")
+def stepped_emulator() -> Iterator[Any]:
+    from rig.target import SpawnedEmulator
+
+    emu = SpawnedEmulator.start(clock="stepped", extra_args=["--no-pace"],
+                                stderr=subprocess.DEVNULL)
+    try:
+        yield emu
+    finally:
+        emu.close()
+
+
+def _follow_a_press(emu: Any, config: Any) -> tuple[str, Any]:
+    """A live shadow (rig console --shadow) attached after a power cycle, then an E-stop
+    press and 300 ms: its line, and the shadow."""
+    from rig.oracle.live import LiveShadow
+
+    emu.actions.power_cycle()
+    emu.wait(300)
+    live = LiveShadow(emu, config)
+    undo: list[tuple[Any, str, Any]] = []
+
+    def patch(obj: Any, name: str, value: Any) -> None:
+        undo.append((obj, name, getattr(obj, name)))
+        setattr(obj, name, value)
+
+    live.start(patch)
+    seq = 0
+
+    def poll() -> str:
+        nonlocal seq
+        gt = emu.bench().call("status")
+        events = emu.bench().call("events", since=seq)
+        seq = int(events["last"])
+        return live.poll(int(gt["now_us"]), events["events"])
+
+    try:
+        assert poll().startswith("in step")
+        emu.actions.estop_press()
+        for _ in range(6):
+            emu.wait(50)
+            line = poll()
+        return line, live
+    finally:
+        emu.actions.estop_release()
+        emu.wait(100)  # past the debounce: the next boot sees the button up
+        for obj, name, value in reversed(undo):
+            setattr(obj, name, value)
+
+
+def test_the_live_shadow_follows_a_board_and_says_when_one_built_otherwise_diverges(
+        stepped_emulator: Any) -> None:
+    import dataclasses
+
+    line, live = _follow_a_press(stepped_emulator, CONFIG)
+    assert line.startswith("in step") and live._checked >= 3, line  # boot, NORMAL, ESTOPPED
+    slower = dataclasses.replace(CONFIG, estop_debounce_us=80_000)
+    line, live = _follow_a_press(stepped_emulator, slower)
+    assert line.startswith("DIVERGED"), line
+    assert live.divergence is not None and live.divergence.requirements[0] == "SAFE-ESTOP"

@@ -55,8 +55,11 @@ def target_factory(spec: str | None) -> tuple[Callable[[], Target], str]:
 @click.option("--rosbridge", "rosbridge_url", metavar="ws://HOST:PORT",
               help="A companion's rosbridge, whose clients the links panel lists (default: "
                    "the emulator's ready line says, when it runs one).")
+@click.option("--shadow", is_flag=True,
+              help="Follow the target with the reference firmware and show the moment they "
+                   "diverge (an emulator: it needs the safety event log; docs/oracle.md).")
 def console(target_spec: str | None, credentials: Path | None, log_dir: Path,
-            rosbridge_url: str | None) -> None:
+            rosbridge_url: str | None, shadow: bool) -> None:
     """Live bench console: safety state, links, motors, sensors; drive and inject faults."""
     from rig.console.app import ConsoleApp
     from rig.console.backend import LiveBackend
@@ -69,7 +72,8 @@ def console(target_spec: str | None, credentials: Path | None, log_dir: Path,
     factory, name = target_factory(target_spec)
     if rosbridge_url is not None and not rosbridge_url.startswith(("ws://", "wss://")):
         raise click.BadParameter(f"{rosbridge_url!r} is not a ws:// URL", param_hint="--rosbridge")
-    backend = LiveBackend(factory, name, creds, credentials, rosbridge_url=rosbridge_url)
+    backend = LiveBackend(factory, name, creds, credentials, rosbridge_url=rosbridge_url,
+                          shadow=shadow)
     app = ConsoleApp(backend, log_dir=log_dir)
     app.run()
     if backend.error:

@@ -118,8 +118,11 @@ class LiveBackend:
         credentials_path: Path | None = None,
         clock: Callable[[], float] = time.monotonic,
         rosbridge_url: str | None = None,
+        shadow: bool = False,
     ) -> None:
         self._make_target = make_target
+        self._want_shadow = shadow
+        self._shadow: Any = None  # rig.oracle.live.LiveShadow with --shadow
         self._rosbridge_url = rosbridge_url
         self._rosbridge: RosbridgeWatch | None = None
         self._clock = clock
@@ -199,6 +202,12 @@ class LiveBackend:
         with self._lock:
             self._builder.banner = _banner(target)
         self.note("link", f"target {target.kind}: {self._builder.banner}")
+        if self._want_shadow:
+            from rig.oracle.live import LiveShadow
+            from rig.oracle.model import load_config
+
+            self._shadow = LiveShadow(target, load_config())
+            self._shadow.start(setattr)
         try:
             self._listener = target.telemetry_listener()
         except UserError as exc:
@@ -254,12 +263,23 @@ class LiveBackend:
             kind, text = describe_bench_event(ev)
             self.note(kind, text)
         self._events_seq = int(events.get("last", self._events_seq))
+        if self._shadow is not None:
+            self._poll_shadow(gt, events.get("events", []))
         with self._lock:
             self._builder.on_ground_truth(gt, now)
             self._builder.bench = f"ok ({target.info.control})"
         safety = gt.get("safety") or {}
         if safety.get("state") not in (None, "SAFETY_NORMAL"):
             self._cancel_drive(f"state {safety.get('state')}")
+
+    def _poll_shadow(self, gt: dict[str, Any], events: list[dict[str, Any]]) -> None:
+        """The live shadow's line; a divergence is logged the moment it is seen."""
+        was = self._shadow.divergence
+        line = str(self._shadow.poll(int(gt.get("now_us", 0)), events))
+        with self._lock:
+            self._builder.shadow = line
+        if was is None and self._shadow.divergence is not None:
+            self.note("error", f"shadow: {line}")
 
     def _poll_counters(self, counters: dict[str, Any], now: float) -> None:
         # an agent shows as bytes from the host; the node alone only sends (discovery)

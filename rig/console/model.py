@@ -213,6 +213,7 @@ class LinkView:
     sessions: int = 0
     bench: str = "?"
     rosbridge: str = ""  # the companion's clients, when one runs beside the board
+    shadow: str = ""  # rig console --shadow: the live shadow's verdict (rig.oracle.live)
 
 
 @dataclass(frozen=True)
@@ -276,6 +277,7 @@ class ViewBuilder:
         self.uart = "?"
         self.bench = "?"
         self.rosbridge = ""
+        self.shadow = ""
         self.drive = Twist()
         self.busy = ""
 
@@ -359,6 +361,7 @@ class ViewBuilder:
             sessions=t.sessions if t is not None else 0,
             bench=self.bench,
             rosbridge=self.rosbridge,
+            shadow=self.shadow,
         )
         range_m: float | None = None
         if gt is not None and gt.get("obstacle_m") is not None:

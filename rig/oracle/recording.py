@@ -103,13 +103,14 @@ class ShadowRecorder:
         raw: Callable[..., Any] = client.call
         self._raw_call = raw
         self.now_us = int(raw("advance", ms=0)["now_us"])
-        events = raw("events", since=0)
-        boots = [e for e in events["events"] if e.get("reason") == "boot"]
-        if not boots:
-            self.mark("the target's event log holds no boot (it keeps the newest 4096)")
+        events = raw("events", since=0)["events"]
+        current = [e for e in events if events and e.get("boot") == events[-1].get("boot")]
+        if not current or current[0].get("reason") != "boot":
+            self.mark("the target's event log does not start its current boot with a plain "
+                      "boot (the E-stop held at boot, or more than the 4096 events it keeps)")
             return
-        self.boot_us = int(boots[-1]["t_us"])
-        self._since = int(boots[-1]["seq"]) - 1
+        self.boot_us = int(current[0]["t_us"])
+        self._since = int(current[0]["seq"]) - 1
         patch(client, "call", self._call)
         plain_client = self.target.dtls_client
 
@@ -137,11 +138,22 @@ class ShadowRecorder:
         if op == "advance":
             self.now_us = int(result["now_us"])
         elif op == "wait_state":
-            self.now_us = int(self._raw_call("advance", ms=0)["now_us"])
+            self._sync_now()
         elif step is not None:
-            self.inputs.append((self.now_us, step))
+            self._input(step)
         self._sample()
         return result
+
+    def _sync_now(self) -> None:
+        """Board time moved by an amount the op does not say: ask the stepped clock."""
+        assert self._raw_call is not None
+        self.now_us = int(self._raw_call("advance", ms=0)["now_us"])
+
+    def _input(self, step: Step, reply: tuple[str, str, float, bool] | None = None) -> None:
+        """One input at the current board time (with its reply, for a request)."""
+        self.inputs.append((self.now_us, step))
+        if reply is not None:
+            self.replies[len(self.inputs) - 1] = (self.now_us, *reply)
 
     def _bench_step(self, op: str, args: dict[str, Any]) -> Step | None:
         """The scenario step of a bench op, or None (marking the test) if there is none."""
@@ -216,10 +228,8 @@ class ShadowRecorder:
             finally:
                 self._in_request = False
             if step is not None and not self.not_shadowed:
-                self.inputs.append((self.now_us, step))
-                self.replies[len(self.inputs) - 1] = (
-                    self.now_us, reply.result.name, reply.state.name,
-                    float(reply.speed_limit_mps), bool(reply.flags & 1))
+                self._input(step, (reply.result.name, reply.state.name,
+                                   float(reply.speed_limit_mps), bool(reply.flags & 1)))
                 self._sample()
             return reply
 

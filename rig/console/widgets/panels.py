@@ -115,7 +115,7 @@ class LinksPanel(Panel):
         idle = None if lk.authority_idle_left_s is None else int(lk.authority_idle_left_s)
         return (lk.uart, lk.dtls, lk.identity, lk.authority_holder, idle,
                 round(lk.telemetry_hz), lk.telemetry_source, lk.telemetry_gaps, lk.robot_drops,
-                lk.sessions, lk.bench, lk.target, lk.rosbridge)
+                lk.sessions, lk.bench, lk.target, lk.rosbridge, lk.shadow)
 
     def render_view(self, view: View) -> Text:
         lk = view.links
@@ -147,6 +147,9 @@ class LinksPanel(Panel):
         if lk.rosbridge:
             t.append("\nrosbr ", style="dim")
             t.append(lk.rosbridge)
+        if lk.shadow:
+            t.append("\nshadow ", style="dim")
+            t.append(lk.shadow, style="bold red" if lk.shadow.startswith("DIVERGED") else "")
         return t
 
 
