@@ -37,6 +37,10 @@ __all__ = ["MAX_WAIT_MS", "OPERATORS", "REQUEST_OPS", "Observation", "ReferenceB
            "StepError", "load_config", "run_reference"]
 
 
+# a velocity is any f32 the wire carries (a suite sends 1e30 to prove the clamp)
+F32_MAX = 3.4028234663852886e38
+
+
 class StepError(ValueError):
     """A scenario step is malformed (unknown op, missing or out-of-range argument)."""
 
@@ -170,8 +174,8 @@ class ReferenceBoard:
                     self._sample_motors()
             case "cmd":
                 self._request(index, _who(step), cp.Velocity(
-                    seq, _num(step, "vx", -10.0, 10.0), _num(step, "vy", -10.0, 10.0),
-                    _num(step, "wz", -50.0, 50.0)))
+                    seq, _num(step, "vx", -F32_MAX, F32_MAX), _num(step, "vy", -F32_MAX, F32_MAX),
+                    _num(step, "wz", -F32_MAX, F32_MAX)))
             case "limit":
                 self._request(index, _who(step), cp.SetSpeedLimit(seq, _num(step, "mps", -5, 5)))
             case "reset":

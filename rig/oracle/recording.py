@@ -85,6 +85,7 @@ class ShadowRecorder:
         self._whos: dict[str, str] = {}
         self._injected: set[str] = set()
         self._raw_call: Callable[..., Any] | None = None
+        self._uart_rx = 0
         self._in_request = False
 
     # -- attaching --------------------------------------------------------------------------
@@ -111,6 +112,7 @@ class ShadowRecorder:
             return
         self.boot_us = int(current[0]["t_us"])
         self._since = int(current[0]["seq"]) - 1
+        self._uart_rx = self._uart_bytes()
         patch(client, "call", self._call)
         plain_client = self.target.dtls_client
 
@@ -143,6 +145,10 @@ class ShadowRecorder:
             self._input(step)
         self._sample()
         return result
+
+    def _uart_bytes(self) -> int:
+        assert self._raw_call is not None
+        return int(self._raw_call("counters").get("uart_rx_bytes", 0))
 
     def _sync_now(self) -> None:
         """Board time moved by an amount the op does not say: ask the stepped clock."""
@@ -284,6 +290,12 @@ class ShadowRecorder:
         test's strategy resets the target)."""
         case = ShadowCase(self.nodeid, duty_tolerance=self.duty_tolerance,
                           not_shadowed=self.not_shadowed)
+        if self._raw_call is not None and not self.not_shadowed \
+                and self._uart_bytes() != self._uart_rx:
+            # micro-ROS traffic (an agent, a companion's bridge) reached the board around us
+            self.mark("the micro-ROS UART carried traffic (its commands are not fed to the "
+                      "shadow)")
+        case.not_shadowed = self.not_shadowed
         if self.not_shadowed or self._raw_call is None:
             return case
         end_us = int(self._raw_call("advance", ms=0)["now_us"])
