@@ -40,6 +40,17 @@ def load_mutation_check() -> Any:
     return module
 
 
+# channels a scenario does not drive (docs/oracle.md, Limits): a mutation there cannot show
+# up in one, so running 100 scenarios against it would only measure the wait
+OUT_OF_REACH = {
+    "NET-DTLS": "the DTLS record layer is not in a scenario",
+    "NET-UDP": "plaintext UDP and telemetry are not in a scenario",
+    "NET-UROS": "the micro-ROS node is not in a scenario",
+    "NET-ALLOWLIST": "a scenario sets no operator allow-list",
+    "NET-ROSBRIDGE": "the companion's rosbridge is not in a scenario",
+}
+
+
 def run(only: list[str] | None, count: int, seed: int, out: Path) -> list[dict[str, Any]]:
     mc = load_mutation_check()
     mc.check_table(ROOT)
@@ -51,8 +62,10 @@ def run(only: list[str] | None, count: int, seed: int, out: Path) -> list[dict[s
         slot = mc.Slot(Path(tmp) / "slot")
         for index, m in enumerate(chosen):
             row: dict[str, Any] = {"rule": m.rule, "kind": m.kind, "mutation": m.name}
-            if not m.path.startswith("firmware_ref/"):
-                row.update(found=None, note=f"not run: {m.path} is not the firmware port")
+            reach = OUT_OF_REACH.get(m.rule)
+            if not m.path.startswith("firmware_ref/") or reach:
+                why = reach or f"{m.path} is not the firmware port"
+                row.update(found=None, note=f"not run: {why}")
                 rows.append(row)
                 print(f"  [{index + 1}/{len(chosen)}] skip   {m.rule:20} {m.name}", flush=True)
                 continue
