@@ -440,9 +440,13 @@ def finish_shadow(config: pytest.Config, folder: Path | None) -> list[dict[str, 
 def pytest_terminal_summary(terminalreporter: Any, config: pytest.Config) -> None:
     if not config.getoption("rig_shadow", False):
         return
-    results = config.stash.get(SHADOW_RESULTS_KEY, None)
-    if results is None:
-        results = finish_shadow(config, None)
+    folder = config.getoption("rig_report_dir")
+    if folder and _xdist_worker(config) == "main":
+        from rig.report.shadow import load_shadow
+
+        results = load_shadow(Path(folder)).results  # every worker's, merged
+    else:
+        results = config.stash.get(SHADOW_RESULTS_KEY, []) or finish_shadow(config, None)
     diverged = [r for r in results if r.get("divergence")]
     terminalreporter.write_line(
         f"shadow: {len(diverged)} of {len(results)} tests diverged from the reference, "
