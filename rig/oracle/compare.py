@@ -292,8 +292,11 @@ def compare_shadow(shadow: Observation, target: Observation, steps: list[Step],
     if not found:
         return None
     t_us, _, kind, reqs, summary = min(found, key=lambda f: (f[0], f[1]))
+    changes: list[tuple[int, tuple[float, float, float, float]]] = []
+    for t, d in samples:  # the timeline shows a reading when it differs from the one before
+        if len(d) == 4 and (not changes or changes[-1][1] != tuple(d)):
+            changes.append((t, (d[0], d[1], d[2], d[3])))
     shown = Observation(transitions=target.transitions, replies=target.replies,
-                        step_times=target.step_times, end_us=target.end_us,
-                        motors=[(t, (d[0], d[1], d[2], d[3])) for t, d in samples if len(d) == 4])
+                        step_times=target.step_times, end_us=target.end_us, motors=changes)
     return Divergence(kind, t_us, reqs, summary, _window(shadow, steps, t_us),
                       _window(shown, steps, t_us))
