@@ -85,7 +85,7 @@ class ShadowRecorder:
         self._whos: dict[str, str] = {}
         self._injected: set[str] = set()
         self._raw_call: Callable[..., Any] | None = None
-        self._uart_rx = 0
+        self._uart_rx = (0, 0)
         self._in_request = False
 
     # -- attaching --------------------------------------------------------------------------
@@ -146,9 +146,12 @@ class ShadowRecorder:
         self._sample()
         return result
 
-    def _uart_bytes(self) -> int:
+    def _uart_bytes(self) -> tuple[int, int]:
+        """The board's inputs the recorder does not see, counted: micro-ROS bytes on the UART
+        and ROM loader sessions (provisioning, the relay service through the ROM port)."""
         assert self._raw_call is not None
-        return int(self._raw_call("counters").get("uart_rx_bytes", 0))
+        counters = self._raw_call("counters")
+        return int(counters.get("uart_rx_bytes", 0)), int(counters.get("rom_sessions", 0))
 
     def _sync_now(self) -> None:
         """Board time moved by an amount the op does not say: ask the stepped clock."""
@@ -290,11 +293,16 @@ class ShadowRecorder:
         test's strategy resets the target)."""
         case = ShadowCase(self.nodeid, duty_tolerance=self.duty_tolerance,
                           not_shadowed=self.not_shadowed)
-        if self._raw_call is not None and not self.not_shadowed \
-                and self._uart_bytes() != self._uart_rx:
-            # micro-ROS traffic (an agent, a companion's bridge) reached the board around us
-            self.mark("the micro-ROS UART carried traffic (its commands are not fed to the "
-                      "shadow)")
+        if self._raw_call is not None and not self.not_shadowed:
+            uart, rom = self._uart_bytes()
+            # micro-ROS traffic (an agent, a companion's bridge) or the ROM loader reached the
+            # board around the recorder
+            if uart != self._uart_rx[0]:
+                self.mark("the micro-ROS UART carried traffic (its commands are not fed to "
+                          "the shadow)")
+            elif rom != self._uart_rx[1]:
+                self.mark("the ROM loader port was used (provisioning or the relay service "
+                          "through it are not fed to the shadow)")
         case.not_shadowed = self.not_shadowed
         if self.not_shadowed or self._raw_call is None:
             return case

@@ -409,6 +409,7 @@ SHADOW_BLIND_FIXTURES = {
     "bridge": "rosbridge commands are not fed to the shadow",
     "plain": "plaintext UDP commands are not fed to the shadow",
     "fresh_emulator": "an unprovisioned emulator of the test's own",
+    "fresh_board": "an unprovisioned board (its NVS erased through the ROM port)",
 }
 
 
