@@ -212,3 +212,15 @@ def test_the_live_shadow_follows_a_board_and_says_when_one_built_otherwise_diver
     line, live = _follow_a_press(stepped_emulator, slower)
     assert line.startswith("DIVERGED"), line
     assert live.divergence is not None and live.divergence.requirements[0] == "SAFE-ESTOP"
+
+
+def test_the_console_links_panel_shows_the_shadow_line_only_with_a_shadow() -> None:
+    from rig.console.model import LinkView, View
+    from rig.console.widgets.panels import LinksPanel
+
+    panel = LinksPanel(id="links", title="links")
+    line = "DIVERGED at 350.0 ms (SAFE-ESTOP): transition #2 ..."
+    shown = panel.render_view(View(links=LinkView(shadow=line)))
+    assert str(shown).splitlines()[-1] == f"shadow {line}"
+    assert any("red" in str(span.style) for span in shown.spans)
+    assert "shadow" not in str(panel.render_view(View()))  # no --shadow: the panel is as before
