@@ -224,3 +224,25 @@ def test_the_console_links_panel_shows_the_shadow_line_only_with_a_shadow() -> N
     assert str(shown).splitlines()[-1] == f"shadow {line}"
     assert any("red" in str(span.style) for span in shown.spans)
     assert "shadow" not in str(panel.render_view(View()))  # no --shadow: the panel is as before
+
+
+def test_two_different_transitions_name_the_rule_of_the_side_that_acted_first() -> None:
+    from rig.oracle.compare import compare
+    from rig.oracle.model import Observation
+
+    boot = (0, "SAFETY_ESTOPPED", "SAFETY_SELF_TEST", "boot")
+    normal = "relay self-test passed"
+    # a slower debounce: the reference E-stops at 50 ms while the target finishes its self-test
+    shadow = Observation(transitions=[boot, (50_000, "SAFETY_SELF_TEST", "SAFETY_ESTOPPED",
+                                             "E-stop button pressed")])
+    target = Observation(transitions=[boot, (100_000, "SAFETY_SELF_TEST", "SAFETY_NORMAL",
+                                             normal)])
+    late = compare(shadow, target, [{"op": "press"}], CONFIG)
+    assert late is not None and late.requirement == "SAFE-ESTOP"
+    # a watchdog armed at boot: the target E-stops at 1000 ms, before the reference's NORMAL
+    shadow = Observation(transitions=[boot, (1_579_000, "SAFETY_SELF_TEST", "SAFETY_NORMAL",
+                                             normal)])
+    target = Observation(transitions=[boot, (1_000_000, "SAFETY_SELF_TEST", "SAFETY_ESTOPPED",
+                                             "control loop watchdog expired")])
+    early = compare(shadow, target, [{"op": "stall", "ms": 1499.0}], CONFIG)
+    assert early is not None and early.requirement == "SAFE-WATCHDOG"

@@ -157,8 +157,9 @@ def _compare_transitions(shadow: Observation, target: Observation,
         a = shadow.transitions[i] if i < len(shadow.transitions) else None
         b = target.transitions[i] if i < len(target.transitions) else None
         reqs: list[str] = []
-        # the target's reason first: what it did unasked names the rule it broke
-        for side in (b, a):
+        # the earlier of the two first (the target's on a tie): the side that acted first
+        # names the rule the other one broke by not acting then
+        for side in sorted((x for x in (b, a) if x is not None), key=lambda x: x[0]):
             if side is not None:
                 reqs += [r for r in REASON_REQUIREMENTS.get(side[3], ()) if r not in reqs]
         if a is None or b is None:

@@ -187,7 +187,7 @@ class LiveShadow(ShadowRecorder):
             if a is None and b is None:
                 return
             reqs: list[str] = []
-            for side in (b, a):
+            for side in sorted((x for x in (b, a) if x is not None), key=lambda x: x[0]):
                 if side is not None:
                     reqs += [r for r in REASON_REQUIREMENTS.get(side[3], ()) if r not in reqs]
             if a is not None and b is not None:
