@@ -59,14 +59,16 @@ SUBSET = ("test_dtls_handshake_uses_aes_gcm or test_dtls_commands_stop_500_ms or
           "(test_nfault_for_3_cycles_stops_the_motors and front) or test_stall_over_1000_ms or "
           "test_the_targets_provisioned or test_watchdog_is_not_armed or "
           "(test_relay_feedback_mismatch and stuck_open and K1) or "
-          "test_unprovisioned_board_serves_no_dtls")
+          "test_unprovisioned_board_serves_no_dtls or test_plaintext_udp_with_the_option_on")
 EXPECTED_PASS = {"test_dtls_handshake_uses_aes_gcm_and_carries_requests",
                  "test_dtls_commands_stop_500_ms_after_the_last_one",
                  "test_nfault_for_3_cycles_stops_the_motors[front]",
                  "test_stall_over_1000_ms_estops_at_1000_ms",
                  "test_the_targets_provisioned_identities_are_what_the_board_enforces",
                  "test_relay_feedback_mismatch_stops_motors_as_one_fault[stuck_open-K1]",
-                 "test_unprovisioned_board_serves_no_dtls_at_all"}
+                 "test_unprovisioned_board_serves_no_dtls_at_all",
+                 # the bench's plaintext image flashed through the ROM port, and restored
+                 "test_plaintext_udp_with_the_option_on_moves_the_motors"}
 
 
 @pytest.mark.slow
@@ -104,14 +106,14 @@ def test_rig_bench_provisions_the_as_board_emulator_and_runs_board_mode_suites(
     for r in skipped:
         assert r["skip_reason"].startswith("Skipped: needs 'stepped_clock'"), r
         assert r["nodeid"] in out
-    # 1 of 8 skipped: more than 10%, said at the end, accepted only by --allow-skips
+    # 1 of 9 skipped: more than 10%, said at the end, accepted only by --allow-skips
     assert "more than 10%" in out and "--allow-skips" in out
     # the report's target section: board mode, the bench host's capabilities, its resources,
     # the real-clock wall time (no simulated board time) and each skip's missing capability
     target = summary["target"]
     assert target["kind"] == "board" and target["board_mode"] is True
-    assert {"instruments", "power_control", "estop_actuator", "faults", "test_hooks"} <= set(
-        target["capabilities"])
+    assert {"instruments", "power_control", "estop_actuator", "faults", "test_hooks",
+            "image:plaintext"} <= set(target["capabilities"])
     assert "ground_truth" not in target["capabilities"]
     assert target["resources"]["bench"] == info["bench_host"]
     assert target["wall_time_s"] > 0 and "board_time_s" not in target
