@@ -60,16 +60,28 @@ def test_bit_errors_are_injected_and_counted() -> None:
 def test_sustained_output_keeps_up_with_the_baud_rate() -> None:
     # 46 kB at 921600 8N1 is 0.5 s of wire time; the pacer must not lose time to late wake-ups
     # (a loose bound: a loaded machine may be slower to read, never faster than the wire).
-    uart = PtyUart(lambda data: None, baud=921600)
-    uart.start()
-    try:
-        with serial.Serial(uart.path, 921600, timeout=5) as host:
-            payload = bytes(range(256)) * 180
-            start = time.monotonic()
-            uart.write(payload)
-            got = host.read(len(payload))
-            elapsed = time.monotonic() - start
-        assert got == payload
-        assert elapsed >= 0.95 * len(payload) * 10 / 921600
-    finally:
-        uart.stop()
+    # A UART has no back-pressure: a reader starved by a busy host loses bytes, which the UART
+    # counts; such an attempt says nothing about the pacer and is repeated (at most 3 times).
+    payload = bytes(range(256)) * 180
+    wire_s = len(payload) * 10 / 921600
+    starved = 0
+    for _attempt in range(3):
+        uart = PtyUart(lambda data: None, baud=921600)
+        uart.start()
+        try:
+            with serial.Serial(uart.path, 921600, timeout=5) as host:
+                start = time.monotonic()
+                uart.write(payload)
+                got = host.read(len(payload))
+                elapsed = time.monotonic() - start
+            lost = uart.counters.bytes_discarded_no_reader
+        finally:
+            uart.stop()
+        if lost:
+            starved += 1
+            continue
+        same = got == payload  # compared here: pytest's diff of 46 kB would take minutes
+        assert same, f"{len(got)} of {len(payload)} bytes, none counted lost: corrupted"
+        assert elapsed >= 0.95 * wire_s, f"{elapsed:.3f} s: faster than the wire ({wire_s:.3f} s)"
+        return
+    raise AssertionError(f"the reader was starved in all {starved} attempts (bytes lost each time)")
