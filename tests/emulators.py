@@ -8,10 +8,14 @@ import contextlib
 import json
 import subprocess
 import sys
-from collections.abc import Iterator
+import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
+from provisioning.flasher import EsptoolBoard
+from provisioning.flow import ProvisionRequest, provision_board
+from rig.bench_host.rehearsal import BoardRehearsal
 from rig.emulator.api_ops import make_handlers
 from rig.emulator.board import EmulatedBoard, EmulatorOptions, PortPlan
 from rig.emulator.uros_service import UrosService
@@ -55,3 +59,29 @@ def strongest_duty(board: EmulatedBoard) -> float:
     """The largest motor drive duty the simulation applies (magnitude)."""
     with board.lock:
         return max(abs(d) for d in board.sim.motor_drive_duties())
+
+
+def until(cond: Callable[[], bool], timeout_s: float, what: str = "") -> None:
+    """Poll ``cond`` until it holds, failing after ``timeout_s`` of wall time."""
+    deadline = time.monotonic() + timeout_s
+    while not cond():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out waiting for {what}")
+        time.sleep(0.05)
+
+
+@contextlib.contextmanager
+def provisioned_rehearsal(folder: Path, operators: tuple[str, ...], boot_timeout_s: float
+                          ) -> Iterator[tuple[BoardRehearsal, Path]]:
+    """`rig emulate --as-board` in-process (real clock, unpaced UART), provisioned through its
+    ROM port by provision-keys' own flow; yields it and its credentials file once booted."""
+    options = EmulatorOptions(state_dir=folder / "board", clock="real",
+                              ports=PortPlan.from_base(0), pace=False)
+    creds = folder / "creds.json"
+    with BoardRehearsal(options, services=[]) as rehearsal:
+        with EsptoolBoard(rehearsal.ready()["rom"]) as rom:
+            provision_board(rom, ProvisionRequest(operator_names=operators,
+                                                  credentials_out=creds, force=True))
+        until(lambda: rehearsal.board.settings.provisioned and rehearsal.board.firmware
+              is not None, boot_timeout_s, "the board to boot provisioned")
+        yield rehearsal, creds

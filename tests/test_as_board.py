@@ -5,11 +5,12 @@ from __future__ import annotations
 
 import subprocess
 import sys
-import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
+import emulators
 import pytest
+from emulators import provisioned_rehearsal
 from test_bench_host import SERVED
 
 from provisioning.flasher import EsptoolBoard
@@ -31,25 +32,13 @@ from rig.target import (
 
 
 def until(cond: Callable[[], bool], timeout_s: float = 20.0, what: str = "") -> None:
-    deadline = time.monotonic() + timeout_s
-    while not cond():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out waiting for {what}")
-        time.sleep(0.05)
+    emulators.until(cond, timeout_s, what)
 
 
 @pytest.fixture
 def rehearsal(tmp_path: Path) -> Iterator[tuple[BoardRehearsal, Path]]:
-    options = EmulatorOptions(state_dir=tmp_path / "board", clock="real",
-                              ports=PortPlan.from_base(0), pace=False)
-    creds = tmp_path / "creds.json"
-    with BoardRehearsal(options, services=[]) as r:
-        with EsptoolBoard(r.ready()["rom"]) as rom:
-            provision_board(rom, ProvisionRequest(operator_names=("alice", "bob"),
-                                                  credentials_out=creds, force=True))
-        until(lambda: r.board.settings.provisioned and r.board.firmware is not None,
-              what="the board to boot provisioned")
-        yield r, creds
+    with provisioned_rehearsal(tmp_path, ("alice", "bob"), boot_timeout_s=20.0) as pair:
+        yield pair
 
 
 def test_fault_injection_observed_through_instruments_and_dtls(

@@ -4,19 +4,17 @@ emulator's ROM port and the production build (with the board's own NVS) flashed 
 
 from __future__ import annotations
 
-import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
+import emulators
 import pytest
+from emulators import provisioned_rehearsal
 
 from firmware_ref.config import DEFAULT_CONFIG
 from firmware_ref.partitions import DEFAULT_NVS_OFFSET, DEFAULT_NVS_SIZE
-from provisioning.flasher import EsptoolBoard
-from provisioning.flow import ProvisionRequest, provision_board
 from rig.bench_host.rehearsal import BoardRehearsal
 from rig.bench_images import BenchImageError, PlaintextBuild, load_image
-from rig.emulator.board import EmulatorOptions, PortPlan
 from rig.firmware_image import build_app_image
 from rig.target import (
     PLAINTEXT_IMAGE,
@@ -28,11 +26,7 @@ from rig.target import (
 
 
 def until(cond: Callable[[], bool], timeout_s: float = 60.0, what: str = "") -> None:
-    deadline = time.monotonic() + timeout_s
-    while not cond():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out waiting for {what}")
-        time.sleep(0.05)
+    emulators.until(cond, timeout_s, what)
 
 
 def test_board_spec_names_the_images_and_the_capability_needs_both_and_a_rom_port() -> None:
@@ -74,16 +68,8 @@ def test_bench_images_are_checked_for_the_option_they_must_have(tmp_path: Path) 
 @pytest.fixture(scope="module")
 def rehearsal(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[BoardRehearsal, Path]]:
     tmp = tmp_path_factory.mktemp("swap")
-    options = EmulatorOptions(state_dir=tmp / "board", clock="real",
-                              ports=PortPlan.from_base(0), pace=False)
-    creds = tmp / "creds.json"
-    with BoardRehearsal(options, services=[]) as r:
-        with EsptoolBoard(r.ready()["rom"]) as rom:
-            provision_board(rom, ProvisionRequest(operator_names=("alice",),
-                                                  credentials_out=creds, force=True))
-        until(lambda: r.board.settings.provisioned and r.board.firmware is not None,
-              what="the board to boot provisioned")
-        yield r, creds
+    with provisioned_rehearsal(tmp, ("alice",), boot_timeout_s=60.0) as pair:
+        yield pair
 
 
 def test_as_board_names_both_images_and_has_the_capability(
