@@ -350,9 +350,8 @@ def _pack_str(text: str) -> bytes:
 
 
 def _unpack_str(blob: bytes, what: str, seq: int, msg_type: int) -> str:
-    length: int
-    raw: bytes
-    length, raw = _STR.unpack(blob)
+    fields = _STR.unpack(blob)
+    length, raw = int(fields[0]), bytes(fields[1])
     if length > SHORT_STRING_BYTES:
         raise MalformedMessage(
             f"{what} length {length} exceeds {SHORT_STRING_BYTES}", seq, msg_type
