@@ -48,6 +48,7 @@ def _playwright() -> Any:
 
 @pytest.fixture
 def emulator(tmp_path: Path) -> Iterator[dict[str, Any]]:
+    _playwright()  # skip before the board starts: its teardown checks that the board joined
     aps = tmp_path / "aps.json"
     aps.write_text(json.dumps({"access_points": [
         {"ssid": "HomeNet", "passphrase": PASSWORD, "rssi_dbm": -48},
