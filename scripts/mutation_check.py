@@ -22,6 +22,7 @@ Run: .venv/bin/python scripts/mutation_check.py [--only TEXT ...] [--jobs 2] [--
 from __future__ import annotations
 
 import argparse
+import compileall
 import os
 import queue
 import shutil
@@ -244,6 +245,10 @@ def make_copy(dest: Path) -> None:
                             ignore=shutil.ignore_patterns("__pycache__", "*.egg-info"))
         else:
             shutil.copy2(src, dest / name)
+    # bytecode for the copy: with PYTHONDONTWRITEBYTECODE set (as on many CI images) every
+    # pytest and emulator process of every mutation run would compile the project again; a
+    # mutated file's fresh mtime makes Python compile that one file from source instead
+    compileall.compile_dir(str(dest), quiet=1, workers=0)
 
 
 class Slot:
