@@ -88,7 +88,9 @@ def starts_normal(board: EmulatedBoard) -> bool:
 @pytest.mark.req("NET-UROS")
 def test_topics_and_services_over_the_pty(board: EmulatedBoard) -> None:
     with SerialAgent(board.ready()["uart"]) as agent:
-        agent.wait_for_graph()
+        # settles, rather than running out its time: the node's fragmented /odom every
+        # 100 ms, half read at some pump, once kept it from settling (each wait took 6 s)
+        assert agent.wait_for_graph(LONG_S)
         assert {t.name: t.type for t in agent.topics()} == TOPICS
         assert [s.name for s in agent.services()] == [
             "/safety/confirm_reset",

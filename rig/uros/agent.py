@@ -294,8 +294,10 @@ class SerialAgent:
 
     def wait_for_graph(
         self, timeout_s: float = DEFAULT_WAIT_S, settle_s: float = GRAPH_SETTLE_S
-    ) -> None:
-        """Wait for a client and for its entity creation to go quiet."""
+    ) -> bool:
+        """Wait for a client and for its entity creation to go quiet. True once it has;
+        False if a client is there but ``timeout_s`` ran out first (its graph may be
+        incomplete)."""
 
         def settled() -> bool:
             if not self.agent.sessions or self._last_graph_activity_us is None:
@@ -303,11 +305,14 @@ class SerialAgent:
             return self.clock() - self._last_graph_activity_us >= settle_s * 1e6
 
         # a client whose entities all existed already creates nothing: that is settled too
-        if not self.run_until(settled, timeout_s) and not self.agent.sessions:
+        if self.run_until(settled, timeout_s):
+            return True
+        if not self.agent.sessions:
             raise NoClient(
                 f"no micro-ROS client logged in on {self._port_name()} within {timeout_s:g} s; "
                 "is the board (or `rig emulate`) running and is this its UART?"
             )
+        return False
 
     def _port_name(self) -> str:
         return str(getattr(self.port, "port", None) or getattr(self.port, "name", "the port"))
@@ -649,9 +654,9 @@ class BackgroundAgent:
             time.sleep(0.002)
         raise UrosError(f"no new sample on {ros_topic} within {timeout_s:g} s")
 
-    def wait_for_graph(self, timeout_s: float = DEFAULT_WAIT_S) -> None:
+    def wait_for_graph(self, timeout_s: float = DEFAULT_WAIT_S) -> bool:
         with self._turn():
-            self.agent.wait_for_graph(timeout_s)
+            return self.agent.wait_for_graph(timeout_s)
 
     def topics(self) -> list[TopicEntry]:
         with self._turn():

@@ -175,6 +175,9 @@ class AgentSession:
         # client acknowledges it, the client is still waiting on that STATUS (one CREATE at
         # a time, as rmw_microxrcedds creates), so its graph is not complete yet.
         self._reply_marks: dict[int, tuple[ReliableOutputStream, int]] = {}
+        # The client's reliable streams that carried a CREATE or DELETE: only a message lost
+        # on one of those can hold entity creation up (samples may share them, or not).
+        self._graph_streams: set[int] = set()
 
     def retransmissions(self) -> int:
         return self.endpoint.streams.retransmissions()
@@ -195,8 +198,13 @@ class AgentSession:
 
     def replies_in_flight(self) -> bool:
         """True while a STATUS reply waits for history room or for the client's ACKNACK, or
-        the client announced (HEARTBEAT) reliable messages this side has not received: on a
-        lossy link the client's entity creation is then still going on."""
+        the client announced (HEARTBEAT) a reliable message on a stream it creates entities
+        on that this side has not received: on a lossy link the client's entity creation is
+        then still going on.
+
+        A FRAGMENT chain half read (the rest is on the wire) is not a lost message, and
+        neither is one on a stream that only carries samples: a node publishing a
+        fragmented sample every 100 ms kept the graph from ever settling."""
         if self.backlog:
             return True
         streams = self.endpoint.streams
@@ -204,7 +212,12 @@ class AgentSession:
             # a stream replaced by a re-login no longer owes anything
             if streams.out_rel.get(stream_id) is stream and seq_cmp(stream.last_acknown, seq) < 0:
                 return True
-        return any(not stream.up_to_date for stream in streams.in_rel.values())
+        for stream_id in self._graph_streams:
+            stream = streams.in_rel.get(stream_id)
+            # first_unacked is the oldest message neither handled nor stored
+            if stream is not None and seq_cmp(stream.first_unacked(), stream.last_announced) <= 0:
+                return True
+        return False
 
     def drain(self, now_us: int) -> None:
         while self.backlog:
@@ -220,6 +233,8 @@ class AgentSession:
     def handle(self, sub: Submessage, in_stream: int, now_us: int) -> None:
         if self.endpoint.handle_stream_control(sub):
             return
+        if isinstance(sub, Create | Delete) and is_reliable_stream(in_stream):
+            self._graph_streams.add(in_stream)
         if isinstance(sub, Create):
             status = self._create(sub)
             self._reply(in_stream, Status(sub.request_id, sub.object_id, status), now_us)
