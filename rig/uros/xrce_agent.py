@@ -213,9 +213,9 @@ class AgentSession:
             if streams.out_rel.get(stream_id) is stream and seq_cmp(stream.last_acknown, seq) < 0:
                 return True
         for stream_id in self._graph_streams:
-            stream = streams.in_rel.get(stream_id)
+            rx = streams.in_rel.get(stream_id)
             # first_unacked is the oldest message neither handled nor stored
-            if stream is not None and seq_cmp(stream.first_unacked(), stream.last_announced) <= 0:
+            if rx is not None and seq_cmp(rx.first_unacked(), rx.last_announced) <= 0:
                 return True
         return False
 
