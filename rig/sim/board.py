@@ -222,11 +222,30 @@ class SimBoard:
         self._last_physics_us = now
         if elapsed <= 0:
             return
+        if self._at_rest():
+            # an Euler step from rest with no drive changes nothing (an exact fixed point), so
+            # a parked robot costs only the MCP23017's interrupt sampling below
+            self.mcp.sample_inputs()
+            return
         steps = -(-elapsed // MAX_SUBSTEP_US)
         dt_s = elapsed / steps / 1e6
         for _ in range(steps):
             self._step(dt_s)
         self.mcp.sample_inputs()
+
+    def _at_rest(self) -> bool:
+        """Whether a physics step would leave every state exactly as it is: no wheel turning,
+        no winding or supply current, no bridge driving (IN1 == IN2 gives zero drive however
+        the pins brake or coast), the base still and clear of the wall. Anything that could
+        start motion (a duty, a relay, a fault) acts through these, so it is seen at the next
+        tick."""
+        for motor in self.motors:
+            if motor.speed_radps or motor.winding_current_a or motor.supply_current_a:
+                return False
+        for pins in self.motor_pins:
+            if pins.in1.duty() != pins.in2.duty():
+                return False
+        return self.world.still()
 
     def _drawn_a(self) -> float:
         """Everything the pack delivers: motors, external loads, injected current."""

@@ -25,6 +25,7 @@ from firmware_ref.motion.mecanum import (
 
 SENSOR_OFFSET_M = 0.10  # ultrasonic face ahead of the base centre
 BEAM_HALF_ANGLE_RAD = math.radians(15.0)  # beyond this a wall reflects the ping away
+_STILL = Twist2D(0.0, 0.0, 0.0)
 
 
 @dataclass(frozen=True)
@@ -80,6 +81,20 @@ class World:
         px, py, nx, ny = self._wall
         sx, sy = self._sensor_position()
         return max(0.0, (sx - px) * nx + (sy - py) * ny)
+
+    def still(self) -> bool:
+        """Whether a step with the wheels at rest would change nothing: no velocity or
+        acceleration left over, and clear of the wall (a base touching it is pushed back out
+        at every step, which rounding can move)."""
+        if self.in_contact or self._v_world != (0.0, 0.0) or self.twist != _STILL:
+            return False
+        if self.accel_body_mps2 != (0.0, 0.0):
+            return False
+        if self._wall is None:
+            return True
+        px, py, nx, ny = self._wall
+        sx, sy = self._sensor_position()
+        return (sx - px) * nx + (sy - py) * ny > 0.0
 
     def sensor_range_m(self) -> float | None:
         """What an ideal ranger would measure: the wall if it is inside the beam."""
