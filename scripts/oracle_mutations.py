@@ -48,6 +48,7 @@ OUT_OF_REACH = {
     "NET-UROS": "the micro-ROS node is not in a scenario",
     "NET-ALLOWLIST": "a scenario sets no operator allow-list",
     "NET-ROSBRIDGE": "the companion's rosbridge is not in a scenario",
+    "PROV-WIFI": "the Wi-Fi provisioning portal is not in a scenario",
 }
 
 

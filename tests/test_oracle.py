@@ -113,7 +113,7 @@ def test_scenarios_json_contract_on_the_healthy_emulator(tmp_path: Path) -> None
 
 # Mutations the generator must keep finding within 20 scenarios (seed 0); the full table
 # over every mutation is scripts/oracle_mutations.py (docs/oracle.md).
-FAST_MUTATIONS = ("debounce 80 ms",)
+FAST_MUTATIONS = ("debounce 80 ms", "debounce 4 cycles")
 
 
 @pytest.mark.slow

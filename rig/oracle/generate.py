@@ -113,17 +113,69 @@ relay_latch = st.builds(
          for _ in range(n)] + [_one("power_cycle"), _one("wait", ms=300.0)]),
     st.integers(0, 1), st.sampled_from(("stuck_open", "stuck_closed")), st.integers(1, 5),
     st.booleans())
-# a heavy load held long enough to heat the driver estimate, then let to cool
-thermal = st.builds(
-    lambda amps, hold, cool: _flatten([
-        [{"op": "cmd", "who": "A", "vx": 1.0, "vy": 0.0, "wz": 0.0}],
-        _one("current", amps=amps), _one("wait", ms=hold), _one("current", amps=0.0),
-        _one("wait", ms=cool), _one("reset", who="A"), _one("wait", ms=300.0),
-        _one("confirm", who="A"),
-        [{"op": "cmd", "who": "A", "vx": 1.0, "vy": 0.0, "wz": 0.0}],
-    ]),
-    st.sampled_from((2.7, 2.9, 3.4, 4.0, 4.5, 4.9)),
-    st.sampled_from((3000.0, 6000.0, 12000.0)), st.sampled_from((1000.0, 3000.0, 8000.0)))
+# the thermal estimate's thresholds and model (the shadow's, so the draws aim at the spec)
+_THERMAL = FirmwareConfig()
+THERMAL_THRESHOLDS_C = (_THERMAL.thermal_warning_clear_c, _THERMAL.thermal_warning_c,
+                        _THERMAL.thermal_critical_clear_c, _THERMAL.thermal_critical_c)
+# probes this far under and over a threshold (a threshold set a few degrees off shows)
+THERMAL_OFFSETS_C = (1.0, 3.0)
+# heavy loads under the over-current limit; the estimate's peak, under or over the critical
+THERMAL_AMPS = (3.4, 4.0, 4.5, 4.9)
+THERMAL_PEAKS_C = (_THERMAL.thermal_critical_c - 1.0, _THERMAL.thermal_critical_c + 1.0,
+                   _THERMAL.thermal_critical_c + 3.0)
+# the longest heat-up a draw may ask for; a slower current is replaced by the heaviest one
+THERMAL_MAX_HEAT_MS = 12_000.0
+
+
+def heat_ms(amps: float, from_c: float, to_c: float, cfg: FirmwareConfig = _THERMAL) -> float:
+    """Board time the estimate takes from ``from_c`` to ``to_c`` with ``amps`` held (the
+    firmware's first-order model, exact for a constant current); inf if never reached."""
+    steady = cfg.thermal_ambient_c + cfg.thermal_gain_c_per_a2 * amps * amps
+    if to_c >= steady:
+        return math.inf
+    return 1000.0 * cfg.thermal_tau_s * math.log((steady - from_c) / (steady - to_c))
+
+
+def _sweep_edges(offsets: tuple[float | None, ...]) -> list[float]:
+    return [th + sign * off for th, off in zip(THERMAL_THRESHOLDS_C, offsets, strict=True)
+            if off is not None for sign in (-1, 1)]
+
+
+def _thermal_sweep(amps: float, peak: float, up: tuple[float | None, ...],
+                   down: tuple[float | None, ...]) -> list[Step]:
+    """Heat with ``amps`` to ``peak``, driving briefly at each ``up`` edge on the way (a
+    warning halves the speed), then cool with no load, asking for a recovery and driving at
+    each ``down`` edge (the critical's hysteresis refuses a reset above its clear level)."""
+    ambient = _THERMAL.thermal_ambient_c
+    if heat_ms(amps, ambient, peak) > THERMAL_MAX_HEAT_MS:
+        amps = max(THERMAL_AMPS)
+    # over half the 1.0 m/s default limit: a warning (half speed) clamps it, no warning does not
+    drive = {"op": "cmd", "who": "A", "vx": 0.8, "vy": 0.0, "wz": 0.0}
+    stop = {"op": "cmd", "who": "A", "vx": 0.0, "vy": 0.0, "wz": 0.0}
+    # a stop claims authority for A without driving (motor current would heat the estimate)
+    steps: list[Step] = [dict(stop), {"op": "current", "amps": amps}]
+    now_c = ambient
+    for edge in sorted(e for e in _sweep_edges(up) if e < peak):
+        steps += [{"op": "wait", "ms": round(heat_ms(amps, now_c, edge), 1)}, dict(drive),
+                  {"op": "wait", "ms": 10.0}, dict(stop)]
+        now_c = edge
+    steps += [{"op": "wait", "ms": round(heat_ms(amps, now_c, peak), 1)},
+              {"op": "current", "amps": 0.0}]
+    now_c = peak
+    for edge in sorted((e for e in _sweep_edges(down) if e < peak), reverse=True):
+        cool = 1000.0 * _THERMAL.thermal_tau_s * math.log((now_c - ambient) / (edge - ambient))
+        steps += [{"op": "wait", "ms": round(cool, 1)}, {"op": "reset", "who": "A"},
+                  {"op": "confirm", "who": "A"}, dict(drive), {"op": "wait", "ms": 30.0},
+                  dict(stop)]
+        now_c = edge
+    return steps
+
+
+# a heavy load heating the driver estimate past its thresholds, then let to cool, probed
+# just under and over each threshold on the way up and down
+offsets = st.tuples(*(st.sampled_from((None, *THERMAL_OFFSETS_C)) for _ in THERMAL_THRESHOLDS_C))
+thermal = st.builds(_thermal_sweep, st.sampled_from(THERMAL_AMPS),
+                    st.sampled_from(THERMAL_PEAKS_C), offsets, offsets)
 # authority: one operator drives, the other tries, the holder goes idle or releases
 handover = st.builds(
     lambda idle, release: _flatten([
@@ -136,6 +188,52 @@ handover = st.builds(
     ]),
     st.sampled_from((100.0, 19999.0, 20001.0, 29999.0, 30001.0)),
     st.booleans())
+
+# nFAULT pulses around the 3-cycle debounce, each started on a control tick or between two (a
+# pulse of N periods from a tick is read low on N-1 cycles, from between two on N), with
+# board time to see the trip or its absence and a recovery after each
+NFAULT_PULSE_CYCLES = (1, 2, 3, 4, 5)
+
+
+def _nfault_sweep(drive: bool, driver: int, pulses: list[tuple[int, float]]) -> list[Step]:
+    period_ms = _THERMAL.control_period_us / 1000
+    steps: list[Step] = []
+    for cycles, phase in pulses:
+        steps += [*([{"op": "cmd", "who": "A", "vx": 0.5, "vy": 0.0, "wz": 0.0}] if drive else []),
+                  *([{"op": "wait", "ms": phase}] if phase else []),
+                  {"op": "nfault", "driver": driver, "cycles": cycles},
+                  {"op": "wait", "ms": (cycles + 3) * period_ms},
+                  {"op": "reset", "who": "A"}, {"op": "wait", "ms": 20.0},
+                  {"op": "confirm", "who": "A"}]
+    return steps
+
+
+nfault_pulse = st.builds(
+    _nfault_sweep, st.booleans(), st.integers(0, 1),
+    st.lists(st.tuples(st.sampled_from(NFAULT_PULSE_CYCLES), st.sampled_from((0.0, 5.0))),
+             min_size=2, max_size=6, unique=True))
+# speed limits under, at and over the hard cap, each followed by a drive above it by the
+# same operator
+limit_drive = st.builds(
+    lambda w, limits, v: _flatten(
+        [[{"op": "limit", "who": w, "mps": limit},
+          {"op": "cmd", "who": w, "vx": v, "vy": 0.0, "wz": 0.0}, {"op": "wait", "ms": 20.0}]
+         for limit in limits]),
+    who, st.lists(st.sampled_from(EDGE_LIMITS), min_size=2, max_size=4, unique=True),
+    st.sampled_from((1.21, 1.5, 2.0, 10.0)))
+# authority held by a silent operator: the other one asks 1 ms before the idle release
+# (refused) and 1 ms after it (granted), then the first one asks again
+authority_idle = st.builds(
+    lambda first: [
+        {"op": "cmd", "who": first, "vx": 0.2, "vy": 0.0, "wz": 0.0},
+        {"op": "wait", "ms": _THERMAL.authority_idle_timeout_us / 1000 - 1.0},
+        *({"op": "cmd", "who": other, "vx": 0.2, "vy": 0.0, "wz": 0.0}
+          for other in OPERATORS if other != first),
+        {"op": "wait", "ms": 2.0},
+        *({"op": "cmd", "who": other, "vx": 0.2, "vy": 0.0, "wz": 0.0}
+          for other in OPERATORS if other != first),
+        {"op": "cmd", "who": first, "vx": 0.2, "vy": 0.0, "wz": 0.0}],
+    who)
 
 # a stalled control loop and the watchdog: a stall (which takes no board time of its own)
 # followed by a wait past it, while driving or not, right after a boot (before the first
@@ -177,16 +275,21 @@ def _within_budget(steps: list[Step]) -> list[Step]:
     return out
 
 
-scenario_parts = st.one_of(single, single, single, burst, bounce, recovery, relay_latch,
-                           thermal, handover, stall_watchdog, recovery_wait)
+# the rule edges, one family of draws each
+focused = st.one_of(burst, bounce, recovery, relay_latch, thermal, handover, stall_watchdog,
+                    recovery_wait, nfault_pulse, limit_drive, authority_idle)
+scenario_parts = st.one_of(single, single, single, focused)
 # Most scenarios start where the suites do, on a booted board in SAFETY_NORMAL (the relay
 # self-test takes 100 ms); some start at power-on, where a command meets SELF_TEST and a stall
 # meets a watchdog not yet fed.
 SETTLE = [{"op": "wait", "ms": 200.0}]
 settle = st.sampled_from((True, True, True, False)).map(lambda on: list(SETTLE) if on else [])
+# Every scenario opens with one rule's edge (first, so that its waits fit the budget), then
+# other parts in any order: hypothesis copies parts within a scenario to make the next ones,
+# so scenarios of chance parts alone would leave most edges untried in a hundred.
 scenarios: st.SearchStrategy[list[Step]] = st.builds(
-    lambda head, parts: _within_budget(head + _flatten(parts)),
-    settle, st.lists(scenario_parts, min_size=1, max_size=6))
+    lambda head, first, parts: _within_budget(head + first + _flatten(parts)),
+    settle, focused, st.lists(scenario_parts, max_size=4))
 
 
 @dataclass
