@@ -97,7 +97,10 @@ def subscriber_rates(companion: CompanionService, url: str, duration_s: float) -
         for topic in TOPICS:
             ws.send(json.dumps({"op": "subscribe", "topic": topic}))
         time.sleep(0.5)  # the first samples of each are in flight
-        while True:
+        # drop what queued meanwhile: until a 50 ms gap, or 1 s at most (with 50 Hz topics
+        # subscribed a gap may never come: an unbounded drain hung the benchmark)
+        drain_until = time.monotonic() + 1.0
+        while time.monotonic() < drain_until:
             try:
                 ws.recv(timeout=0.05)
             except TimeoutError:
