@@ -364,6 +364,28 @@ def test_wait_for_graph_waits_while_the_first_status_is_unacknowledged() -> None
     assert time.monotonic() - started < 0.4
 
 
+def test_creations_far_apart_lengthen_the_quiet_a_settled_graph_needs() -> None:
+    # a starved host: the client paused 0.2 s between two CREATEs, so 0.3 s without one is no
+    # sign that it is done (the settle used to be a fixed 0.3 s)
+    from firmware_ref.xrce.endpoint import EntityCreated, SessionEstablished, SessionKey
+    from firmware_ref.xrce.messages import OBJK_TOPIC, ObjectId
+
+    peer = SessionKey(0, 0x81, b"\x00\x00\x00\x01")
+    agent = SerialAgent(ScriptedPort())
+    created = [EntityCreated(peer, n, ObjectId(n, OBJK_TOPIC), 0) for n in range(3)]
+    agent._note(SessionEstablished(peer), 0)
+    agent._note(created[0], 1_000)
+    agent._note(created[1], 3_000)
+    assert agent.graph_quiet_us(0.3) == 300_000  # 2 ms apart: the plain settle
+    agent._note(created[2], 203_000)
+    assert agent.graph_quiet_us(0.3) == pytest.approx(600_000)  # 3 x the 0.2 s gap
+    assert agent.graph_quiet_us(1.0) == 1_000_000  # a longer settle asked for stands
+    agent._note(EntityCreated(peer, 9, ObjectId(9, OBJK_TOPIC), 0), 20_203_000)
+    assert agent.graph_quiet_us(0.3) == agent_mod.GRAPH_SETTLE_MAX_S * 1e6  # capped
+    agent._note(SessionEstablished(peer), 20_300_000)  # a re-login starts the gaps over
+    assert agent.graph_quiet_us(0.3) == 300_000
+
+
 def test_a_relogin_starts_the_graph_over() -> None:
     # the client gave up on a lost STATUS (1 s), logged out and in again: nothing is created
     # in the new session yet, so the graph is not complete (it settled at once before)

@@ -44,6 +44,11 @@ DEFAULT_WAIT_S = 6.0
 # The graph is taken as complete once no entity has been created for this long and no STATUS
 # reply or announced client message is still being recovered (a lossy link).
 GRAPH_SETTLE_S = 0.3
+# A graph counts as settled only after a quiet this many times the longest gap seen between
+# two of the client's creations (at most GRAPH_SETTLE_MAX_S): on a starved host a client that
+# pauses 200 ms between CREATEs is still creating when 0.3 s pass without one.
+GRAPH_GAP_FACTOR = 3.0
+GRAPH_SETTLE_MAX_S = 3.0
 _READ_SLICE_S = 0.005
 # A lost reliable message is resent after the agent's next HEARTBEAT (200 ms) and the
 # client's ACKNACK: a few rounds of that before closing gives up on the last samples.
@@ -186,6 +191,7 @@ class SerialAgent:
         self.stats = AgentLinkStats(started_us=clock())
         self._listeners: list[Callable[[Event], None]] = []
         self._last_graph_activity_us: int | None = None
+        self._longest_creation_gap_us = 0  # since the client's last login
         self.closed = False
 
     @staticmethod
@@ -266,10 +272,14 @@ class SerialAgent:
             # a (re)login starts the graph over: a client that gave up on a lost STATUS,
             # logged out and in again has created nothing in this session yet
             self._last_graph_activity_us = None
+            self._longest_creation_gap_us = 0
         elif isinstance(event, SessionLost):
             self.stats.sessions_lost += 1
         elif isinstance(event, EntityCreated):
             self.stats.entities_created += 1
+            if self._last_graph_activity_us is not None:
+                self._longest_creation_gap_us = max(
+                    self._longest_creation_gap_us, now - self._last_graph_activity_us)
             self._last_graph_activity_us = now
         elif isinstance(event, DataWritten):
             seen = self.stats.samples_in
@@ -302,7 +312,7 @@ class SerialAgent:
         def settled() -> bool:
             if not self.agent.sessions or self._last_graph_activity_us is None:
                 return False
-            return self.clock() - self._last_graph_activity_us >= settle_s * 1e6
+            return self.clock() - self._last_graph_activity_us >= self.graph_quiet_us(settle_s)
 
         # a client whose entities all existed already creates nothing: that is settled too
         if self.run_until(settled, timeout_s):
@@ -313,6 +323,12 @@ class SerialAgent:
                 "is the board (or `rig emulate`) running and is this its UART?"
             )
         return False
+
+    def graph_quiet_us(self, settle_s: float = GRAPH_SETTLE_S) -> float:
+        """How long the client must create nothing for its graph to count as complete:
+        ``settle_s``, or longer when its creations came further apart than that allows."""
+        gap_s = GRAPH_GAP_FACTOR * self._longest_creation_gap_us / 1e6
+        return max(settle_s, min(gap_s, GRAPH_SETTLE_MAX_S)) * 1e6
 
     def _port_name(self) -> str:
         return str(getattr(self.port, "port", None) or getattr(self.port, "name", "the port"))
