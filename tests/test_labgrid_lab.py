@@ -29,6 +29,10 @@ PLACES = ["board-1", "board-2"]
 # board-observable suite tests that are not timing figures (a loaded CI host keeps them green;
 # the micro-ROS graph's 10 s deadline through ser2net is not, so the UART is opened below)
 SUBSET = "dtls_handshake or dtls_non_gcm or explicit_release or unknown_identity"
+# the run that is killed: one test that holds a real-clock board for 30 s, so that the run is
+# still in it when SIGINT comes (SUBSET now ends within seconds, and a run that had finished
+# before the kill exited 0 and failed this test)
+LONG_SUBSET = "authority_is_released_after_30_s_idle"
 
 
 def wait_for(what: str, done: Callable[[], bool], timeout_s: float) -> None:
@@ -66,9 +70,9 @@ def leftovers(marks: list[str]) -> list[str]:
 
 
 def bench(coordinator: str, creds: list[str], targets: list[str],
-          reports: Path) -> subprocess.Popen[str]:
+          reports: Path, subset: str = SUBSET) -> subprocess.Popen[str]:
     cmd = [str(BIN / "rig"), "bench", "--coordinator", coordinator, "--reports", str(reports),
-           "-k", SUBSET, "--quiet"]
+           "-k", subset, "--quiet"]
     for target in targets:
         cmd += ["--target", f"labgrid:{target}"]
     for cred in creds:
@@ -138,7 +142,8 @@ def test_a_demo_lab_runs_the_suites_over_two_places_and_releases_every_lock(
         # a run killed with SIGINT (Ctrl-C to its process group) releases its place; the
         # place named by a labgrid tag
         assert client.run("set-tags", "role=spare", place="board-2").returncode == 0
-        run = bench(coordinator, [creds["board-2"]], ["tag=role=spare"], tmp_path / "reports-int")
+        run = bench(coordinator, [creds["board-2"]], ["tag=role=spare"], tmp_path / "reports-int",
+                    LONG_SUBSET)
         wait_for("rig bench acquired board-2",
                  lambda: run.poll() is not None or client.acquired_by("board-2") is not None,
                  180)
