@@ -69,6 +69,14 @@ def leftovers(marks: list[str]) -> list[str]:
     return found
 
 
+def interruptible() -> None:
+    """Popen preexec: SIGINT back to its default in a child this test stops with Ctrl-C.
+    A CI job started in the background of a non-interactive shell inherits SIGINT ignored,
+    and Python then installs no KeyboardInterrupt handler: the "interrupted" run went on to
+    pass and exit 0."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def bench(coordinator: str, creds: list[str], targets: list[str],
           reports: Path, subset: str = SUBSET) -> subprocess.Popen[str]:
     cmd = [str(BIN / "rig"), "bench", "--coordinator", coordinator, "--reports", str(reports),
@@ -78,7 +86,7 @@ def bench(coordinator: str, creds: list[str], targets: list[str],
     for cred in creds:
         cmd += ["--credentials", cred]
     return subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            text=True, start_new_session=True)
+                            text=True, start_new_session=True, preexec_fn=interruptible)
 
 
 @pytest.mark.slow
@@ -137,7 +145,7 @@ def test_a_demo_lab_runs_the_suites_over_two_places_and_releases_every_lock(
              "labgrid:board-1", "--before", "default-reset", "--operator", "alice",
              "--credentials-out", str(fresh)],
             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-            stdin=subprocess.DEVNULL, start_new_session=True)
+            stdin=subprocess.DEVNULL, start_new_session=True, preexec_fn=interruptible)
 
         # a run killed with SIGINT (Ctrl-C to its process group) releases its place; the
         # place named by a labgrid tag
@@ -173,7 +181,7 @@ def test_a_demo_lab_runs_the_suites_over_two_places_and_releases_every_lock(
         watch = subprocess.Popen([str(BIN / "rig"), "telemetry", "--coordinator", coordinator,
                                   "--target", "labgrid:board-1", "--json", "--timeout", "60"],
                                  cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                 text=True, start_new_session=True)
+                                 text=True, start_new_session=True, preexec_fn=interruptible)
         assert watch.stdout is not None
         first = watch.stdout.readline()  # blocks until a datagram arrived (or it exited)
         assert first.startswith("{"), watch.communicate(timeout=60)[1][-2000:]
