@@ -54,3 +54,11 @@ def test_provisioning_screen_with_wifi_masked_and_a_bad_limit(snap_compare: Any)
 def test_footer_at_80x24_starts_with_help(snap_compare: Any) -> None:
     """The footer keeps `? help` and ctrl+p in view at 80 columns (they list every key)."""
     assert snap_compare(_app("SAFETY_NORMAL"), terminal_size=SMALL)
+
+
+def test_a_refresh_tick_after_the_screens_are_gone_does_nothing() -> None:
+    # as when the refresh timer fires during shutdown, after the screen stack was emptied
+    app = _app()
+    assert not app.screen_stack
+    app.refresh_view()
+    assert app.frames == 0

@@ -111,6 +111,10 @@ class ConsoleApp(App[None]):
         self.backend.stop()
 
     def refresh_view(self) -> None:
+        if not self.screen_stack:
+            # a refresh tick that fired while the app shuts down (its screens are gone): on
+            # a busy host it came late enough to raise IndexError out of the app's exit
+            return
         view = self.backend.view()
         self.last_view = view
         self.frames += 1
