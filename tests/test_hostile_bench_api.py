@@ -236,10 +236,15 @@ def test_a_long_stepped_advance_lets_other_clients_interleave(tmp_path: Path) ->
             start = other.call("status")["now_us"]
             thread.start()
             _until(lambda: other.call("status")["now_us"] > start + 1_000_000)
-            seen = []
-            for _ in range(5):
-                seen.append(other.call("status")["now_us"])
+            # our operations until board time has moved between two of them (a starved host
+            # can serve ten of them inside one of the advance's chunks: a fixed count of five
+            # once saw one time only, at load 6 on 2 cores)
+            seen = [other.call("status")["now_us"]]
+            deadline = time.monotonic() + 60.0
+            while seen[-1] == seen[0]:
+                assert time.monotonic() < deadline, f"board time stood at {seen[0]} us"
                 assert other.call("hello")["protocol"] == 1
+                seen.append(other.call("status")["now_us"])
             # time moved between our operations: they ran between the advance's chunks
             assert seen == sorted(seen) and seen[-1] > seen[0]
             assert seen[-1] < start + 600_000_000  # and the advance was still going
