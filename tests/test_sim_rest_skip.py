@@ -8,8 +8,10 @@ from typing import Any
 
 import pytest
 
+from firmware_ref.motion.mecanum import WheelSpeeds
 from rig.sim.board import SimBoard
 from rig.sim.runner import SimRunner
+from rig.sim.world import World
 
 
 def snapshot(runner: SimRunner) -> tuple[Any, ...]:
@@ -83,9 +85,6 @@ def test_a_board_that_moves_is_not_at_rest() -> None:
 
 
 def test_world_is_still_only_with_nothing_left_to_settle() -> None:
-    from firmware_ref.motion.mecanum import WheelSpeeds
-    from rig.sim.world import World
-
     w = World()
     assert w.still()
     w.set_obstacle_distance(0.5)

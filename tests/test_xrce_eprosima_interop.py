@@ -20,9 +20,11 @@ from collections.abc import Callable
 
 import pytest
 
+from firmware_ref.xrce.endpoint import SessionKey
 from firmware_ref.xrce.entities import RELIABLE, EntityFactory
 from firmware_ref.xrce.framing import FrameDecoder, encode_frame
 from firmware_ref.xrce.messages import (
+    OBJK_TOPIC,
     AckNack,
     Create,
     Fragment,
@@ -367,9 +369,6 @@ def test_wait_for_graph_waits_while_the_first_status_is_unacknowledged() -> None
 def test_creations_far_apart_lengthen_the_quiet_a_settled_graph_needs() -> None:
     # a starved host: the client paused 0.2 s between two CREATEs, so 0.3 s without one is no
     # sign that it is done (the settle used to be a fixed 0.3 s)
-    from firmware_ref.xrce.endpoint import EntityCreated, SessionEstablished, SessionKey
-    from firmware_ref.xrce.messages import OBJK_TOPIC, ObjectId
-
     peer = SessionKey(0, 0x81, b"\x00\x00\x00\x01")
     agent = SerialAgent(ScriptedPort())
     created = [EntityCreated(peer, n, ObjectId(n, OBJK_TOPIC), 0) for n in range(3)]

@@ -113,21 +113,22 @@ relay_latch = st.builds(
          for _ in range(n)] + [_one("power_cycle"), _one("wait", ms=300.0)]),
     st.integers(0, 1), st.sampled_from(("stuck_open", "stuck_closed")), st.integers(1, 5),
     st.booleans())
-# the thermal estimate's thresholds and model (the shadow's, so the draws aim at the spec)
-_THERMAL = FirmwareConfig()
-THERMAL_THRESHOLDS_C = (_THERMAL.thermal_warning_clear_c, _THERMAL.thermal_warning_c,
-                        _THERMAL.thermal_critical_clear_c, _THERMAL.thermal_critical_c)
+# the default build's rules (the shadow's, so the draws aim at the spec): thermal thresholds
+# and model, control period, authority idle release
+_FIRMWARE = FirmwareConfig()
+THERMAL_THRESHOLDS_C = (_FIRMWARE.thermal_warning_clear_c, _FIRMWARE.thermal_warning_c,
+                        _FIRMWARE.thermal_critical_clear_c, _FIRMWARE.thermal_critical_c)
 # probes this far under and over a threshold (a threshold set a few degrees off shows)
 THERMAL_OFFSETS_C = (1.0, 3.0)
 # heavy loads under the over-current limit; the estimate's peak, under or over the critical
 THERMAL_AMPS = (3.4, 4.0, 4.5, 4.9)
-THERMAL_PEAKS_C = (_THERMAL.thermal_critical_c - 1.0, _THERMAL.thermal_critical_c + 1.0,
-                   _THERMAL.thermal_critical_c + 3.0)
+THERMAL_PEAKS_C = (_FIRMWARE.thermal_critical_c - 1.0, _FIRMWARE.thermal_critical_c + 1.0,
+                   _FIRMWARE.thermal_critical_c + 3.0)
 # the longest heat-up a draw may ask for; a slower current is replaced by the heaviest one
 THERMAL_MAX_HEAT_MS = 12_000.0
 
 
-def heat_ms(amps: float, from_c: float, to_c: float, cfg: FirmwareConfig = _THERMAL) -> float:
+def heat_ms(amps: float, from_c: float, to_c: float, cfg: FirmwareConfig = _FIRMWARE) -> float:
     """Board time the estimate takes from ``from_c`` to ``to_c`` with ``amps`` held (the
     firmware's first-order model, exact for a constant current); inf if never reached."""
     steady = cfg.thermal_ambient_c + cfg.thermal_gain_c_per_a2 * amps * amps
@@ -146,7 +147,7 @@ def _thermal_sweep(amps: float, peak: float, up: tuple[float | None, ...],
     """Heat with ``amps`` to ``peak``, driving briefly at each ``up`` edge on the way (a
     warning halves the speed), then cool with no load, asking for a recovery and driving at
     each ``down`` edge (the critical's hysteresis refuses a reset above its clear level)."""
-    ambient = _THERMAL.thermal_ambient_c
+    ambient = _FIRMWARE.thermal_ambient_c
     if heat_ms(amps, ambient, peak) > THERMAL_MAX_HEAT_MS:
         amps = max(THERMAL_AMPS)
     # over half the 1.0 m/s default limit: a warning (half speed) clamps it, no warning does not
@@ -163,7 +164,7 @@ def _thermal_sweep(amps: float, peak: float, up: tuple[float | None, ...],
               {"op": "current", "amps": 0.0}]
     now_c = peak
     for edge in sorted((e for e in _sweep_edges(down) if e < peak), reverse=True):
-        cool = 1000.0 * _THERMAL.thermal_tau_s * math.log((now_c - ambient) / (edge - ambient))
+        cool = 1000.0 * _FIRMWARE.thermal_tau_s * math.log((now_c - ambient) / (edge - ambient))
         steps += [{"op": "wait", "ms": round(cool, 1)}, {"op": "reset", "who": "A"},
                   {"op": "confirm", "who": "A"}, dict(drive), {"op": "wait", "ms": 30.0},
                   dict(stop)]
@@ -196,7 +197,7 @@ NFAULT_PULSE_CYCLES = (1, 2, 3, 4, 5)
 
 
 def _nfault_sweep(drive: bool, driver: int, pulses: list[tuple[int, float]]) -> list[Step]:
-    period_ms = _THERMAL.control_period_us / 1000
+    period_ms = _FIRMWARE.control_period_us / 1000
     steps: list[Step] = []
     for cycles, phase in pulses:
         steps += [*([{"op": "cmd", "who": "A", "vx": 0.5, "vy": 0.0, "wz": 0.0}] if drive else []),
@@ -226,7 +227,7 @@ limit_drive = st.builds(
 authority_idle = st.builds(
     lambda first: [
         {"op": "cmd", "who": first, "vx": 0.2, "vy": 0.0, "wz": 0.0},
-        {"op": "wait", "ms": _THERMAL.authority_idle_timeout_us / 1000 - 1.0},
+        {"op": "wait", "ms": _FIRMWARE.authority_idle_timeout_us / 1000 - 1.0},
         *({"op": "cmd", "who": other, "vx": 0.2, "vy": 0.0, "wz": 0.0}
           for other in OPERATORS if other != first),
         {"op": "wait", "ms": 2.0},

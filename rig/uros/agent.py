@@ -191,7 +191,9 @@ class SerialAgent:
         self.stats = AgentLinkStats(started_us=clock())
         self._listeners: list[Callable[[Event], None]] = []
         self._last_graph_activity_us: int | None = None
-        self._longest_creation_gap_us = 0  # since the client's last login
+        # since the client's last login; measured from the previous graph activity (a
+        # creation, or a recovery the pump saw in flight, which holds the settle anyway)
+        self._longest_creation_gap_us = 0
         self.closed = False
 
     @staticmethod
